@@ -1,0 +1,1 @@
+"""The vehicle CAN database and its codec: counters, checksums, staleness."""

@@ -1,0 +1,81 @@
+"""The ``amdrive`` command line.
+
+One module per subcommand (as cantools does it); each exposes ``add_subparser(subparsers)``
+which registers its arguments and sets ``func`` to a callable ``(args) -> int``. Importing a
+subcommand module must stay cheap: heavy imports (solvers, buses) happen inside ``func``.
+
+Any exception escaping a subcommand becomes ``error: <message>`` on stderr and a non-zero
+exit status; the traceback is printed only with ``--debug``. Invalid input (a pydantic
+``ValidationError`` or any ``ValueError``) exits with status 2, everything else with 1.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+import traceback
+from collections.abc import Sequence
+
+# group -> list of (module, ...). A group of None means a top-level subcommand.
+_SUBCOMMANDS: dict[str | None, list[str]] = {
+    None: [],
+    "bench": ["drive.cli.bench_planner"],
+}
+
+_GROUP_HELP = {
+    "bench": "benchmarks that print numbers and write JSON",
+}
+
+EXIT_OK = 0
+EXIT_FAILURE = 1
+EXIT_BAD_INPUT = 2
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Build the ``amdrive`` argument parser with every registered subcommand."""
+    parser = argparse.ArgumentParser(
+        prog="amdrive",
+        description="amdrive: AM-MPC vehicle interface over CAN (planner, daemon, bench).",
+    )
+    parser.add_argument("--debug", action="store_true", help="print tracebacks on errors")
+    top = parser.add_subparsers(dest="command", metavar="COMMAND")
+    top.required = True
+    for module_name in _SUBCOMMANDS[None]:
+        importlib.import_module(module_name).add_subparser(top)
+    for group, modules in _SUBCOMMANDS.items():
+        if group is None:
+            continue
+        group_parser = top.add_parser(group, help=_GROUP_HELP.get(group, ""))
+        sub = group_parser.add_subparsers(dest="subcommand", metavar="SUBCOMMAND")
+        sub.required = True
+        for module_name in modules:
+            importlib.import_module(module_name).add_subparser(sub)
+    return parser
+
+
+def _is_bad_input(exc: BaseException) -> bool:
+    from pydantic import ValidationError
+
+    return isinstance(exc, ValidationError | ValueError | FileNotFoundError)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``amdrive`` console script."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        status = int(args.func(args))
+    except KeyboardInterrupt:
+        print("error: interrupted", file=sys.stderr)
+        return 130
+    except Exception as exc:  # the top-level handler: never a bare traceback
+        if args.debug:
+            traceback.print_exc()
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT if _is_bad_input(exc) else EXIT_FAILURE
+    return status
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""Step-response identification of the actuator time constant tau from logged drives."""
