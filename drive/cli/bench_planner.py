@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 
 
-def add_subparser(subparsers: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None:
+def add_subparser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     parser = subparsers.add_parser(
         "planner",
         help="solve-time, iterations, cost gap and violations of AM, joint SCP and IPOPT",
