@@ -127,6 +127,20 @@ class Path:
         y = float(self.points_m[i, 1]) + ds * sn + d_m * c
         return x, y, h
 
+    def project(self, x_m: float, y_m: float) -> tuple[float, float]:
+        """Road coordinates ``(s, d)`` of the nearest point of the polyline to ``(x, y)``."""
+        a = self.points_m[:-1]
+        seg = self.points_m[1:] - a
+        seg_len = np.diff(self.s_m)
+        rel = np.array([x_m, y_m]) - a
+        u = np.clip(np.einsum("ij,ij->i", rel, seg) / seg_len**2, 0.0, 1.0)
+        foot = a + u[:, None] * seg
+        dist = np.hypot(x_m - foot[:, 0], y_m - foot[:, 1])
+        i = int(np.argmin(dist))
+        cross = seg[i, 0] * rel[i, 1] - seg[i, 1] * rel[i, 0]
+        s = float(self.s_m[i] + u[i] * seg_len[i])
+        return s, math.copysign(float(dist[i]), cross)
+
     def offset(self, d_m: float) -> FloatArray:
         """The polyline offset by ``d_m`` to the left (vertex normals averaged at corners)."""
         n = len(self.points_m)
