@@ -196,3 +196,85 @@ def rms_theta_ddot_radps2(t_s: ArrayLike, yaw_rate_radps: ArrayLike) -> float:
     t, r = _series(t_s, yaw_rate_radps)
     acc = np.gradient(r, t, edge_order=2)
     return float(np.sqrt(np.mean(acc * acc)))
+
+
+def edge_gap_series_m(
+    ego_pose: ArrayLike, ego_footprint: Footprint, edges: list[ArrayLike]
+) -> FloatArray:
+    """Surface distance ``(T,)`` from the ego footprint to the nearest road-edge polyline
+    (negative: the footprint crosses an edge)."""
+    ego = np.asarray(ego_pose, dtype=np.float64)
+    if not edges:
+        return np.full(len(ego), math.inf)
+    off = ego_footprint.offsets_m
+    c, s = np.cos(ego[:, 2]), np.sin(ego[:, 2])
+    pts = np.stack(
+        [ego[:, None, 0] + off * c[:, None], ego[:, None, 1] + off * s[:, None]], axis=-1
+    ).reshape(-1, 2)
+    best = np.full(len(pts), math.inf)
+    for edge in edges:
+        e = np.asarray(edge, dtype=np.float64)
+        a, seg = e[:-1], np.diff(e, axis=0)
+        seg2 = np.einsum("ij,ij->i", seg, seg)
+        for lo in range(0, len(pts), 512):  # chunks bound the (points x segments) temporaries
+            p = pts[lo : lo + 512]
+            rel = p[:, None, :] - a[None, :, :]
+            u = np.clip(np.einsum("pij,ij->pi", rel, seg) / seg2, 0.0, 1.0)
+            d = np.linalg.norm(rel - u[..., None] * seg[None, :, :], axis=-1).min(axis=1)
+            best[lo : lo + 512] = np.minimum(best[lo : lo + 512], d)
+    return best.reshape(len(ego), len(off)).min(axis=1) - ego_footprint.radius_m
+
+
+class RunMetrics(BaseModel):
+    """The per-run numbers of ``amdrive bench scenarios`` (NaN: not defined for the run)."""
+
+    model_config = ConfigDict(frozen=True)
+
+    min_gap_m: float
+    min_gap_t_s: float
+    collision: bool
+    min_edge_gap_m: float
+    overshoot_pct: float
+    settling_time_s: float
+    rms_jerk_mps3: float
+    rms_theta_ddot_radps2: float
+
+
+def summarize_run(
+    t_s: ArrayLike,
+    ego_pose: ArrayLike,
+    speed_mps: ArrayLike,
+    yaw_rate_radps: ArrayLike,
+    ego_footprint: Footprint,
+    *,
+    other_poses: ArrayLike,
+    other_footprints: list[Footprint],
+    road_edges: list[ArrayLike],
+    speed_step: tuple[float, float] | None,
+    settling_band_mps: float = 0.5,
+) -> RunMetrics:
+    """All metrics of one run from its ground-truth log.
+
+    ``speed_step`` is ``(t_step_s, target_speed_mps)``, the speed change the scenario demands;
+    the settling band is 5 % of the step or ``settling_band_mps``, whichever is larger.
+    """
+    t, v = _series(t_s, speed_mps)
+    gaps = gap_series_m(ego_pose, ego_footprint, other_poses, other_footprints)
+    g = min_gap(t, gaps)
+    edge = edge_gap_series_m(ego_pose, ego_footprint, road_edges)
+    if speed_step is None:
+        overshoot = settling = math.nan
+    else:
+        t_step, target = speed_step
+        overshoot = step_overshoot_pct(t, v, t_step, target)
+        settling = settling_time_s(t, v, t_step, target, band_abs=settling_band_mps)
+    return RunMetrics(
+        min_gap_m=g.min_gap_m,
+        min_gap_t_s=g.t_s,
+        collision=g.collision,
+        min_edge_gap_m=float(np.min(edge)),
+        overshoot_pct=overshoot,
+        settling_time_s=settling,
+        rms_jerk_mps3=rms_jerk_mps3(t, v),
+        rms_theta_ddot_radps2=rms_theta_ddot_radps2(t, yaw_rate_radps),
+    )

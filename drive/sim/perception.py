@@ -55,7 +55,8 @@ class PerceptionModel:
 
     def __init__(self, params: PerceptionParams | None = None, seed: int = 0) -> None:
         self.params = params or PerceptionParams()
-        self._rng = np.random.default_rng(seed)
+        # Its own stream: the plant draws from default_rng(seed), the sensors from its spawns.
+        self._rng = np.random.default_rng([seed, 1])
 
     def visible(
         self, sensor_xy: tuple[float, float], target: TrafficState, others: Sequence[TrafficState]

@@ -347,7 +347,7 @@ _BUILDERS: dict[str, Callable[[Any], dict[str, Any]]] = {
 
 
 def _randomized_values(cls: type[ScenarioParams], name: str, seed: int) -> dict[str, float]:
-    rng = np.random.default_rng([seed, SCENARIO_NAMES.index(name)])
+    rng = np.random.default_rng([seed, 1000 + SCENARIO_NAMES.index(name)])
     nominal = cls.model_fields
     out: dict[str, float] = {}
     for field, half_width in cls.JITTER.items():

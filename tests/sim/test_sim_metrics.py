@@ -98,3 +98,42 @@ def test_bad_series_are_errors() -> None:
         step_overshoot_pct([0.0, 1.0], [0.0, 1.0], 5.0, 1.0)
     with pytest.raises(SimConfigError):
         gap_series_m(np.zeros((3, 3)), ONE, np.zeros((1, 2, 3)), [ONE])
+
+
+def test_edge_gap_hand_case() -> None:
+    from drive.sim.metrics import edge_gap_series_m
+
+    edges = [np.array([[-10.0, -1.75], [100.0, -1.75]]), np.array([[-10.0, 5.25], [100.0, 5.25]])]
+    ego = np.array([[0.0, 0.0, 0.0], [10.0, 4.0, 0.0], [20.0, 0.0, math.pi / 2]])
+    car = Footprint()
+    g = edge_gap_series_m(ego, car, edges)
+    r = car.radius_m
+    # Straight in the lane; 1.25 m from the left edge; turned across the lane, its rear circle
+    # 4.7/3 m closer to the right edge (crossing it).
+    assert g == pytest.approx([1.75 - r, 1.25 - r, 1.75 - 4.7 / 3 - r])
+    assert g[1] > 0.0 > g[2]
+    assert edge_gap_series_m(ego, car, []).tolist() == [math.inf] * 3
+
+
+def test_summarize_run_hand_case() -> None:
+    from drive.sim.metrics import summarize_run
+
+    t = np.arange(0.0, 10.0, 0.01)
+    v = np.where(t < 1.0, 10.0, 12.0 + 0.0 * t)  # an ideal step 10 -> 12 at 1 s
+    x = np.concatenate([[0.0], np.cumsum(v[:-1] * 0.01)])
+    ego = np.column_stack([x, np.zeros_like(t), np.zeros_like(t)])
+    lead = np.column_stack([x + 20.0, np.zeros_like(t), np.zeros_like(t)])
+    m = summarize_run(
+        t,
+        ego,
+        v,
+        np.zeros_like(t),
+        ONE,
+        other_poses=lead[None],
+        other_footprints=[ONE],
+        road_edges=[],
+        speed_step=(1.0, 12.0),
+    )
+    assert m.min_gap_m == pytest.approx(20.0 - 2 * math.sqrt(2.0))
+    assert not m.collision and m.overshoot_pct == 0.0 and m.settling_time_s == 0.0
+    assert m.rms_theta_ddot_radps2 == 0.0 and m.min_edge_gap_m == math.inf
