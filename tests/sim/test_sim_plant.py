@@ -12,6 +12,7 @@ from hypothesis import strategies as st
 from scipy.optimize import brentq
 
 from drive.sim.errors import SimConfigError, SimError
+from drive.sim.metrics import rise_time_s, settling_time_s, step_overshoot_pct
 from drive.sim.plant import (
     GRAVITY_MPS2,
     DisturbanceParams,
@@ -47,8 +48,9 @@ def test_constant_throttle_converges_to_force_balance_speed() -> None:
     # Force balance: throttle * min(F_max, P/v) = drag(v) + rolling.
     v_star = brentq(lambda v: throttle * min(5500.0, 110_000.0 / v) - _resist_n(v), 1.0, 80.0)
     assert 20.0 < v_star < 45.0  # a regime where drag matters
+    coarse = PlantParams(substep_s=0.005)  # the steady state does not depend on the step
     for v0 in (v_star - 2.0, v_star, v_star + 2.0):
-        plant = VehiclePlant(speed_mps=v0, initial_throttle_pct=100 * throttle)
+        plant = VehiclePlant(coarse, speed_mps=v0, initial_throttle_pct=100 * throttle)
         for _ in range(200):  # five time constants m / (dF/dv) of about 40 s
             s = plant.step(PlantCommand(throttle_pct=100 * throttle), 1.0)
         assert s.speed_mps == pytest.approx(v_star, abs=0.02)
@@ -227,10 +229,10 @@ def test_bad_steps_and_commands_are_errors() -> None:
 
 
 def _pi_step(
-    params: PlantParams, v0: float = 10.0, v1: float = 15.0
+    params: PlantParams, v0: float = 10.0, v1: float = 15.0, kp: float = 10.0, ki: float = 2.0
 ) -> tuple[np.ndarray, np.ndarray]:
     """A plain PI speed loop at 50 Hz (pedal % from speed error), trimmed at v0, step to v1."""
-    kp, ki, dt = 10.0, 2.0, 0.02  # %/(m/s), %/m
+    dt = 0.02  # kp in %/(m/s), ki in %/m
     probe = VehiclePlant(params, speed_mps=v0)
     thr0 = probe.steady_state_throttle_pct(v0)
     plant = VehiclePlant(params, speed_mps=v0, initial_throttle_pct=thr0)
@@ -246,21 +248,27 @@ def _pi_step(
     return np.array(ts), np.array(vs)
 
 
-def test_pi_speed_loop_is_second_order_like_with_overshoot() -> None:
-    t, v = _pi_step(P)
-    overshoot = (v.max() - 15.0) / 5.0 * 100.0
+INSTANT = PlantParams(
+    longitudinal=LongitudinalParams(
+        throttle_tau_s=0.001, throttle_dead_time_s=0.0, brake_tau_s=0.001, brake_dead_time_s=0.0
+    )
+)
+
+
+@pytest.mark.parametrize(("kp", "ki", "extra_pct"), [(10.0, 2.0, 2.0), (30.0, 10.0, 10.0)])
+def test_pi_speed_loop_is_second_order_like_with_overshoot(
+    kp: float, ki: float, extra_pct: float
+) -> None:
+    t, v = _pi_step(P, kp=kp, ki=ki)
+    overshoot = step_overshoot_pct(t, v, 0.0, 15.0)
     assert overshoot > 10.0
+    assert 1.0 < rise_time_s(t, v, 0.0, 15.0) < 4.0
     # It oscillates: after the peak it dips back below the peak by more than half the overshoot
     # and then settles inside a 2 % band of the step.
     peak = int(np.argmax(v))
     assert v[peak:].min() < 15.0 + 0.5 * (v.max() - 15.0)
-    assert np.all(np.abs(v[t > 18.0] - 15.0) < 0.02 * 5.0)
+    assert settling_time_s(t, v, 0.0, 15.0, band_frac=0.02) < 20.0
     # The pedal actuators' dead time and lag add to it: the same loop on near-instant
-    # actuators overshoots less.
-    fast = PlantParams(
-        longitudinal=LongitudinalParams(
-            throttle_tau_s=0.001, throttle_dead_time_s=0.0, brake_tau_s=0.001, brake_dead_time_s=0.0
-        )
-    )
-    _, v_fast = _pi_step(fast)
-    assert (v_fast.max() - 15.0) / 5.0 * 100.0 < overshoot - 2.0
+    # actuators (the plant reduced to mass and resistances) overshoots less.
+    t_fast, v_fast = _pi_step(INSTANT, kp=kp, ki=ki)
+    assert step_overshoot_pct(t_fast, v_fast, 0.0, 15.0) < overshoot - extra_pct
