@@ -172,3 +172,17 @@ def test_path_projection() -> None:
     assert path.project(5.0, 2.0) == pytest.approx((5.0, 2.0))
     assert path.project(12.0, 5.0) == pytest.approx((15.0, -2.0))
     assert path.project(-3.0, -1.0) == pytest.approx((0.0, -math.hypot(3.0, 1.0)))
+
+
+def test_every_overtake_variant_starts_with_the_car_hidden() -> None:
+    per = PerceptionModel()
+    for s in scenario_variants("occluded-overtake", 30):
+        ego = s.ego_start
+        states = s.traffic_model().states(0.0)
+        assert [o.id for o in per.observe(ego.x_m, ego.y_m, 0.0, states, 0)] == [1]
+        # The van and the car do not touch, before or during the pull-out.
+        t = np.arange(0.0, s.duration_s, 0.1)
+        poses = s.traffic_model().trajectories(t)
+        van, car = (v.footprint for v in s.traffic)
+        gaps = gap_series_m(poses[0, :, :3], van, poses[1:, :, :3], [car])
+        assert gaps.min() > 1.0
