@@ -6,6 +6,12 @@ Nothing here does I/O or reads a clock: every function takes the time it needs (
 emulator that puts these quantities on the bus (frames through the CAN codec) and the
 ``amdrive sim`` / ``amdrive bench scenarios`` commands build on these modules.
 
+Modules: ``plant`` (vehicle physics), ``sensors`` (sensor models, frame schedule), ``dbw``
+(the drive-by-wire kit's state machine), ``vehicle`` (the three together, as the bus sees the
+car), ``traffic`` (scripted vehicles), ``perception`` (range and occlusion, object lists),
+``scenarios`` (the bench's four scenarios), ``world`` (a scenario's whole world and its
+ground-truth log), ``metrics`` (run metrics from logged series), ``geometry`` (circles, paths).
+
 Errors: :class:`drive.sim.errors.SimError` is the base of every error raised here; invalid
 parameters raise :class:`drive.sim.errors.SimConfigError` (also a ``ValueError``) or pydantic's
 ``ValidationError``.

@@ -357,7 +357,7 @@ def test_enabled_only_when_handshake_fresh_and_no_override(
     for gap_ms, (kind, arg, skip) in events:
         now += gap_ms * MS
         if kind == "frames":
-            send(kit, now, valid=bool(arg), skip=tuple(skip), enable=request)
+            send(kit, now, throttle=33.0, valid=bool(arg), skip=tuple(skip), enable=request)
             if arg:
                 for name in ("THROTTLE_CMD", "BRAKE_CMD", "STEERING_CMD", "AMD_HEARTBEAT"):
                     if name not in skip:
@@ -376,14 +376,13 @@ def test_enabled_only_when_handshake_fresh_and_no_override(
             assert len(last_valid) == 4 and all(now - t <= 200 * MS for t in last_valid.values())
             assert out.status.dbw_fault_code == 0
             assert driver.brake_pedal_pct <= 5.0 and driver.accel_pedal_pct <= 5.0
-            assert out.command.throttle_pct == 20.0
+            assert out.command.throttle_pct == 33.0
             if not was_enabled:  # a fresh engagement consumes a press from the last 2 s
                 assert last_press_ns is not None and not press_used
                 assert now - last_press_ns <= 2000 * MS
                 press_used = True
-        else:
-            assert (
-                out.command.throttle_pct == driver.accel_pedal_pct or out.mode is DbwMode.STOPPING
-            )
-            if out.mode is DbwMode.STOPPING:
-                assert out.command.throttle_pct == 0.0
+        elif out.mode is DbwMode.STOPPING:
+            assert out.command.throttle_pct == 0.0 and out.command.brake_pct >= 0.0
+        else:  # disengaged: only the driver's pedals reach the actuators, never amdrive's
+            assert out.command.throttle_pct == driver.accel_pedal_pct
+            assert out.command.brake_pct == driver.brake_pedal_pct

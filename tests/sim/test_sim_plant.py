@@ -272,3 +272,19 @@ def test_pi_speed_loop_is_second_order_like_with_overshoot(
     # actuators (the plant reduced to mass and resistances) overshoots less.
     t_fast, v_fast = _pi_step(INSTANT, kp=kp, ki=ki)
     assert step_overshoot_pct(t_fast, v_fast, 0.0, 15.0) < overshoot - extra_pct
+
+
+def test_blend_from_kinematic_to_dynamic_is_continuous() -> None:
+    sw = 0.1 * 15.5
+    plant = VehiclePlant(speed_mps=2.0, steer_wheel_angle_rad=sw)
+    yaw, speed = [], []
+    while plant.state.speed_mps < 7.0:
+        s = plant.step(PlantCommand(throttle_pct=30.0, steer_wheel_angle_cmd_rad=sw), 0.01)
+        yaw.append(s.yaw_rate_radps)
+        speed.append(s.speed_mps)
+    yaw_a, speed_a = np.array(yaw), np.array(speed)
+    # Through the 3..5 m/s blend the yaw rate changes smoothly: steps stay near what the
+    # kinematic relation r = v tan(delta) / L gives for the speed change alone.
+    kin_step = np.abs(np.diff(speed_a)).max() * math.tan(0.1) / 2.8
+    assert np.abs(np.diff(yaw_a)).max() < 1.5 * kin_step  # a hard switch would step ~10x
+    assert np.any((speed_a > 3.0) & (speed_a < 5.0))
