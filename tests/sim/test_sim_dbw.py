@@ -316,28 +316,28 @@ def test_bad_calls_are_errors() -> None:
         kit.update(5 * MS, IDLE, 0.0)
 
 
-_event = st.one_of(
-    st.tuples(
-        st.just("frames"),
-        st.booleans(),
-        st.sets(st.sampled_from(["THROTTLE_CMD", "BRAKE_CMD", "STEERING_CMD", "AMD_HEARTBEAT"])),
+ALL_FRAMES = ("THROTTLE_CMD", "BRAKE_CMD", "STEERING_CMD", "AMD_HEARTBEAT")
+# One step of the property test: (gap ms, frames sent, driver action, fault injected). The
+# weights make engagement common (all four frames valid, a press now and then) so that the
+# enabled branch of the property is exercised, not only the disengaged one.
+_step = st.tuples(
+    st.integers(1, 120),
+    st.sampled_from(["all", "all", "all", "all", "all", "invalid", "some", "none"]),
+    st.sets(st.sampled_from(ALL_FRAMES), min_size=1, max_size=3),
+    st.sampled_from(
+        ["keep"] * 8 + ["press", "press", "idle", "idle", "brake", "accel", "torque", "cancel"]
     ),
-    st.tuples(
-        st.just("driver"),
-        st.sampled_from(["idle", "press", "brake", "accel", "torque", "cancel"]),
-        st.just(frozenset()),
-    ),
-    st.tuples(st.just("fault"), st.just(True), st.just(frozenset())),
+    st.sampled_from([False] * 30 + [True]),
 )
 
 
 @settings(max_examples=150, derandomize=True, deadline=None)
 @given(
-    events=st.lists(st.tuples(st.integers(1, 150), _event), min_size=1, max_size=60),
-    request=st.booleans(),
+    steps=st.lists(_step, min_size=5, max_size=80),
+    request=st.sampled_from([True, True, True, False]),
 )
 def test_enabled_only_when_handshake_fresh_and_no_override(
-    events: list[tuple[int, tuple[str, object, frozenset[str]]]], request: bool
+    steps: list[tuple[int, str, set[str], str, bool]], request: bool
 ) -> None:
     drivers = {
         "idle": IDLE,
@@ -354,17 +354,18 @@ def test_enabled_only_when_handshake_fresh_and_no_override(
     last_press_ns: int | None = None
     press_used = True
     prev_press = False
-    for gap_ms, (kind, arg, skip) in events:
+    for gap_ms, frames, subset, action, fault in steps:
         now += gap_ms * MS
-        if kind == "frames":
-            send(kit, now, throttle=33.0, valid=bool(arg), skip=tuple(skip), enable=request)
-            if arg:
-                for name in ("THROTTLE_CMD", "BRAKE_CMD", "STEERING_CMD", "AMD_HEARTBEAT"):
-                    if name not in skip:
-                        last_valid[name] = now
-        elif kind == "driver":
-            driver = drivers[str(arg)]
-        else:
+        if frames != "none":
+            skip = tuple(subset) if frames == "some" else ()
+            valid = frames != "invalid"
+            send(kit, now, throttle=33.0, valid=valid, skip=skip, enable=request)
+            for name in ALL_FRAMES:
+                if valid and name not in skip:
+                    last_valid[name] = now
+        if action != "keep":
+            driver = drivers[action]
+        if fault:
             kit.inject_fault(FaultCode.STEER_ACTUATOR)
         if driver.engage_button and not prev_press:
             last_press_ns, press_used = now, False
