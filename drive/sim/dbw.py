@@ -19,7 +19,8 @@ Enable handshake
     ``DISABLED``/``STOPPING`` -> ``ENABLED`` when the driver pressed ENGAGE (a rising edge) no
     longer than ``engage_window_s`` ago, a valid ``AMD_HEARTBEAT`` asks ``enable_request``, all
     four command frames are fresh, no fault is latched and no override input is active. Each
-    press allows one engagement (re-engaging needs a new press).
+    press allows one engagement; a press while enabled, or while a pedal or the wheel is held,
+    does not count (re-engaging always needs a new press after the disengagement).
 
 Disengage
     Override: brake pedal above ``brake_override_pct``, accelerator above
@@ -226,7 +227,7 @@ class DbwKit:
         engage_edge = driver.engage_button and not self._prev_engage
         cancel_edge = driver.cancel_button and not self._prev_cancel
         self._prev_engage, self._prev_cancel = driver.engage_button, driver.cancel_button
-        if engage_edge:
+        if engage_edge and self.mode is not DbwMode.ENABLED:
             self._armed_until_ns = now_ns + round(p.engage_window_s * 1e9)
         standstill = speed_mps <= p.standstill_speed_mps
 
@@ -257,16 +258,13 @@ class DbwKit:
                 or driver.accel_pedal_pct > p.accel_override_pct
             ):
                 self._to(DbwMode.DISABLED, now_ns, "driver took over")
-            armed = self._armed_until_ns is not None and now_ns <= self._armed_until_ns
-            # Hands on the wheel block engagement at once (the debounce is for bumps only).
+            # Hands on the wheel block engagement at once (the debounce is for bumps only),
+            # and a press made while a pedal or the wheel is held does not count later.
             hands_on = abs(driver.steer_torque_nm) > p.steer_override_torque_nm
-            if (
-                armed
-                and enable_request
-                and self.fault is FaultCode.NONE
-                and not overrides.any()
-                and not hands_on
-            ):
+            if overrides.any() or hands_on:
+                self._armed_until_ns = None
+            armed = self._armed_until_ns is not None and now_ns <= self._armed_until_ns
+            if armed and enable_request and self.fault is FaultCode.NONE:
                 self._armed_until_ns = None
                 self._latched_override = _Overrides()
                 self._timeout_latched = False
@@ -324,6 +322,8 @@ class DbwKit:
         self._to(DbwMode.STOPPING, now_ns, reason)
 
     def _to(self, mode: DbwMode, now_ns: int, reason: str) -> None:
+        if self.mode is DbwMode.ENABLED:
+            self._armed_until_ns = None  # re-engaging needs a press after the disengagement
         self.transitions.append(DbwTransition(now_ns, self.mode, mode, reason))
         self.mode = mode
 

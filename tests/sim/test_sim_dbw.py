@@ -97,6 +97,33 @@ def test_held_button_is_one_press() -> None:
     assert kit.update(80 * MS, PRESS, 10.0).mode is DbwMode.ENABLED
 
 
+def test_press_while_enabled_does_not_re_engage_after_an_override() -> None:
+    kit, _ = engaged_kit()
+    kit.update(10 * MS, IDLE, 10.0)
+    send(kit, 20 * MS)
+    assert kit.update(20 * MS, PRESS, 10.0).mode is DbwMode.ENABLED  # pressed again, engaged
+    send(kit, 40 * MS)
+    kit.update(40 * MS, IDLE, 10.0)
+    send(kit, 60 * MS)
+    assert kit.update(60 * MS, DriverInputs(brake_pedal_pct=30.0), 10.0).mode is DbwMode.DISABLED
+    for t in (80, 100, 120):
+        send(kit, t * MS)
+        assert kit.update(t * MS, IDLE, 10.0).mode is DbwMode.DISABLED
+
+
+def test_press_while_braking_does_not_count() -> None:
+    kit = DbwKit()
+    send(kit, 0)
+    assert (
+        kit.update(0, DriverInputs(brake_pedal_pct=30.0, engage_button=True), 0.0).mode
+        is DbwMode.DISABLED
+    )
+    send(kit, 20 * MS)
+    assert kit.update(20 * MS, IDLE, 0.0).mode is DbwMode.DISABLED  # pedal released: still off
+    send(kit, 40 * MS)
+    assert kit.update(40 * MS, PRESS, 0.0).mode is DbwMode.ENABLED
+
+
 def test_enable_bits_off_give_neutral_commands() -> None:
     kit, _ = engaged_kit()
     send(kit, 20 * MS, throttle=50.0, brake=30.0, steer=0.5, enable=False)
@@ -354,6 +381,7 @@ def test_enabled_only_when_handshake_fresh_and_no_override(
     last_press_ns: int | None = None
     press_used = True
     prev_press = False
+    last_disengage_ns: int | None = None
     for gap_ms, frames, subset, action, fault in steps:
         now += gap_ms * MS
         if frames != "none":
@@ -367,11 +395,13 @@ def test_enabled_only_when_handshake_fresh_and_no_override(
             driver = drivers[action]
         if fault:
             kit.inject_fault(FaultCode.STEER_ACTUATOR)
-        if driver.engage_button and not prev_press:
-            last_press_ns, press_used = now, False
-        prev_press = driver.engage_button
         was_enabled = kit.mode is DbwMode.ENABLED
+        if driver.engage_button and not prev_press and not was_enabled:
+            last_press_ns, press_used = now, False  # a press while engaged does not count
+        prev_press = driver.engage_button
         out = kit.update(now, driver, 5.0)
+        if was_enabled and not out.status.dbw_enabled:
+            last_disengage_ns = now
         if out.status.dbw_enabled:
             assert request
             assert len(last_valid) == 4 and all(now - t <= 200 * MS for t in last_valid.values())
@@ -381,6 +411,7 @@ def test_enabled_only_when_handshake_fresh_and_no_override(
             if not was_enabled:  # a fresh engagement consumes a press from the last 2 s
                 assert last_press_ns is not None and not press_used
                 assert now - last_press_ns <= 2000 * MS
+                assert last_disengage_ns is None or last_press_ns > last_disengage_ns
                 press_used = True
         elif out.mode is DbwMode.STOPPING:
             assert out.command.throttle_pct == 0.0 and out.command.brake_pct >= 0.0
