@@ -346,6 +346,13 @@ _BUILDERS: dict[str, Callable[[Any], dict[str, Any]]] = {
 }
 
 
+def params_model(name: str) -> type[ScenarioParams]:
+    """The parameter model of scenario ``name`` (its fields are the valid overrides)."""
+    if name not in _PARAMS:
+        raise SimConfigError(f"unknown scenario {name!r}; choose from {', '.join(SCENARIO_NAMES)}")
+    return _PARAMS[name]
+
+
 def _randomized_values(cls: type[ScenarioParams], name: str, seed: int) -> dict[str, float]:
     rng = np.random.default_rng([seed, 1000 + SCENARIO_NAMES.index(name)])
     nominal = cls.model_fields
@@ -381,9 +388,7 @@ def build_scenario(
     SimConfigError
         Unknown scenario name, unknown parameter, or an invalid value (the message names it).
     """
-    if name not in _PARAMS:
-        raise SimConfigError(f"unknown scenario {name!r}; choose from {', '.join(SCENARIO_NAMES)}")
-    cls = _PARAMS[name]
+    cls = params_model(name)
     values: dict[str, Any] = _randomized_values(cls, name, seed) if randomize else {}
     values.update(overrides or {})
     try:

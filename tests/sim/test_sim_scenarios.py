@@ -17,6 +17,7 @@ from drive.sim.scenarios import (
     OccludedOvertakeParams,
     Scenario,
     build_scenario,
+    params_model,
     scenario_variants,
 )
 
@@ -40,7 +41,7 @@ def test_variants_stay_within_their_ranges(name: str) -> None:
     variants = scenario_variants(name, 20)
     nominal = build_scenario(name).params
     assert len({v.model_dump_json() for v in variants}) == 20
-    jitter = type_of(name).JITTER
+    jitter = params_model(name).JITTER
     assert jitter
     for field, half in jitter.items():
         values = np.array([v.params[field] for v in variants])
@@ -48,12 +49,6 @@ def test_variants_stay_within_their_ranges(name: str) -> None:
         assert values.std() > 0.2 * half  # actually spread, not a constant
     for field in set(nominal) - set(jitter):
         assert {v.params[field] for v in variants} == {nominal[field]}
-
-
-def type_of(name: str) -> type:
-    from drive.sim import scenarios
-
-    return scenarios._PARAMS[name]
 
 
 def test_overrides_win_and_bad_values_name_their_field() -> None:
