@@ -1,0 +1,177 @@
+"""Codec: round trips, rolling counters, checksums, and no silent clipping."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+from cantools.database.can import Message
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from can_dbc.checksum import frame_checksum
+from can_dbc.codec import Codec
+from can_dbc.errors import (
+    ChecksumError,
+    DatabaseError,
+    DlcError,
+    EncodeError,
+    UnknownFrameError,
+)
+
+
+def physical_values(message: Message, skip: tuple[str, ...]) -> st.SearchStrategy[dict[str, float]]:
+    """Values on the signal's raw grid inside its DBC [min, max]: they encode exactly."""
+    fields: dict[str, st.SearchStrategy[float]] = {}
+    for signal in message.signals:
+        if signal.name in skip:
+            continue
+        if signal.is_signed:
+            raw_lo, raw_hi = -(1 << (signal.length - 1)), (1 << (signal.length - 1)) - 1
+        else:
+            raw_lo, raw_hi = 0, (1 << signal.length) - 1
+        lo = max(raw_lo, math.ceil((signal.minimum - signal.offset) / signal.scale - 1e-9))
+        hi = min(raw_hi, math.floor((signal.maximum - signal.offset) / signal.scale + 1e-9))
+        scale, offset = signal.scale, signal.offset
+        fields[signal.name] = st.integers(lo, hi).map(lambda r, s=scale, o=offset: r * s + o)
+    return st.fixed_dictionaries(fields)
+
+
+CODEC = Codec.default()
+NAMES = [spec.name for spec in CODEC.specs]
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_round_trip_every_message(name: str) -> None:
+    spec = CODEC.spec(name)
+
+    @settings(max_examples=60, derandomize=True, deadline=None)
+    @given(
+        values=physical_values(spec.message, ("COUNTER", "CHECKSUM")), counter=st.integers(0, 15)
+    )
+    def check(values: dict[str, float], counter: int) -> None:
+        frame = CODEC.encode_with_counter(name, values, counter)
+        assert frame.frame_id == spec.frame_id and len(frame.data) == 8
+        assert frame.data[6] & 0x0F == counter
+        assert frame.data[7] == frame_checksum(spec.frame_id, frame.data, 7)
+        decoded = CODEC.decode(frame.frame_id, frame.data)
+        assert decoded.message == name and decoded.counter == counter
+        assert set(decoded.signals) == set(values)
+        for signal_name, value in values.items():
+            scale = spec.message.get_signal_by_name(signal_name).scale
+            assert math.isclose(decoded.signals[signal_name], value, abs_tol=scale * 1e-6)
+
+    check()
+
+
+def _imu(yaw: float = 1.0) -> dict[str, float]:
+    return {"YAW_RATE": yaw, "ACCEL_LON": 0.5, "ACCEL_LAT": -0.25}
+
+
+def test_counter_rolls_per_message(codec: Codec) -> None:
+    imu = [codec.encode("IMU", _imu()).data[6] & 0x0F for _ in range(20)]
+    assert imu == [i % 16 for i in range(20)]
+    # Another message has its own counter.
+    frame = codec.encode("STEERING_FEEDBACK", {"STEER_ANGLE": 0.0, "STEER_RATE": 0.0})
+    assert frame.data[6] & 0x0F == 0
+
+
+def test_failed_encode_does_not_advance_counter(codec: Codec) -> None:
+    codec.encode("IMU", _imu())
+    with pytest.raises(EncodeError):
+        codec.encode("IMU", _imu(yaw=1e6))
+    assert codec.encode("IMU", _imu()).data[6] & 0x0F == 1
+
+
+@pytest.mark.parametrize(
+    ("name", "values", "match"),
+    [
+        ("IMU", _imu(yaw=300.01), "YAW_RATE"),
+        ("IMU", _imu(yaw=-301), "YAW_RATE"),
+        ("THROTTLE_CMD", {"THROTTLE_PEDAL_CMD": 100.5, "THROTTLE_ENABLE": 1}, "THROTTLE"),
+        ("THROTTLE_CMD", {"THROTTLE_PEDAL_CMD": -0.1, "THROTTLE_ENABLE": 1}, "THROTTLE"),
+        ("THROTTLE_CMD", {"THROTTLE_PEDAL_CMD": 10, "THROTTLE_ENABLE": 2}, "ENABLE"),
+        ("AMD_HEARTBEAT", {"ENABLE_REQUEST": 0, "SYSTEM_STATE": 5}, "SYSTEM_STATE"),
+        ("IMU", _imu(yaw=math.nan), "not finite"),
+        ("IMU", _imu(yaw=math.inf), "not finite"),
+        ("IMU", {"YAW_RATE": 1.0, "ACCEL_LON": 0.5}, "ACCEL_LAT: missing"),
+        ("IMU", {**_imu(), "COUNTER": 3}, "COUNTER"),
+        ("IMU", {**_imu(), "NO_SUCH": 3}, "NO_SUCH"),
+    ],
+)
+def test_bad_values_raise_never_clip(
+    codec: Codec, name: str, values: dict[str, float], match: str
+) -> None:
+    with pytest.raises(EncodeError, match=match):
+        codec.encode(name, values)
+
+
+def test_wheel_speed_at_the_top_of_its_range(codec: Codec) -> None:
+    speeds = {f"WHEEL_SPEED_{w}": 81.91 for w in ("FL", "FR", "RL", "RR")}
+    frame = codec.encode("WHEEL_SPEEDS", speeds)
+    assert codec.decode(frame.frame_id, frame.data).signals == pytest.approx(speeds)
+    with pytest.raises(EncodeError):
+        codec.encode("WHEEL_SPEEDS", {**speeds, "WHEEL_SPEED_RR": 81.92})
+
+
+def test_enum_by_name(codec: Codec) -> None:
+    frame = codec.encode("AMD_HEARTBEAT", {"ENABLE_REQUEST": True, "SYSTEM_STATE": "FALLBACK"})
+    assert codec.decode(frame.frame_id, frame.data).signals == {
+        "ENABLE_REQUEST": 1,
+        "SYSTEM_STATE": 2,
+    }
+
+
+@settings(max_examples=200, derandomize=True)
+@given(bit=st.integers(0, 63), name=st.sampled_from(NAMES))
+def test_any_single_bit_flip_fails_the_checksum(bit: int, name: str) -> None:
+    codec = Codec(CODEC.db)
+    values = {}
+    for signal_name in codec.spec(name).payload_signals:
+        signal = codec.spec(name).message.get_signal_by_name(signal_name)
+        values[signal_name] = max(signal.minimum, min(signal.maximum, 0))
+    frame = codec.encode(name, values)
+    data = bytearray(frame.data)
+    data[bit // 8] ^= 1 << (bit % 8)
+    with pytest.raises(ChecksumError):
+        codec.decode(frame.frame_id, data)
+
+
+def test_checksum_covers_the_id(codec: Codec) -> None:
+    # THROTTLE_CMD and BRAKE_CMD share a layout: a frame moved to the other ID is rejected.
+    frame = codec.encode("THROTTLE_CMD", {"THROTTLE_PEDAL_CMD": 10.0, "THROTTLE_ENABLE": 1})
+    with pytest.raises(ChecksumError):
+        codec.decode(codec.spec("BRAKE_CMD").frame_id, frame.data)
+
+
+def test_decode_rejects_unknown_id_wrong_width_and_length(codec: Codec) -> None:
+    frame = codec.encode("IMU", _imu())
+    with pytest.raises(UnknownFrameError):
+        codec.decode(0x7FF, frame.data)
+    with pytest.raises(UnknownFrameError):
+        codec.decode(frame.frame_id, frame.data, is_extended_id=True)
+    with pytest.raises(DlcError):
+        codec.decode(frame.frame_id, frame.data[:7])
+    with pytest.raises(DlcError):
+        codec.decode(frame.frame_id, frame.data + b"\x00")
+
+
+def test_unknown_message_and_missing_file() -> None:
+    with pytest.raises(DatabaseError):
+        CODEC.spec("NO_SUCH_MESSAGE")
+    with pytest.raises(DatabaseError):
+        Codec.from_file("/nonexistent/vehicle.dbc")
+
+
+def test_overlapping_signals_are_rejected(tmp_path: object) -> None:
+    from pathlib import Path
+
+    path = Path(str(tmp_path)) / "bad.dbc"
+    path.write_text(
+        'VERSION ""\n\nNS_ :\n\nBS_:\n\nBU_: A\n\n'
+        "BO_ 1 M: 8 A\n"
+        ' SG_ X : 0|16@1+ (1,0) [0|100] "" Vector__XXX\n'
+        ' SG_ Y : 8|16@1+ (1,0) [0|100] "" Vector__XXX\n'
+    )
+    with pytest.raises(DatabaseError, match="overlapping"):
+        Codec.from_file(path)

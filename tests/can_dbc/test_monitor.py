@@ -1,0 +1,170 @@
+"""Reception monitor: staleness on an injected clock, counters, and a fuzz of random frames."""
+
+from __future__ import annotations
+
+import random
+
+import can
+import pytest
+
+from can_dbc.checksum import frame_checksum
+from can_dbc.codec import Codec, Frame
+from can_dbc.errors import DatabaseError
+from can_dbc.monitor import MonitorConfig, ReceptionMonitor
+
+MS = 1_000_000
+IMU = {"YAW_RATE": 1.0, "ACCEL_LON": 0.5, "ACCEL_LAT": -0.25}
+
+
+def _imu(codec: Codec, counter: int | None = None, yaw: float = 1.0) -> Frame:
+    values = {**IMU, "YAW_RATE": yaw}
+    if counter is None:
+        return codec.encode("IMU", values)
+    return codec.encode_with_counter("IMU", values, counter)
+
+
+def test_default_monitors_what_the_vehicle_sends(codec: Codec) -> None:
+    monitor = ReceptionMonitor(codec)
+    assert set(monitor.messages) == {
+        "WHEEL_SPEEDS",
+        "IMU",
+        "STEERING_FEEDBACK",
+        "DRIVER_INPUT",
+        "DBW_STATUS",
+    }
+    assert (0x0B1, False) in monitor.frame_ids
+
+
+def test_valid_after_streak_then_stale_after_timeout(codec: Codec) -> None:
+    monitor = ReceptionMonitor(codec, ["IMU"], config=MonitorConfig(timeout_cycles=5))
+    assert not monitor.valid("IMU", 0) and monitor.age_ns("IMU", 0) is None
+    monitor.update_raw(*_imu(codec)[:2], now_ns=0)
+    assert not monitor.valid("IMU", 0)  # one frame is not a streak of two
+    assert monitor.update_raw(*_imu(codec)[:2], now_ns=10 * MS) is not None
+    assert monitor.valid("IMU", 10 * MS)
+    assert monitor.valid("IMU", 60 * MS)  # 5 x 10 ms after the last good frame
+    assert monitor.age_ns("IMU", 60 * MS) == 50 * MS
+    assert not monitor.valid("IMU", 60 * MS + 1)
+    assert monitor.invalid(60 * MS + 1) == ["IMU"]
+    assert monitor.values("IMU") == pytest.approx(IMU)
+
+
+def test_repeated_counter_is_rejected(codec: Codec) -> None:
+    monitor = ReceptionMonitor(codec, ["IMU"])
+    for t, counter in enumerate((0, 1)):
+        monitor.update_raw(*_imu(codec, counter)[:2], now_ns=t * 10 * MS)
+    repeated = _imu(codec, 1, yaw=5.0)
+    assert monitor.update_raw(*repeated[:2], now_ns=20 * MS) is None
+    assert monitor.errors.bad_counter == 1
+    assert not monitor.valid("IMU", 20 * MS)
+    assert monitor.values("IMU")["YAW_RATE"] == pytest.approx(1.0)  # not taken
+    # Two good consecutive frames restore validity.
+    monitor.update_raw(*_imu(codec, 2)[:2], now_ns=30 * MS)
+    assert not monitor.valid("IMU", 30 * MS)
+    monitor.update_raw(*_imu(codec, 3)[:2], now_ns=40 * MS)
+    assert monitor.valid("IMU", 40 * MS)
+
+
+def test_skipped_counter_is_rejected_then_resyncs(codec: Codec) -> None:
+    monitor = ReceptionMonitor(codec, ["IMU"])
+    for t, counter in enumerate((14, 15, 0)):  # wraps 15 -> 0
+        monitor.update_raw(*_imu(codec, counter)[:2], now_ns=t * 10 * MS)
+    assert monitor.valid("IMU", 20 * MS) and monitor.errors.bad_counter == 0
+    assert monitor.update_raw(*_imu(codec, 2)[:2], now_ns=30 * MS) is None  # 1 lost
+    assert monitor.errors.bad_counter == 1 and not monitor.valid("IMU", 30 * MS)
+    monitor.update_raw(*_imu(codec, 3)[:2], now_ns=40 * MS)
+    monitor.update_raw(*_imu(codec, 4)[:2], now_ns=50 * MS)
+    assert monitor.valid("IMU", 50 * MS)
+
+
+def test_counter_resyncs_after_timeout(codec: Codec) -> None:
+    monitor = ReceptionMonitor(codec, ["IMU"])
+    monitor.update_raw(*_imu(codec, 0)[:2], now_ns=0)
+    monitor.update_raw(*_imu(codec, 1)[:2], now_ns=10 * MS)
+    # The sender restarted during an outage: a jump after a timeout is not a counter error.
+    monitor.update_raw(*_imu(codec, 9)[:2], now_ns=500 * MS)
+    assert monitor.errors.bad_counter == 0
+    assert not monitor.valid("IMU", 500 * MS)
+    monitor.update_raw(*_imu(codec, 10)[:2], now_ns=510 * MS)
+    assert monitor.valid("IMU", 510 * MS)
+
+
+def test_bad_checksum_and_dlc_break_validity(codec: Codec) -> None:
+    monitor = ReceptionMonitor(codec, ["IMU"])
+    monitor.update_raw(*_imu(codec)[:2], now_ns=0)
+    monitor.update_raw(*_imu(codec)[:2], now_ns=10 * MS)
+    frame = _imu(codec)
+    corrupted = bytes([frame.data[0] ^ 0x01]) + frame.data[1:]
+    assert monitor.update_raw(frame.frame_id, corrupted, now_ns=20 * MS) is None
+    assert monitor.errors.bad_checksum == 1 and not monitor.valid("IMU", 20 * MS)
+    assert monitor.update_raw(frame.frame_id, frame.data[:6], now_ns=21 * MS) is None
+    assert monitor.errors.wrong_dlc == 1
+    assert monitor.message_errors("IMU").bad_checksum == 1
+
+
+def test_takes_python_can_messages(codec: Codec) -> None:
+    monitor = ReceptionMonitor(codec, ["IMU"])
+    frame = _imu(codec)
+    good = can.Message(arbitration_id=frame.frame_id, data=frame.data, is_extended_id=False)
+    assert monitor.update(good, now_ns=0) is not None
+    error = can.Message(arbitration_id=0x4, is_error_frame=True, dlc=8, data=bytes(8))
+    remote = can.Message(arbitration_id=frame.frame_id, is_remote_frame=True, is_extended_id=False)
+    extended = can.Message(arbitration_id=frame.frame_id, data=frame.data, is_extended_id=True)
+    for message in (error, remote):
+        assert monitor.update(message, now_ns=1) is None
+    assert monitor.update(extended, now_ns=2) is None
+    assert monitor.errors.bad_format == 2 and monitor.errors.unknown_id == 1
+    assert monitor.errors.good == 1 and monitor.errors.frames == 4
+
+
+def test_timeout_override_and_bad_config(codec: Codec) -> None:
+    monitor = ReceptionMonitor(codec, ["IMU"], config=MonitorConfig(timeout_ms={"IMU": 15.0}))
+    monitor.update_raw(*_imu(codec)[:2], now_ns=0)
+    monitor.update_raw(*_imu(codec)[:2], now_ns=1)
+    assert monitor.valid("IMU", 15 * MS + 1) and not monitor.valid("IMU", 15 * MS + 2)
+    with pytest.raises(DatabaseError):
+        ReceptionMonitor(codec, ["IMU"], config=MonitorConfig(timeout_ms={"BRAKE_CMD": 1.0}))
+    with pytest.raises(DatabaseError):
+        ReceptionMonitor(codec, ["NO_SUCH"])
+    with pytest.raises(ValueError):
+        MonitorConfig(timeout_cycles=0.5)
+
+
+def test_fuzz_random_frames_never_raise_and_are_all_counted(codec: Codec) -> None:
+    """10^5 random frames: random IDs (half of them ours), DLCs, bytes, flags."""
+    rng = random.Random(20261213)
+    monitor = ReceptionMonitor(codec)
+    ours = [spec.frame_id for spec in codec.specs if spec.name in monitor.messages]
+    expected_bad_checksum = 0
+    n = 100_000
+    for i in range(n):
+        frame_id = rng.choice(ours) if rng.random() < 0.5 else rng.getrandbits(11)
+        extended = rng.random() < 0.05
+        if extended:
+            frame_id = rng.getrandbits(29)
+        dlc = 8 if rng.random() < 0.7 else rng.randint(0, 8)
+        data = rng.randbytes(dlc)
+        kind = rng.random()
+        message = can.Message(
+            arbitration_id=frame_id,
+            data=data,
+            is_extended_id=extended,
+            is_error_frame=kind < 0.01,
+            is_remote_frame=0.01 <= kind < 0.02,
+            check=False,
+        )
+        if (
+            not extended
+            and kind >= 0.02
+            and frame_id in ours
+            and dlc == 8
+            and data[7] != frame_checksum(frame_id, data, 7)
+        ):
+            expected_bad_checksum += 1
+        monitor.update(message, now_ns=i * 100_000)
+    counts = monitor.errors
+    assert counts.frames == n
+    assert sum(v for k, v in counts.as_dict().items() if k != "frames") == n
+    assert counts.bad_checksum == expected_bad_checksum
+    assert counts.bad_format > 0 and counts.unknown_id > 0 and counts.wrong_dlc > 0
+    assert counts.decode_error == 0
