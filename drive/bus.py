@@ -165,6 +165,8 @@ class CanLink:
         Receive every frame (python-can listeners or callables), on the Notifier's thread.
     filters
         Receive filters (see :func:`can_filters`); None receives everything.
+    sent_listeners
+        Called with every frame that went out (e.g. :meth:`drive.framelog.FrameLog.log_sent`).
     bus_factory
         Opens a bus; :func:`open_bus` by default (tests pass a faulty bus of their own).
     """
@@ -175,6 +177,7 @@ class CanLink:
         listeners: Sequence[Recipient],
         *,
         filters: Sequence[can.typechecking.CanFilter] | None = None,
+        sent_listeners: Sequence[Callable[[can.Message], object]] = (),
         bus_factory: Callable[
             [BusConfig, Sequence[can.typechecking.CanFilter] | None], can.BusABC
         ] = open_bus,
@@ -182,6 +185,7 @@ class CanLink:
         self.config = config
         self.stats = LinkStats()
         self._listeners = list(listeners)
+        self._sent_listeners = list(sent_listeners)
         self._filters = filters
         self._bus_factory = bus_factory
         self._dispatch = _Dispatch(self, self._listeners)
@@ -247,6 +251,12 @@ class CanLink:
                 self._bus_failed(e)
             return False
         self.stats.tx_frames += 1
+        for listener in self._sent_listeners:
+            try:
+                listener(msg)
+            except Exception as e:  # logging a sent frame must not fail the send; counted
+                self.stats.listener_errors += 1
+                self._log.warning("sent-frame listener %r failed: %s", listener, e)
         return True
 
     def _bus_failed(self, exc: Exception) -> None:

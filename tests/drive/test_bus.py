@@ -118,6 +118,20 @@ def test_link_receives_sends_and_feeds_the_monitor(peer: tuple[str, can.BusABC])
     assert collector.stopped  # stop() reaches the listeners (frame logs flush there)
 
 
+def test_sent_frames_reach_the_frame_log(peer: tuple[str, can.BusABC], tmp_path: Path) -> None:
+    from drive.framelog import FrameLog, FrameLogConfig
+
+    channel, other = peer
+    log = FrameLog(FrameLogConfig(path=tmp_path / "drive.log"))
+    with CanLink(_config(channel), [log], sent_listeners=[log.log_sent]) as link:
+        assert link.wait_connected(5.0)
+        other.send(can.Message(arbitration_id=0x0B1, data=bytes(8), is_extended_id=False))
+        assert _wait(lambda: log.frames == 1)
+        assert link.send(can.Message(arbitration_id=0x100, data=bytes(8), is_extended_id=False))
+    back = list(can.LogReader(tmp_path / "drive.log"))
+    assert [(m.arbitration_id, m.is_rx) for m in back] == [(0x0B1, True), (0x100, False)]
+
+
 def test_a_raising_listener_does_not_kill_the_receive_thread(peer: tuple[str, can.BusABC]) -> None:
     channel, other = peer
     collector = Collector()
