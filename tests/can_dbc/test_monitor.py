@@ -135,7 +135,7 @@ def test_fuzz_random_frames_never_raise_and_are_all_counted(codec: Codec) -> Non
     rng = random.Random(20261213)
     monitor = ReceptionMonitor(codec)
     ours = [spec.frame_id for spec in codec.specs if spec.name in monitor.messages]
-    expected_bad_checksum = 0
+    expected = {"bad_format": 0, "unknown_id": 0, "wrong_dlc": 0, "bad_checksum": 0}
     n = 100_000
     for i in range(n):
         frame_id = rng.choice(ours) if rng.random() < 0.5 else rng.getrandbits(11)
@@ -153,18 +153,20 @@ def test_fuzz_random_frames_never_raise_and_are_all_counted(codec: Codec) -> Non
             is_remote_frame=0.01 <= kind < 0.02,
             check=False,
         )
-        if (
-            not extended
-            and kind >= 0.02
-            and frame_id in ours
-            and dlc == 8
-            and data[7] != frame_checksum(frame_id, data, 7)
-        ):
-            expected_bad_checksum += 1
+        # The oracle: what the frame is, decided independently of the monitor.
+        if kind < 0.02:
+            expected["bad_format"] += 1
+        elif extended or frame_id not in ours:
+            expected["unknown_id"] += 1
+        elif dlc != 8:
+            expected["wrong_dlc"] += 1
+        elif data[7] != frame_checksum(frame_id, data, 7):
+            expected["bad_checksum"] += 1
         monitor.update(message, now_ns=i * 100_000)
     counts = monitor.errors
     assert counts.frames == n
     assert sum(v for k, v in counts.as_dict().items() if k != "frames") == n
-    assert counts.bad_checksum == expected_bad_checksum
-    assert counts.bad_format > 0 and counts.unknown_id > 0 and counts.wrong_dlc > 0
+    for name, count in expected.items():
+        assert getattr(counts, name) == count, name
+    assert min(expected.values()) > 1000
     assert counts.decode_error == 0
