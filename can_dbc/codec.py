@@ -258,8 +258,13 @@ class Codec:
         if unknown:
             raise EncodeError(f"{name}: no signal(s) {sorted(unknown)} to set")
         signals: dict[str, SignalValue] = {}
+        # A multiplexed message needs only the signals of the selected multiplexer value;
+        # cantools checks those.
+        multiplexed = spec.message.is_multiplexed()
         for signal_name in spec.payload_signals:
             if signal_name not in values:
+                if multiplexed:
+                    continue
                 raise EncodeError(f"{name}.{signal_name}: missing value")
             value = values[signal_name]
             if isinstance(value, bool):

@@ -148,6 +148,9 @@ class _Dispatch(can.Listener):
     def on_error(self, exc: Exception) -> None:
         # Only bus.recv errors get here (listener errors are caught above).
         self._link._bus_failed(exc)
+        # The Notifier's loop retries recv at once: pause this thread briefly, until the
+        # supervisor has stopped that Notifier, instead of spinning on a dead bus.
+        self._link._stopping.wait(min(0.05, self._link.config.recv_timeout_s))
 
     def stop(self) -> None:
         # The Notifier stops its listeners on every reconnect; ours live until CanLink.stop().
@@ -247,7 +250,8 @@ class CanLink:
         except can.CanError as e:
             self.stats.tx_errors += 1
             self._log.warning("send 0x%X failed: %s", msg.arbitration_id, e)
-            if getattr(e, "error_code", None) in _GONE_ERRNOS:
+            # Only if this bus is still the current one (not one the supervisor just closed).
+            if getattr(e, "error_code", None) in _GONE_ERRNOS and self._bus is bus:
                 self._bus_failed(e)
             return False
         self.stats.tx_frames += 1
@@ -265,9 +269,6 @@ class CanLink:
         self._connected.clear()
         self._failed.set()
         self._log.warning("CAN bus %s failed: %s", self.config.channel, exc)
-        # Called on the Notifier's thread, whose loop retries recv at once: pause it briefly
-        # until the supervisor has stopped that Notifier.
-        self._stopping.wait(min(0.05, self.config.recv_timeout_s))
 
     def _supervise(self) -> None:
         delay = self.config.reconnect_initial_s

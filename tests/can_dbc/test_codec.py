@@ -175,3 +175,25 @@ def test_overlapping_signals_are_rejected(tmp_path: object) -> None:
     )
     with pytest.raises(DatabaseError, match="overlapping"):
         Codec.from_file(path)
+
+
+def test_multiplexed_message_needs_only_the_selected_signals(tmp_path: object) -> None:
+    from pathlib import Path
+
+    path = Path(str(tmp_path)) / "mux.dbc"
+    path.write_text(
+        'VERSION ""\n\nNS_ :\n\nBS_:\n\nBU_: A\n\n'
+        "BO_ 100 MUXED: 8 A\n"
+        ' SG_ PAGE M : 0|8@1+ (1,0) [0|1] "" Vector__XXX\n'
+        ' SG_ TEMP m0 : 8|16@1+ (0.1,0) [0|100] "degC" Vector__XXX\n'
+        ' SG_ VOLT m1 : 8|16@1+ (0.01,0) [0|50] "V" Vector__XXX\n'
+        ' SG_ COUNTER : 48|4@1+ (1,0) [0|15] "" Vector__XXX\n'
+        ' SG_ CHECKSUM : 56|8@1+ (1,0) [0|255] "" Vector__XXX\n'
+    )
+    codec = Codec.from_file(path)
+    frame = codec.encode("MUXED", {"PAGE": 1, "VOLT": 12.5})
+    decoded = codec.decode(frame.frame_id, frame.data)
+    assert decoded.signals == pytest.approx({"PAGE": 1, "VOLT": 12.5})
+    assert decoded.counter == 0
+    with pytest.raises(EncodeError):
+        codec.encode("MUXED", {"PAGE": 0, "VOLT": 12.5})  # VOLT is not on page 0
