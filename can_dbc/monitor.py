@@ -12,6 +12,10 @@ A frame whose counter repeats or skips is rejected (its values are not taken) an
 streak; so does a frame with a bad checksum or length. After a timeout the counter is
 re-synchronised on the next good frame. :meth:`ReceptionMonitor.update` never raises: every
 frame is either good or lands in exactly one error count.
+
+Call :meth:`ReceptionMonitor.update` from one thread (the bus's receive thread); the control
+loop may read :meth:`~ReceptionMonitor.valid` and :meth:`~ReceptionMonitor.values` from another:
+a message's values are replaced by a new dict per good frame, never changed in place.
 """
 
 from __future__ import annotations
