@@ -6,6 +6,8 @@ import random
 
 import can
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from can_dbc.checksum import frame_checksum
 from can_dbc.codec import Codec, Frame
@@ -13,6 +15,7 @@ from can_dbc.errors import DatabaseError
 from can_dbc.monitor import MonitorConfig, ReceptionMonitor
 
 MS = 1_000_000
+DB = Codec.default().db
 IMU = {"YAW_RATE": 1.0, "ACCEL_LON": 0.5, "ACCEL_LAT": -0.25}
 
 
@@ -170,3 +173,61 @@ def test_fuzz_random_frames_never_raise_and_are_all_counted(codec: Codec) -> Non
         assert getattr(counts, name) == count, name
     assert min(expected.values()) > 1000
     assert counts.decode_error == 0
+
+
+def test_fuzz_frames_with_valid_checksums_and_random_counters(codec: Codec) -> None:
+    """Random payloads re-signed with a correct CRC: they reach cantools and the counter check."""
+    rng = random.Random(7)
+    monitor = ReceptionMonitor(codec)
+    ours = [codec.spec(name).frame_id for name in monitor.messages]
+    n = 20_000
+    for i in range(n):
+        frame_id = rng.choice(ours)
+        data = bytearray(rng.randbytes(8))
+        data[7] = frame_checksum(frame_id, data, 7)
+        monitor.update_raw(frame_id, bytes(data), now_ns=i * rng.randint(0, 20) * 100_000)
+    counts = monitor.errors
+    assert counts.frames == n == counts.good + counts.bad_counter
+    assert counts.good > 0 and counts.bad_counter > 0 and counts.decode_error == 0
+
+
+EVENTS = st.lists(
+    st.tuples(
+        st.integers(0, 80),  # ms since the previous frame
+        st.sampled_from(["next", "next", "next", "repeat", "skip", "bad_crc", "short"]),
+    ),
+    max_size=60,
+)
+
+
+@settings(max_examples=300, derandomize=True, deadline=None)
+@given(EVENTS)
+def test_valid_only_after_recent_consecutive_good_frames(events: list[tuple[int, str]]) -> None:
+    """Safety invariant: whenever IMU is valid, its last two frames were good and consecutive,
+    and the last one is younger than the timeout (5 x 10 ms)."""
+    codec = Codec(DB)
+    monitor = ReceptionMonitor(codec, ["IMU"])
+    now, counter = 0, 0
+    history: list[tuple[int, str, int]] = []  # (time, kind, counter)
+    for dt_ms, kind in events:
+        now += dt_ms * MS
+        if kind == "next":
+            counter = (counter + 1) % 16
+        elif kind == "skip":
+            counter = (counter + 2) % 16
+        frame = _imu(codec, counter)
+        data = frame.data
+        if kind == "bad_crc":
+            data = data[:7] + bytes([data[7] ^ 0x5A])
+        elif kind == "short":
+            data = data[:5]
+        monitor.update_raw(frame.frame_id, data, now_ns=now)
+        history.append((now, kind, counter))
+        for probe in (now, now + 25 * MS, now + 50 * MS, now + 51 * MS):
+            if not monitor.valid("IMU", probe):
+                continue
+            assert len(history) >= 2
+            (_, k1, c1), (t2, k2, c2) = history[-2], history[-1]
+            assert k1 not in ("bad_crc", "short") and k2 not in ("bad_crc", "short")
+            assert c2 == (c1 + 1) % 16
+            assert probe - t2 <= 50 * MS
