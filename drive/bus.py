@@ -193,7 +193,6 @@ class CanLink:
         self._bus_factory = bus_factory
         self._dispatch = _Dispatch(self, self._listeners)
         self._bus: can.BusABC | None = None
-        self._lock = threading.Lock()
         self._failed = threading.Event()
         self._stopping = threading.Event()
         self._connected = threading.Event()
@@ -293,6 +292,7 @@ class CanLink:
                 self.stats.open_failures += 1
                 self._log.warning("cannot start the receive thread: %s", e)
                 self._stopping.wait(delay)
+                delay = min(delay * 2, self.config.reconnect_max_s)
                 continue
             opened_s = time.monotonic()
             self._bus = bus
