@@ -27,6 +27,7 @@ from typing import Any, Literal
 import can
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from can_dbc.codec import Frame
 from drive.errors import BusError
 
 _LOG = logging.getLogger(__name__)
@@ -66,6 +67,13 @@ def can_filters(frame_ids: Iterable[tuple[int, bool]]) -> list[can.typechecking.
         {"can_id": frame_id, "can_mask": 0x1FFF_FFFF if extended else 0x7FF, "extended": extended}
         for frame_id, extended in sorted(set(frame_ids))
     ]
+
+
+def frame_message(frame: Frame) -> can.Message:
+    """The :class:`can.Message` to send for an encoded :class:`can_dbc.codec.Frame`."""
+    return can.Message(
+        arbitration_id=frame.frame_id, data=frame.data, is_extended_id=frame.is_extended_id
+    )
 
 
 def open_bus(

@@ -18,7 +18,7 @@ from pydantic import ValidationError
 
 from can_dbc.codec import Codec
 from can_dbc.monitor import ReceptionMonitor
-from drive.bus import BusConfig, CanLink, can_filters, open_bus
+from drive.bus import BusConfig, CanLink, can_filters, frame_message, open_bus
 from drive.errors import BusError
 
 IMU = {"YAW_RATE": 1.0, "ACCEL_LON": 0.5, "ACCEL_LAT": -0.25}
@@ -71,8 +71,7 @@ def peer() -> Iterator[tuple[str, can.BusABC]]:
 
 
 def _imu_message(codec: Codec) -> can.Message:
-    frame = codec.encode("IMU", IMU)
-    return can.Message(arbitration_id=frame.frame_id, data=frame.data, is_extended_id=False)
+    return frame_message(codec.encode("IMU", IMU))
 
 
 def test_filters_pass_only_consumed_ids(peer: tuple[str, can.BusABC]) -> None:
@@ -109,9 +108,7 @@ def test_link_receives_sends_and_feeds_the_monitor(peer: tuple[str, can.BusABC])
         assert _wait(lambda: monitor.errors.good == 3)
         assert monitor.valid("IMU", time.monotonic_ns())
         out = codec.encode("THROTTLE_CMD", {"THROTTLE_PEDAL_CMD": 5.0, "THROTTLE_ENABLE": 1})
-        assert link.send(
-            can.Message(arbitration_id=out.frame_id, data=out.data, is_extended_id=False)
-        )
+        assert link.send(frame_message(out))
         got = other.recv(1.0)
         assert got is not None and bytes(got.data) == out.data
         assert link.stats.tx_frames == 1 and link.stats.rx_frames == 3

@@ -15,9 +15,9 @@ from pathlib import Path
 import can
 import pytest
 
-from can_dbc.codec import Codec, Frame
+from can_dbc.codec import Codec
 from can_dbc.monitor import ReceptionMonitor
-from drive.bus import BusConfig, CanLink, can_filters, open_bus
+from drive.bus import BusConfig, CanLink, can_filters, frame_message, open_bus
 from drive.framelog import FrameLog, FrameLogConfig
 
 pytestmark = pytest.mark.vcan
@@ -43,10 +43,6 @@ def _config(channel: str) -> BusConfig:
         reconnect_max_s=0.4,
         recv_timeout_s=0.05,
     )
-
-
-def _message(frame: Frame) -> can.Message:
-    return can.Message(arbitration_id=frame.frame_id, data=frame.data, is_extended_id=False)
 
 
 def _midrange(codec: Codec, name: str) -> dict[str, float]:
@@ -75,7 +71,7 @@ def test_every_dbc_message_over_socketcan(vcan_channel: str, sender: can.BusABC)
         for spec in codec.specs:
             values = _midrange(codec, spec.name)
             for _ in range(3):  # three frames: the counter rolls per message
-                sender.send(_message(codec.encode(spec.name, values)))
+                sender.send(frame_message(codec.encode(spec.name, values)))
         counters: dict[str, list[int]] = {}
         for _ in range(3 * len(codec.specs)):
             got = receiver.recv(2.0)
@@ -102,7 +98,7 @@ def test_kernel_filters_pass_only_consumed_ids(vcan_channel: str, sender: can.Bu
         ]
         for message in not_consumed:
             sender.send(message)
-        sender.send(_message(codec.encode("IMU", _midrange(codec, "IMU"))))
+        sender.send(frame_message(codec.encode("IMU", _midrange(codec, "IMU"))))
         # _recv_internal is below python-can's software filter: what it returns is what the
         # kernel let through, and it reports that the kernel filtered.
         received = []
@@ -134,13 +130,13 @@ def test_link_reconnects_when_the_interface_goes_down_and_up(vcan_channel: str) 
     try:
         assert link.wait_connected(5.0)
         with can.Bus(interface="socketcan", channel=vcan_channel) as before:
-            before.send(_message(codec.encode("IMU", _midrange(codec, "IMU"))))
+            before.send(frame_message(codec.encode("IMU", _midrange(codec, "IMU"))))
         assert _wait(lambda: monitor.errors.good == 1)
 
         _set_link(vcan_channel, "down")
         # The kernel reports ENETDOWN on the bound socket; the link drops and reopens it.
         assert _wait(lambda: link.stats.bus_errors >= 1), link.stats
-        assert not link.send(_message(command))  # nothing goes out while the interface is down
+        assert not link.send(frame_message(command))  # nothing goes out while the interface is down
     finally:
         _set_link(vcan_channel, "up")
     try:
@@ -149,12 +145,12 @@ def test_link_reconnects_when_the_interface_goes_down_and_up(vcan_channel: str) 
         with can.Bus(interface="socketcan", channel=vcan_channel) as after:
 
             def received_again() -> bool:
-                after.send(_message(codec.encode("IMU", _midrange(codec, "IMU"))))
+                after.send(frame_message(codec.encode("IMU", _midrange(codec, "IMU"))))
                 time.sleep(0.02)
                 return monitor.errors.good >= 3
 
             assert _wait(received_again), (link.stats, monitor.errors)
-        assert link.send(_message(command))
+        assert link.send(frame_message(command))
         assert link.stats.listener_errors == 0
     finally:
         link.stop()
@@ -179,7 +175,7 @@ def test_error_frames_are_counted_not_fatal(vcan_channel: str, sender: can.BusAB
         )
         sender.send(error)  # vcan lets a raw socket inject an error frame
         for _ in range(2):
-            sender.send(_message(codec.encode("IMU", _midrange(codec, "IMU"))))
+            sender.send(frame_message(codec.encode("IMU", _midrange(codec, "IMU"))))
         assert _wait(lambda: monitor.errors.good == 2)
         # Error frames pass the kernel's ID filters (python-can enables CAN_RAW_ERR_FILTER).
         assert link.stats.error_frames == 1
@@ -200,7 +196,7 @@ def test_frame_log_replays_with_canplayer(
     with CanLink(_config(vcan_channel), [log]) as link:
         assert link.wait_connected(5.0)
         for _ in range(16):
-            sender.send(_message(codec.encode("IMU", _midrange(codec, "IMU"))))
+            sender.send(frame_message(codec.encode("IMU", _midrange(codec, "IMU"))))
         assert _wait(lambda: log.frames == 16)
     # link.stop() stopped (flushed and closed) the log.
     assert len(path.read_text().splitlines()) == 16
