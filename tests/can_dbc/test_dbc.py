@@ -2,11 +2,10 @@
 
 from __future__ import annotations
 
-import shutil
 import subprocess
 import sys
 
-import pytest
+import cantools
 
 from can_dbc.codec import default_dbc_path, load_database
 
@@ -140,7 +139,6 @@ def test_dbc_comment_documents_the_checksum() -> None:
     assert "CRC-8 SAE J1850" in text and "0x1D" in text and "init" in text.lower()
 
 
-@pytest.mark.skipif(shutil.which("cantools") is None, reason="cantools CLI not on PATH")
 def test_cantools_dump_lists_every_message() -> None:
     out = subprocess.run(
         [sys.executable, "-m", "cantools", "dump", str(default_dbc_path())],
@@ -151,3 +149,32 @@ def test_cantools_dump_lists_every_message() -> None:
     for name, *_ in CONTRACT.values():
         assert f"Name:           {name}" in out
     assert "Cycle time:     10 ms" in out
+
+
+def test_survives_cantools_writer() -> None:
+    # What cantools writes back loads strictly to the same messages, signals and attributes.
+    db = load_database(default_dbc_path())
+    again = cantools.database.load_string(db.as_dbc_string(), database_format="dbc", strict=True)
+    assert isinstance(again, cantools.database.can.Database)
+    for message in db.messages:
+        other = again.get_message_by_frame_id(message.frame_id)
+        assert (other.name, other.cycle_time, other.senders) == (
+            message.name,
+            message.cycle_time,
+            message.senders,
+        )
+        for signal in message.signals:
+            copy = other.get_signal_by_name(signal.name)
+            assert (copy.start, copy.length, copy.byte_order, copy.is_signed) == (
+                signal.start,
+                signal.length,
+                signal.byte_order,
+                signal.is_signed,
+            )
+            assert (copy.scale, copy.offset, copy.minimum, copy.maximum, copy.unit) == (
+                signal.scale,
+                signal.offset,
+                signal.minimum,
+                signal.maximum,
+                signal.unit,
+            )
