@@ -302,6 +302,19 @@ class BoundMapping:
         """Messages carrying command quantities (what the daemon sends)."""
         return tuple(self._command_messages)
 
+    def input_message(self, quantity: str) -> str:
+        """The message carrying input ``quantity``: its validity is the quantity's validity.
+
+        Raises
+        ------
+        MappingError
+            The quantity is not mapped.
+        """
+        for message, resolved_list in self._inputs.items():
+            if any(r.quantity == quantity for r in resolved_list):
+                return message
+        raise MappingError(f"input {quantity!r} is not mapped")
+
     def input_specs(self) -> tuple[MessageSpec, ...]:
         """The input messages' specs (IDs, cycle times) for bus filters and monitors."""
         return tuple(self.codec.spec(name) for name in self._inputs)

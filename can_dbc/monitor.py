@@ -266,6 +266,19 @@ class ReceptionMonitor:
         """The latest good values of ``name`` (empty before the first good frame)."""
         return self._state(name).values
 
+    def summary(self, now_ns: int) -> dict[str, object]:
+        """JSON-ready state for telemetry and logs: totals, and per message age/validity/errors."""
+        messages: dict[str, object] = {}
+        for name, state in self._states.items():
+            age = self.age_ns(name, now_ns)
+            messages[name] = {
+                "valid": self.valid(name, now_ns),
+                "age_ms": None if age is None else age / _NS_PER_MS,
+                "timeout_ms": state.timeout_ns / _NS_PER_MS,
+                "errors": state.errors.as_dict(),
+            }
+        return {"errors": self.errors.as_dict(), "messages": messages}
+
     def message_errors(self, name: str) -> ErrorCounts:
         """The counts of one message (``unknown_id`` and ``bad_format`` stay zero there)."""
         return self._state(name).errors

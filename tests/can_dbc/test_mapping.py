@@ -61,6 +61,21 @@ def test_default_mapping_covers_every_quantity() -> None:
     }
 
 
+def test_input_message_of_a_quantity() -> None:
+    mapping, codec = _other()
+    bound = mapping.bind(codec)
+    assert bound.input_message("wheel_speed_rl_mps") == "WHL_SPD_REAR"
+    assert default_mapping().bind(Codec.default()).input_message("brake_pressed") == "DRIVER_INPUT"
+    partial = VehicleMapping.model_validate(
+        {
+            "integrity": mapping.integrity,
+            "inputs": {"yaw_rate_radps": mapping.inputs["yaw_rate_radps"]},
+        }
+    )
+    with pytest.raises(MappingError, match="not mapped"):
+        partial.bind(codec).input_message("wheel_speed_fl_mps")
+
+
 def test_default_inputs_in_si() -> None:
     codec = Codec.default()
     bound = default_mapping().bind(codec)

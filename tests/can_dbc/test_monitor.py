@@ -52,6 +52,34 @@ def test_valid_after_streak_then_stale_after_timeout(codec: Codec) -> None:
     assert monitor.values("IMU") == pytest.approx(IMU)
 
 
+def test_summary_is_json_ready(codec: Codec) -> None:
+    import json
+
+    monitor = ReceptionMonitor(codec, ["IMU", "DBW_STATUS"])
+    monitor.update_raw(*_imu(codec)[:2], now_ns=0)
+    monitor.update_raw(*_imu(codec)[:2], now_ns=10 * MS)
+    monitor.update_raw(0x7FF, bytes(8), now_ns=10 * MS)
+    summary = json.loads(json.dumps(monitor.summary(20 * MS)))
+    assert summary["errors"]["unknown_id"] == 1 and summary["errors"]["good"] == 2
+    assert summary["messages"]["IMU"] == {
+        "valid": True,
+        "age_ms": 10.0,
+        "timeout_ms": 50.0,
+        "errors": {
+            "frames": 2,
+            "good": 2,
+            "unknown_id": 0,
+            "bad_format": 0,
+            "wrong_dlc": 0,
+            "bad_checksum": 0,
+            "bad_counter": 0,
+            "decode_error": 0,
+        },
+    }
+    assert summary["messages"]["DBW_STATUS"]["valid"] is False
+    assert summary["messages"]["DBW_STATUS"]["age_ms"] is None
+
+
 def test_repeated_counter_is_rejected(codec: Codec) -> None:
     monitor = ReceptionMonitor(codec, ["IMU"])
     for t, counter in enumerate((0, 1)):
