@@ -20,6 +20,7 @@ from pathlib import Path
 import pytest
 
 from tests.vcan_guest.errors import VcanGuestError
+from tests.vcan_guest.guest import run_pytest
 from tests.vcan_guest.kernel import (
     ROOT_MODULES,
     Module,
@@ -134,20 +135,36 @@ def test_cpio_archive_unpacks_with_busybox(tmp_path: Path) -> None:
     assert (out / "odd-length").read_bytes() == b"abc"
 
 
-def _needs_guest_or_native() -> None:
-    native = native_vcan_reason()
-    if native is None:
-        return
+def _needs_guest() -> None:
     missing = []
     if shutil.which("qemu-system-x86_64") is None:
         missing.append("qemu-system-x86_64")
     if find_prepared() is None:
         missing.append("a prepared kernel (python -m tests.vcan_guest prepare)")
     if missing:
-        reason = f"{native}; no guest: missing {', '.join(missing)}"
+        reason = f"no guest: missing {', '.join(missing)}"
         if os.environ.get(REQUIRED_ENV) == "1":
             pytest.fail(reason)
         pytest.skip(reason)
+
+
+def _processes_mentioning(text: str) -> list[str]:
+    found = []
+    for cmdline in Path("/proc").glob("[0-9]*/cmdline"):
+        try:
+            argv = cmdline.read_bytes().replace(b"\0", b" ").decode(errors="replace")
+        except OSError:  # exited meanwhile
+            continue
+        if text in argv:
+            found.append(argv)
+    return found
+
+
+def test_guest_timeout_raises_and_leaves_no_qemu(tmp_path: Path) -> None:
+    _needs_guest()
+    with pytest.raises(VcanGuestError, match="timed out after 2 s"):
+        run_pytest(["--co"], kernel=find_prepared(), timeout_s=2, runs_dir=tmp_path)
+    assert _processes_mentioning(str(tmp_path)) == []
 
 
 def test_prepared_initramfs_loads_every_module_after_its_dependencies(tmp_path: Path) -> None:
@@ -171,7 +188,8 @@ def test_prepared_initramfs_loads_every_module_after_its_dependencies(tmp_path: 
 
 @pytest.mark.slow
 def test_guest_outcomes_reach_the_host_item_by_item(tmp_path: Path) -> None:
-    _needs_guest_or_native()
+    if native_vcan_reason() is not None:
+        _needs_guest()
     (tmp_path / "conftest.py").write_text('pytest_plugins = ["tests.vcan_guest.plugin"]\n')
     (tmp_path / "test_probe.py").write_text(
         textwrap.dedent(

@@ -8,8 +8,10 @@ bind-mounted in the guest at the same path, so the guest's pytest writes its JUn
 report stream and its output where the host reads them. The guest runs the host's own
 interpreter (``sys.executable``) in the host's working directory.
 
-qemu runs in its own process group, with ``-no-reboot`` (the guest's ``reboot -f`` ends it)
-and a wall-clock timeout after which the whole group is killed: no qemu outlives a run.
+No qemu outlives a run: qemu runs in its own process group with ``-no-reboot`` (the guest's
+``reboot -f`` ends it); on the host's timeout, an exception or Ctrl-C the group is killed; the
+kernel kills qemu if the host process dies (``setpriv --pdeathsig KILL``); and the guest's init runs
+pytest under its own ``timeout`` and powers off when it expires.
 """
 
 from __future__ import annotations
@@ -36,6 +38,7 @@ IN_GUEST_ENV = "AMDRIVE_VCAN_IN_GUEST"
 REPORT_ENV = "AMDRIVE_VCAN_REPORT"
 
 QEMU = "qemu-system-x86_64"
+QEMU_CPU = "max"
 DEFAULT_TIMEOUT_S = 600.0
 DEFAULT_MEMORY_MIB = 1024
 
@@ -90,6 +93,7 @@ def run_pytest(
     cwd: Path | None = None,
     timeout_s: float = DEFAULT_TIMEOUT_S,
     memory_mib: int = DEFAULT_MEMORY_MIB,
+    runs_dir: Path | None = None,
     keep_runs: int = 5,
 ) -> GuestResult:
     """Boot the guest, run ``python -m pytest <pytest_args>`` in it, and power it off.
@@ -106,6 +110,8 @@ def run_pytest(
         Wall-clock limit for the whole run; on expiry qemu is killed and an error raised.
     memory_mib
         Guest RAM; the overlay's writes live in it.
+    runs_dir
+        Where the run folder goes; default ``<cache>/runs``.
     keep_runs
         Run folders to keep in the cache (the oldest are removed).
 
@@ -119,16 +125,20 @@ def run_pytest(
         raise VcanGuestError(missing)
     kernel = kernel or prepare()
     cwd = (cwd or Path.cwd()).resolve()
-    runs = kernel.folder.parent / "runs"
+    runs = runs_dir or kernel.folder.parent / "runs"
     runs.mkdir(parents=True, exist_ok=True)
     _prune(runs, keep_runs)
     run_dir = Path(tempfile.mkdtemp(dir=runs, prefix=time.strftime("%Y%m%dT%H%M%S-")))
     junit = run_dir / "junit.xml"
     stream = run_dir / "reports.jsonl"
-    _write_run_files(run_dir, pytest_args, cwd=cwd, junit=junit, stream=stream)
+    # The guest's own limit ends pytest a little before the host gives up on qemu.
+    guest_timeout_s = max(1, int(timeout_s) - 5)
+    _write_run_files(
+        run_dir, pytest_args, cwd=cwd, junit=junit, stream=stream, timeout_s=guest_timeout_s
+    )
 
     cmd = [
-        QEMU, "-accel", "tcg", "-cpu", "max", "-smp", "1", "-m", str(memory_mib),
+        QEMU, "-accel", "tcg", "-cpu", QEMU_CPU, "-smp", "1", "-m", str(memory_mib),
         "-nodefaults", "-no-user-config", "-display", "none", "-no-reboot",
         "-kernel", str(kernel.vmlinuz), "-initrd", str(kernel.initramfs),
         "-append", "console=ttyS0 panic=-1 quiet loglevel=3 rdinit=/init",
@@ -137,6 +147,8 @@ def run_pytest(
         "multidevs=remap",
         "-virtfs", f"local,path={run_dir},mount_tag=results,security_model=none,multidevs=remap",
     ]  # fmt: skip
+    if shutil.which("setpriv"):  # util-linux: the kernel SIGKILLs qemu if this process dies
+        cmd = ["setpriv", "--pdeathsig", "KILL", "--", *cmd]
     start = time.monotonic()
     start_wall = time.time()
     proc = subprocess.Popen(
@@ -179,7 +191,13 @@ def run_pytest(
 
 
 def _write_run_files(
-    run_dir: Path, pytest_args: Sequence[str], *, cwd: Path, junit: Path, stream: Path
+    run_dir: Path,
+    pytest_args: Sequence[str],
+    *,
+    cwd: Path,
+    junit: Path,
+    stream: Path,
+    timeout_s: int,
 ) -> None:
     env = {name: os.environ[name] for name in _PASSED_ENV if name in os.environ}
     env |= {name: value for name, value in os.environ.items() if name.startswith("AMDRIVE_")}
@@ -191,7 +209,9 @@ def _write_run_files(
     (run_dir / "run.sh").write_text(
         f"{exports}cd {shlex.quote(str(cwd))} || exit 4\nexec {shlex.join(argv)}\n"
     )
-    (run_dir / "guest.env").write_text(f"RESULTS_DIR={shlex.quote(str(run_dir))}\n")
+    (run_dir / "guest.env").write_text(
+        f"RESULTS_DIR={shlex.quote(str(run_dir))}\nTIMEOUT_S={timeout_s}\n"
+    )
 
 
 def _kill_group(proc: subprocess.Popen[bytes]) -> None:

@@ -35,7 +35,8 @@ mkdir -p /mnt/ovl/upper /mnt/ovl/work
 mount -t overlay overlay -o lowerdir=/mnt/lower,upperdir=/mnt/ovl/upper,workdir=/mnt/ovl/work \
     /mnt/root || fail "cannot mount the overlay root"
 
-# RESULTS_DIR: the run folder's path on the host, bind-mounted at the same path in the guest.
+# RESULTS_DIR: the run folder's path on the host, bind-mounted at the same path in the guest;
+# TIMEOUT_S: the guest's own limit for run.sh (then it powers off, host or no host).
 . /mnt/rw/guest.env
 mount -t proc proc /mnt/root/proc
 mount -t sysfs sysfs /mnt/root/sys
@@ -51,7 +52,10 @@ for channel in vcan0 vcan1; do
 done
 cat /proc/uptime > /mnt/rw/ready
 
-chroot /mnt/root /bin/sh "$RESULTS_DIR/run.sh" > /mnt/rw/pytest.out 2>&1
-echo "$?" > /mnt/rw/exit_code
+timeout -s KILL "$TIMEOUT_S" chroot /mnt/root /bin/sh "$RESULTS_DIR/run.sh" \
+    > /mnt/rw/pytest.out 2>&1
+status=$?
+if [ "$status" = 137 ]; then fail "run.sh killed after its ${TIMEOUT_S} s limit"; fi
+echo "$status" > /mnt/rw/exit_code
 sync
 reboot -f

@@ -267,7 +267,7 @@ def build_initramfs(out: Path, busybox: Path, modules: list[Module]) -> None:
     for directory in "bin dev proc sys mnt mnt/lower mnt/rw mnt/ovl mnt/root modules".split():
         writer.directory(directory)
     writer.file("bin/busybox", busybox.read_bytes(), 0o755)
-    for applet in "sh mount insmod ip chroot mkdir cat echo reboot sync dmesg tail".split():
+    for applet in "sh mount insmod ip chroot mkdir cat echo reboot sync dmesg tail timeout".split():
         writer.symlink(f"bin/{applet}", "busybox")
     writer.file("init", _INIT_TEMPLATE.read_bytes(), 0o755)
     names = []
