@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import argparse
+import json
+import os
 import sys
 from pathlib import Path
 
@@ -19,6 +21,7 @@ def main(argv: list[str] | None = None) -> int:
     prep.add_argument("--package", help="versioned kernel package (default: linux-image-amd64's)")
     run = sub.add_parser("run", help="run pytest in the guest; exit with its status")
     run.add_argument("--timeout", type=float, default=DEFAULT_TIMEOUT_S, metavar="SECONDS")
+    run.add_argument("--json", type=Path, help="also write the timings here (JSON)")
     run.add_argument("pytest_args", nargs=argparse.REMAINDER, help="arguments for pytest")
     args = parser.parse_args(argv)
     cache = args.cache or default_cache_dir()
@@ -35,6 +38,17 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 1
     sys.stdout.write(result.output)
+    if args.json is not None:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        timings = {
+            "pytest_args": pytest_args,
+            "exit_code": result.exit_code,
+            "boot_s": round(result.boot_s, 2),
+            "total_s": round(result.total_s, 2),
+            "load_average_1min": round(os.getloadavg()[0], 2),
+            "cpus": os.cpu_count(),
+        }
+        args.json.write_text(json.dumps(timings, indent=2) + "\n")
     print(
         f"vcan guest: ready after {result.boot_s:.1f} s, {result.total_s:.1f} s in all; "
         f"pytest exited {result.exit_code}; junit: {result.junit_xml}",

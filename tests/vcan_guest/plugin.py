@@ -222,6 +222,12 @@ class _State:
         nodeids = [item.nodeid for item in self.vcan_items]
         self._say(f"vcan guest: booting qemu for {len(nodeids)} vcan test(s)")
         args = [*nodeids]
+        if self.config.pluginmanager.has_plugin("hypothesispytest") and not any(
+            _uses_hypothesis(item) for item in self.vcan_items
+        ):
+            # Its plugin imports all of hypothesis up front: ~18 s under emulation, the larger
+            # part of a guest run. Left out only when no selected test is a hypothesis test.
+            args = ["-p", "no:hypothesispytest", *args]
         if self.config.inipath is not None:
             args = ["-c", str(self.config.inipath), *args]
         try:
@@ -284,6 +290,11 @@ class _ReportStream:
         data = self._config.hook.pytest_report_to_serializable(config=self._config, report=report)
         self._file.write(json.dumps(data, default=repr) + "\n")
         self._file.flush()
+
+
+def _uses_hypothesis(item: pytest.Item) -> bool:
+    # What hypothesis.internal.detection.is_hypothesis_test checks (methods forward getattr).
+    return bool(getattr(getattr(item, "obj", None), "is_hypothesis_test", False))
 
 
 def _is_vcan(item: pytest.Item) -> bool:
