@@ -191,7 +191,13 @@ def test_guest_outcomes_reach_the_host_item_by_item(tmp_path: Path) -> None:
     if native_vcan_reason() is not None:
         _needs_guest()
     (tmp_path / "conftest.py").write_text('pytest_plugins = ["tests.vcan_guest.plugin"]\n')
-    (tmp_path / "test_probe.py").write_text(
+    # Host tests before and after the guest's ones, in other folders: the host must tear down
+    # what the earlier host test set up although the guest items never ran here.
+    for folder in ("a", "b"):
+        (tmp_path / folder).mkdir()
+    (tmp_path / "a/test_a.py").write_text("def test_host_before():\n    pass\n")
+    (tmp_path / "b/test_b.py").write_text("def test_host_after():\n    pass\n")
+    (tmp_path / "a/test_probe.py").write_text(
         textwrap.dedent(
             """
             import socket
@@ -240,6 +246,8 @@ def test_guest_outcomes_reach_the_host_item_by_item(tmp_path: Path) -> None:
         "test_fails": "failure",
         "test_skips": "skipped",
         "test_host_only": "passed",
+        "test_host_before": "passed",
+        "test_host_after": "passed",
     }
     assert "failure text 0x7b" in proc.stdout
     assert "printed in the test" in proc.stdout

@@ -33,7 +33,6 @@ from pathlib import Path
 from typing import IO, Any
 
 import pytest
-from _pytest.reports import TestReport
 
 from .errors import VcanGuestError
 from .guest import DEFAULT_TIMEOUT_S, IN_GUEST_ENV, REPORT_ENV, qemu_missing_reason, run_pytest
@@ -87,6 +86,15 @@ def pytest_runtest_protocol(item: pytest.Item, nextitem: pytest.Item | None) -> 
     item.ihook.pytest_runtest_logstart(nodeid=item.nodeid, location=item.location)
     for report in reports:
         item.ihook.pytest_runtest_logreport(report=report)
+    # The item never set up here, but what the previous host item left set up (its module,
+    # directory, session fixtures) must be torn down as far as nextitem no longer needs it —
+    # pytest's own protocol does this in the item's teardown.
+    teardown = pytest.CallInfo.from_call(
+        lambda: item.session._setupstate.teardown_exact(nextitem), when="teardown"
+    )
+    if teardown.excinfo is not None:
+        teardown_report = pytest.TestReport.from_item_and_call(item, teardown)
+        item.ihook.pytest_runtest_logreport(report=teardown_report)
     item.ihook.pytest_runtest_logfinish(nodeid=item.nodeid, location=item.location)
     return True
 
@@ -171,7 +179,7 @@ class _State:
     config: pytest.Config
     vcan_items: list[pytest.Item] = field(default_factory=list)
     _backend: _Backend | None = None
-    _reports: dict[str, list[TestReport]] | None = None
+    _reports: dict[str, list[pytest.TestReport]] | None = None
     _guest_error: str | None = None
 
     def backend(self) -> _Backend:
@@ -198,7 +206,7 @@ class _State:
                 return _Backend("unavailable", f"vcan: {native}; cannot prepare the guest: {e}")
         return _Backend("guest")
 
-    def guest_reports(self, item: pytest.Item) -> list[TestReport]:
+    def guest_reports(self, item: pytest.Item) -> list[pytest.TestReport]:
         if self._reports is None:
             self._reports = self._run_guest()
         reports = self._reports.get(item.nodeid)
@@ -207,7 +215,7 @@ class _State:
         why = self._guest_error or "the guest reported nothing for this test"
         why = f"vcan guest: {why}"
         return [
-            TestReport(
+            pytest.TestReport(
                 item.nodeid,
                 item.location,
                 {},
@@ -217,8 +225,8 @@ class _State:
             )
         ]
 
-    def _run_guest(self) -> dict[str, list[TestReport]]:
-        reports: dict[str, list[TestReport]] = {}
+    def _run_guest(self) -> dict[str, list[pytest.TestReport]]:
+        reports: dict[str, list[pytest.TestReport]] = {}
         nodeids = [item.nodeid for item in self.vcan_items]
         self._say(f"vcan guest: booting qemu for {len(nodeids)} vcan test(s)")
         args = [*nodeids]
@@ -251,7 +259,7 @@ class _State:
                 report = self.config.hook.pytest_report_from_serializable(
                     config=self.config, data=data
                 )
-                if isinstance(report, TestReport):
+                if isinstance(report, pytest.TestReport):
                     # JSON has no tuples; pytest wants (path, line, reason) for a skip.
                     if isinstance(report.longrepr, list):
                         report.longrepr = tuple(report.longrepr)
@@ -276,7 +284,7 @@ class _ReportStream:
         self._config = config
         self._file: IO[str] = path.open("a", encoding="utf-8")
 
-    def pytest_runtest_logreport(self, report: TestReport) -> None:
+    def pytest_runtest_logreport(self, report: pytest.TestReport) -> None:
         self._write(report)
 
     def pytest_collectreport(self, report: pytest.CollectReport) -> None:
