@@ -25,6 +25,7 @@ from tests.vcan_guest.kernel import (
     ROOT_MODULES,
     Module,
     _CpioWriter,
+    _is_static,
     find_prepared,
     modinfo,
     resolve_modules,
@@ -146,6 +147,18 @@ def _needs_guest() -> None:
         if os.environ.get(REQUIRED_ENV) == "1":
             pytest.fail(reason)
         pytest.skip(reason)
+
+
+def test_static_check_tells_busybox_static_from_a_dynamic_binary() -> None:
+    assert not _is_static(Path(sys.executable).resolve())  # CPython is dynamically linked
+    if shutil.which("dpkg-query") is None:
+        return
+    installed = subprocess.run(
+        ["dpkg-query", "-W", "-f=${Status}", "busybox-static"],
+        capture_output=True, text=True, check=False,
+    )  # fmt: skip
+    if installed.stdout.endswith("installed"):
+        assert _is_static(Path("/bin/busybox"))
 
 
 def _processes_mentioning(text: str) -> list[str]:

@@ -327,8 +327,16 @@ def _find_busybox() -> Path:
 
 
 def _is_static(path: Path) -> bool:
-    # A dynamic ELF has a PT_INTERP program header naming its loader; a static one has none.
-    return b"/lib64/ld-linux" not in path.read_bytes()[:4096]
+    """No PT_INTERP program header: the ELF64 binary needs no dynamic loader (and no libc)."""
+    elf = path.read_bytes()
+    if elf[:4] != b"\x7fELF" or elf[4] != 2 or elf[5] != 1:
+        return False
+    (phoff,) = struct.unpack_from("<Q", elf, 0x20)
+    phentsize, phnum = struct.unpack_from("<HH", elf, 0x36)
+    pt_interp = 3
+    return all(
+        struct.unpack_from("<I", elf, phoff + i * phentsize)[0] != pt_interp for i in range(phnum)
+    )
 
 
 def _download(package: str, into: Path) -> Path:
