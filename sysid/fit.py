@@ -1,0 +1,428 @@
+"""Per-step model fits with scipy's least squares, their uncertainty, and the summary.
+
+Each usable step window is fitted on its raw samples, with ``t`` the time since the command
+step, ``du`` the command change and ``y0`` the response level before it:
+
+``first_order``   y = y0 + K du (1 - exp(-t / tau))                       (y0, K, tau)
+``fopdt``         the same delayed by the dead time theta                  (y0, K, tau, theta)
+``second_order``  y = y0 + K du s2(t - theta; wn, zeta), s2 the unit step
+                  of wn^2 / (s^2 + 2 zeta wn s + wn^2), any damping        (y0, K, wn, zeta, theta)
+
+For the second-order model ``tau_s`` is its mean time constant 2 zeta / wn (the sum of the two
+time constants when overdamped), the tau of the first-order model with the same first moment.
+
+Uncertainty: the covariance s^2 (J^T J)^-1 from the Jacobian at the optimum, s^2 = RSS/(n - p),
+and 95 % intervals from the t-distribution with n - p degrees of freedom. Fit quality: the NRMSE
+fit of MATLAB's ``procest``/``compare``, 100 (1 - ||y - yhat|| / ||y - mean(y)||). The model the
+data supports is the one with the lowest AICc (AIC = n ln(RSS/n) + 2k).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from scipy import optimize, stats
+
+from sysid.readers import FloatArray
+from sysid.steps import StepWindow
+
+MODELS = ("first_order", "fopdt", "second_order")
+PARAMS: dict[str, tuple[str, ...]] = {
+    "first_order": ("y0", "gain", "tau_s"),
+    "fopdt": ("y0", "gain", "tau_s", "dead_time_s"),
+    "second_order": ("y0", "gain", "wn_radps", "zeta", "dead_time_s"),
+}
+
+
+@dataclass(frozen=True)
+class FitConfig:
+    """Bounds of the fits: the longest dead time considered, in seconds."""
+
+    max_dead_time_s: float = 1.0
+
+
+def unit_step_first_order(t: FloatArray, tau_s: float) -> FloatArray:
+    """Unit step response of 1 / (tau s + 1); zero for ``t < 0``."""
+    tp = np.maximum(t, 0.0)
+    return -np.expm1(-tp / tau_s)
+
+
+def unit_step_second_order(t: FloatArray, wn_radps: float, zeta: float) -> FloatArray:
+    """Unit step response of wn^2 / (s^2 + 2 zeta wn s + wn^2), any zeta > 0; 0 for t < 0.
+
+    Written with the (complex) root r = sqrt(zeta^2 - 1) so one formula covers under-,
+    critically and overdamped cases; exponents are kept non-positive so nothing overflows.
+    """
+    x = wn_radps * np.maximum(t, 0.0)
+    r = np.sqrt(complex(zeta * zeta - 1.0))
+    e1 = np.exp(x * (-zeta + r))
+    e2 = np.exp(x * (-zeta - r))
+    if abs(r) < 1e-6:
+        sinh_over_r = np.exp(-zeta * x) * x  # the limit of (e1 - e2) / (2 r) at r -> 0
+    else:
+        sinh_over_r = (e1 - e2) / (2.0 * r)
+    return np.real(1.0 - 0.5 * (e1 + e2) - zeta * sinh_over_r)
+
+
+def model_response(
+    name: str, p: Sequence[float] | FloatArray, t: FloatArray, du: float
+) -> FloatArray:
+    """Response of model ``name`` with parameters ``p`` (order of :data:`PARAMS`)."""
+    if name == "first_order":
+        y0, k, tau = p
+        return y0 + k * du * unit_step_first_order(t, tau)
+    if name == "fopdt":
+        y0, k, tau, theta = p
+        return y0 + k * du * unit_step_first_order(t - theta, tau)
+    if name == "second_order":
+        y0, k, wn, zeta, theta = p
+        return y0 + k * du * unit_step_second_order(t - theta, wn, zeta)
+    raise KeyError(name)
+
+
+@dataclass(frozen=True)
+class ModelFit:
+    """One model fitted to one step: parameters, their uncertainty and the fit quality."""
+
+    model: str
+    params: dict[str, float]
+    se: dict[str, float]
+    ci95: dict[str, tuple[float, float]]
+    tau_s: float
+    dead_time_s: float
+    gain: float
+    fit_pct: float
+    rss: float
+    n: int
+    aic: float
+    aicc: float
+    at_bound: tuple[str, ...]
+    success: bool
+    message: str
+    nfev: int
+
+    def predict(self, t: FloatArray, du: float) -> FloatArray:
+        """Model response at ``t`` (seconds since the step) for a command change ``du``."""
+        return model_response(self.model, [self.params[k] for k in PARAMS[self.model]], t, du)
+
+    def to_dict(self) -> dict[str, Any]:
+        """The JSON form used in ``fit.json``."""
+        return {
+            "tau_s": self.tau_s,
+            "dead_time_s": self.dead_time_s,
+            "gain": self.gain,
+            "ci95": {k: list(v) for k, v in self.ci95.items()},
+            "se": self.se,
+            "params": self.params,
+            "fit_pct": self.fit_pct,
+            "aic": self.aic,
+            "aicc": self.aicc,
+            "rss": self.rss,
+            "n": self.n,
+            "at_bound": list(self.at_bound),
+            "success": self.success,
+            "message": self.message,
+        }
+
+
+@dataclass(frozen=True)
+class StepFit:
+    """The fits of one step window and the model its data supports (lowest AICc)."""
+
+    window: StepWindow
+    models: dict[str, ModelFit]
+    chosen: str | None
+    t_rel: FloatArray = field(repr=False)
+
+    def to_dict(self) -> dict[str, Any]:
+        """The JSON form of one entry of ``fit.json``'s ``steps``."""
+        w = self.window
+        return {
+            "index": w.index,
+            "source": w.source,
+            "t_start_s": w.t_step_s,
+            "t_end_s": w.t_end_s,
+            "command_from": w.command_from,
+            "command_to": w.command_to,
+            "direction": w.direction,
+            "speed_mps": w.speed_mps,
+            "n_samples": int(w.y.size),
+            "models": {k: m.to_dict() for k, m in self.models.items()},
+            "chosen": self.chosen,
+        }
+
+
+def _initial_guess(t: FloatArray, y: FloatArray, y0: float, du: float) -> tuple[float, ...]:
+    """Gain, tau and dead time from the 10 % and 63 % crossings of the smoothed response."""
+    n_end = max(3, y.size // 10)
+    y_end = float(np.mean(y[-n_end:]))
+    gain = (y_end - y0) / du
+    if not np.isfinite(gain) or abs(gain) < 0.05:
+        gain = 1.0
+    k = min(5, y.size)
+    smooth = np.convolve(y, np.ones(k) / k, mode="same")
+    z = (smooth - y0) / (gain * du)
+    span = float(t[-1] - t[0]) if t.size > 1 else 1.0
+    dt = span / max(t.size - 1, 1)
+
+    def crossing(level: float) -> float:
+        idx = np.flatnonzero(z >= level)
+        return float(t[idx[0]]) if idx.size else span / 2
+
+    t10, t63 = crossing(0.1), crossing(0.632)
+    tau = max((t63 - t10) / 0.895, dt)
+    theta = max(t63 - tau, 0.0)
+    return gain, max(t63, dt), tau, theta
+
+
+def _fit_one(
+    name: str,
+    t: FloatArray,
+    y: FloatArray,
+    du: float,
+    *,
+    starts: list[list[float]],
+    lower: list[float],
+    upper: list[float],
+) -> tuple[Any, list[float]]:
+    """Best least-squares solution over the start points (clipped into the bounds)."""
+
+    def residuals(p: FloatArray) -> FloatArray:
+        return model_response(name, p, t, du) - y
+
+    best = None
+    lo, hi = np.asarray(lower), np.asarray(upper)
+    for x0 in starts:
+        margin = np.where(np.isfinite(hi - lo), 1e-9 * (hi - lo), 0.0)
+        x0c = np.clip(np.asarray(x0, float), lo + margin, hi - margin)
+        res = optimize.least_squares(
+            residuals, x0c, bounds=(lo, hi), x_scale="jac", method="trf", max_nfev=400
+        )
+        if best is None or res.cost < best.cost:
+            best = res
+    if best is None:
+        raise ValueError("no start point")
+    return best, [float(v) for v in best.x]
+
+
+def _summarise_fit(
+    name: str, res: Any, y: FloatArray, *, lower: list[float], upper: list[float]
+) -> ModelFit:
+    names = PARAMS[name]
+    n, k = y.size, len(names)
+    dof = max(n - k, 1)
+    r = res.fun
+    rss = float(r @ r)
+    jac = np.asarray(res.jac, float)
+    s2 = rss / dof
+    cov = s2 * np.linalg.pinv(jac.T @ jac)
+    se_arr = np.sqrt(np.clip(np.diag(cov), 0.0, None))
+    tq = float(stats.t.ppf(0.975, dof))
+    p = {nm: float(v) for nm, v in zip(names, res.x, strict=True)}
+    se = {nm: float(v) for nm, v in zip(names, se_arr, strict=True)}
+    if name == "second_order":
+        # tau = 2 zeta / wn by the delta method on the (wn, zeta) block of the covariance.
+        wn, zeta = p["wn_radps"], p["zeta"]
+        grad = np.zeros(k)
+        grad[2], grad[3] = -2 * zeta / wn**2, 2 / wn
+        p["tau_s"] = 2 * zeta / wn
+        se["tau_s"] = math.sqrt(max(float(grad @ cov @ grad), 0.0))
+    ci = {nm: (p[nm] - tq * se[nm], p[nm] + tq * se[nm]) for nm in p}
+    denom = float(np.linalg.norm(y - np.mean(y)))
+    fit_pct = 100.0 * (1.0 - math.sqrt(rss) / denom) if denom > 0 else float("nan")
+    aic = n * math.log(max(rss, 1e-300) / n) + 2 * k
+    aicc = aic + (2 * k * (k + 1) / (n - k - 1) if n - k - 1 > 0 else math.inf)
+    at_bound = tuple(
+        nm
+        for nm, v, lo, hi in zip(names, res.x, lower, upper, strict=True)
+        if (math.isfinite(lo) and abs(v - lo) <= 1e-6 * max(1.0, abs(lo)))
+        or (math.isfinite(hi) and abs(v - hi) <= 1e-6 * max(1.0, abs(hi)))
+    )
+    return ModelFit(
+        model=name,
+        params=p,
+        se=se,
+        ci95=ci,
+        tau_s=p["tau_s"],
+        dead_time_s=p.get("dead_time_s", 0.0),
+        gain=p["gain"],
+        fit_pct=fit_pct,
+        rss=rss,
+        n=n,
+        aic=aic,
+        aicc=aicc,
+        at_bound=at_bound,
+        success=bool(res.success) and bool(np.all(np.isfinite(res.x))),
+        message=str(res.message),
+        nfev=int(res.nfev),
+    )
+
+
+def fit_step(window: StepWindow, config: FitConfig = FitConfig()) -> StepFit:
+    """Fit the three models to one usable step window.
+
+    Parameters
+    ----------
+    window
+        A usable window from :func:`sysid.steps.find_steps`.
+    config
+        Bounds of the fits.
+
+    Returns
+    -------
+    StepFit
+        Every model's fit and the model with the lowest AICc among the successful ones.
+    """
+    t = window.t_s - window.t_step_s
+    y = window.y
+    du = window.step
+    y0 = float(np.mean(window.y_before[-5:])) if window.y_before.size else float(y[0])
+    gain0, tau_fo0, tau0, theta0 = _initial_guess(t, y, y0, du)
+    span = float(t[-1]) if t.size else 1.0
+    max_theta = max(min(config.max_dead_time_s, 0.5 * span), 1e-6)
+    theta0 = min(theta0, 0.9 * max_theta)
+    tau_hi = 100.0 * max(span, 1e-3)
+    inf = np.inf
+    fits: dict[str, ModelFit] = {}
+
+    lower = [-inf, -inf, 1e-4]
+    upper = [inf, inf, tau_hi]
+    res, _ = _fit_one(
+        "first_order", t, y, du, starts=[[y0, gain0, tau_fo0]], lower=lower, upper=upper
+    )
+    fits["first_order"] = _summarise_fit("first_order", res, y, lower=lower, upper=upper)
+
+    lower = [-inf, -inf, 1e-4, 0.0]
+    upper = [inf, inf, tau_hi, max_theta]
+    starts = [[y0, gain0, tau0, theta0], [y0, gain0, tau_fo0, 0.0]]
+    res, xf = _fit_one("fopdt", t, y, du, starts=starts, lower=lower, upper=upper)
+    fits["fopdt"] = _summarise_fit("fopdt", res, y, lower=lower, upper=upper)
+
+    tau_f, theta_f = max(xf[2], 1e-3), xf[3]
+    lower = [-inf, -inf, 1e-3, 0.05, 0.0]
+    upper = [inf, inf, 1e4, 20.0, max_theta]
+    starts = [
+        [xf[0], xf[1], 2 * zeta / tau_f, zeta, th]
+        for zeta, th in ((0.7, theta_f), (1.0, 0.5 * theta_f), (2.0, 0.5 * theta_f))
+    ]
+    res, _ = _fit_one("second_order", t, y, du, starts=starts, lower=lower, upper=upper)
+    fits["second_order"] = _summarise_fit("second_order", res, y, lower=lower, upper=upper)
+
+    ok = {k: m for k, m in fits.items() if m.success and np.isfinite(m.aicc)}
+    chosen = min(ok, key=lambda k: ok[k].aicc) if ok else None
+    return StepFit(window, fits, chosen, t)
+
+
+def fit_steps(
+    windows: Sequence[StepWindow],
+    config: FitConfig = FitConfig(),
+    progress: Callable[[int], None] | None = None,
+) -> list[StepFit]:
+    """Fit every usable window; ``progress`` is called with the count done."""
+    out = []
+    for i, w in enumerate(x for x in windows if x.usable):
+        out.append(fit_step(w, config))
+        if progress is not None:
+            progress(i + 1)
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# Summary
+
+
+def pooled(values: FloatArray, se: FloatArray) -> dict[str, Any]:
+    """Pooled estimate of per-step values: inverse-variance mean, median and spread.
+
+    The standard error of the weighted mean is inflated by the Birge ratio when the steps
+    scatter more than their own standard errors say (e.g. tau changing with speed).
+    """
+    values = np.asarray(values, float)
+    se = np.asarray(se, float)
+    n = int(values.size)
+    if n == 0:
+        return {"n": 0}
+    good = np.isfinite(se) & (se > 0)
+    if good.any():
+        # A step with an implausibly small se would take all the weight: floor it at a
+        # tenth of the median se.
+        se_f = np.maximum(se[good], 0.1 * float(np.median(se[good])))
+        w = 1.0 / se_f**2
+        mean = float(np.sum(w * values[good]) / np.sum(w))
+        se_mean = float(1.0 / np.sqrt(np.sum(w)))
+        if good.sum() > 1:
+            chi2 = float(np.sum(w * (values[good] - mean) ** 2)) / (good.sum() - 1)
+            se_mean *= max(1.0, math.sqrt(chi2))
+    else:
+        mean, se_mean = float(np.mean(values)), float("nan")
+    return {
+        "n": n,
+        "mean": mean,
+        "se": se_mean,
+        "median": float(np.median(values)),
+        "std": float(np.std(values, ddof=1)) if n > 1 else 0.0,
+        "min": float(np.min(values)),
+        "max": float(np.max(values)),
+    }
+
+
+def summarise(fits: Sequence[StepFit]) -> dict[str, Any]:
+    """Summary of all step fits: the model the data supports, pooled tau per direction.
+
+    ``model`` is the model with the lowest AICc summed over the steps (the AICc of fitting
+    every step with that model); ``tau_s``/``tau_accel_s``/``tau_decel_s``/``dead_time_s``
+    are its pooled (inverse-variance weighted) values. ``planner`` holds the first-order tau
+    the planner uses (its model has no dead time, so that fit's tau absorbs any delay).
+    """
+    by_model: dict[str, Any] = {}
+    for name in MODELS:
+        ok = [f for f in fits if f.models[name].success]
+        entry: dict[str, Any] = {"n_steps": len(ok)}
+        for label, subset in (
+            ("all", ok),
+            ("accel", [f for f in ok if f.window.direction == "accel"]),
+            ("decel", [f for f in ok if f.window.direction == "decel"]),
+        ):
+            tau = np.array([f.models[name].tau_s for f in subset])
+            tau_se = np.array([f.models[name].se["tau_s"] for f in subset])
+            entry[f"tau_{label}"] = pooled(tau, tau_se)
+        dead = np.array([f.models[name].dead_time_s for f in ok])
+        dead_se = np.array([f.models[name].se.get("dead_time_s", 0.0) for f in ok])
+        entry["dead_time"] = pooled(dead, dead_se)
+        entry["fit_pct"] = pooled(np.array([f.models[name].fit_pct for f in ok]), np.zeros(len(ok)))
+        entry["aicc_sum"] = float(sum(f.models[name].aicc for f in ok)) if ok else None
+        by_model[name] = entry
+    comparable = [f for f in fits if all(f.models[m].success for m in MODELS)]
+    model = (
+        min(MODELS, key=lambda m: sum(f.models[m].aicc for f in comparable)) if comparable else None
+    )
+    votes = {m: sum(1 for f in fits if f.chosen == m) for m in MODELS}
+
+    def val(name: str | None, key: str) -> float | None:
+        if name is None:
+            return None
+        got = by_model[name][key].get("mean")
+        return None if got is None else float(got)
+
+    return {
+        "model": model,
+        "tau_s": val(model, "tau_all"),
+        "tau_accel_s": val(model, "tau_accel"),
+        "tau_decel_s": val(model, "tau_decel"),
+        "dead_time_s": by_model[model]["dead_time"].get("mean") if model else None,
+        "n_steps": len(fits),
+        "n_accel": sum(1 for f in fits if f.window.direction == "accel"),
+        "n_decel": sum(1 for f in fits if f.window.direction == "decel"),
+        "model_votes": votes,
+        "planner": {
+            "model": "first-order",
+            "tau_s": val("first_order", "tau_all"),
+            "tau_accel_s": val("first_order", "tau_accel"),
+            "tau_decel_s": val("first_order", "tau_decel"),
+        },
+        "by_model": by_model,
+    }
