@@ -375,8 +375,11 @@ def summarise(fits: Sequence[StepFit]) -> dict[str, Any]:
 
     ``model`` is the model with the lowest AICc summed over the steps (the AICc of fitting
     every step with that model); ``tau_s``/``tau_accel_s``/``tau_decel_s``/``dead_time_s``
-    are its pooled (inverse-variance weighted) values. ``planner`` holds the first-order tau
-    the planner uses (its model has no dead time, so that fit's tau absorbs any delay).
+    are its pooled values: the median over the steps. The inverse-variance mean is in
+    ``by_model`` too, but on real data one step with small, non-white residuals takes most
+    of its weight (f1tenth run 1), so the headline is the median. ``planner`` holds the
+    first-order tau the planner uses (its model has no dead time, so that fit's tau absorbs
+    any delay).
     """
     by_model: dict[str, Any] = {}
     for name in MODELS:
@@ -405,7 +408,7 @@ def summarise(fits: Sequence[StepFit]) -> dict[str, Any]:
     def val(name: str | None, key: str) -> float | None:
         if name is None:
             return None
-        got = by_model[name][key].get("mean")
+        got = by_model[name][key].get("median")
         return None if got is None else float(got)
 
     return {
@@ -413,7 +416,7 @@ def summarise(fits: Sequence[StepFit]) -> dict[str, Any]:
         "tau_s": val(model, "tau_all"),
         "tau_accel_s": val(model, "tau_accel"),
         "tau_decel_s": val(model, "tau_decel"),
-        "dead_time_s": by_model[model]["dead_time"].get("mean") if model else None,
+        "dead_time_s": by_model[model]["dead_time"].get("median") if model else None,
         "n_steps": len(fits),
         "n_accel": sum(1 for f in fits if f.window.direction == "accel"),
         "n_decel": sum(1 for f in fits if f.window.direction == "decel"),

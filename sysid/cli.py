@@ -1,0 +1,244 @@
+"""The ``amdrive-sysid`` command line: ``fit`` logs into tau, ``bench`` the identification.
+
+Any error becomes ``error: <message>`` on stderr and a non-zero exit status (2 for bad input,
+a :class:`ValueError` such as :class:`~sysid.errors.SysidInputError`, or a missing file; 1
+otherwise); the traceback is printed only with ``--debug``. Warnings about partial problems go
+to stderr as ``warning: <message>``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import traceback
+from collections.abc import Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from sysid.identify import Identification
+
+EXIT_OK = 0
+EXIT_FAILURE = 1
+EXIT_BAD_INPUT = 2
+
+
+def _add_fit(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser(
+        "fit",
+        help="fit tau (first-order, FOPDT, SOPDT) to the command steps of logs",
+        description=(
+            "Find the command's steps in LOGs, fit first-order, first-order plus dead time and "
+            "second-order plus dead time models to each, and write fit.json, actuator.toml "
+            "(the planner's [planner.actuator] section) and PNG figures into --out."
+        ),
+    )
+    p.add_argument(
+        "logs",
+        nargs="+",
+        type=Path,
+        metavar="LOG",
+        help="CAN log (.log .asc .blf .trc .csv, optionally .gz), CSV/TSV table, or a folder "
+        "with time.csv/input.csv/trajectory.csv",
+    )
+    p.add_argument("--out", type=Path, default=Path("sysid-out"), help="output folder")
+    p.add_argument(
+        "--format",
+        choices=["auto", "can", "table", "shared"],
+        default="auto",
+        help="input format (auto: by suffix and content)",
+    )
+    can = p.add_argument_group("CAN logs")
+    can.add_argument("--dbc", type=Path, help="DBC file (default: can_dbc/amdrive_vehicle.dbc)")
+    can.add_argument("--command", default=None, metavar="MSG.SIGNAL", help="commanded speed signal")
+    can.add_argument(
+        "--response",
+        action="append",
+        metavar="MSG.SIGNAL",
+        help="measured speed signal; repeat (or comma-separate) to average several, "
+        "default the mean of WHEEL_SPEEDS.WHEEL_SPEED_FL/FR/RL/RR",
+    )
+    tab = p.add_argument_group("CSV/TSV tables (columns by name or 0-based index)")
+    tab.add_argument("--time-col", default="0", help="time column (default 0)")
+    tab.add_argument("--command-col", default="1", help="command column (default 1)")
+    tab.add_argument(
+        "--response-col",
+        action="append",
+        help="response column; repeat to average several (default 2)",
+    )
+    tab.add_argument("--delimiter", help="field delimiter (default: sniffed; tab for .tsv)")
+    head = tab.add_mutually_exclusive_group()
+    head.add_argument("--header", dest="header", action="store_true", default=None)
+    head.add_argument("--no-header", dest="header", action="store_false")
+    tab.add_argument("--units", default="m/s", help="speed unit of command and response")
+    tab.add_argument("--command-units", help="speed unit of the command (overrides --units)")
+    tab.add_argument("--response-units", help="speed unit of the response (overrides --units)")
+    tab.add_argument("--time-units", default="s", choices=["s", "ms", "us", "ns"])
+    seg = p.add_argument_group("segmentation and fit")
+    seg.add_argument("--min-step", type=float, default=0.05, help="smallest step [m/s]")
+    seg.add_argument("--min-window", type=float, default=1.0, help="shortest window [s]")
+    seg.add_argument("--max-gap", type=float, help="longest gap in a window [s] (10x median dt)")
+    seg.add_argument(
+        "--settle-tol", type=float, default=0.1, help="allowed drift before a step (of the step)"
+    )
+    seg.add_argument("--max-dead-time", type=float, default=1.0, help="longest dead time [s]")
+    out = p.add_argument_group("outputs")
+    out.add_argument(
+        "--actuator-model",
+        choices=["auto", "first-order", "tau-v"],
+        default="auto",
+        help="model written to actuator.toml (auto: tau-v only when it cross-validates better)",
+    )
+    out.add_argument(
+        "--max-plots", type=int, default=50, help="step figures written at most (0: none)"
+    )
+    p.add_argument(
+        "--skip-bad-lines", action="store_true", help="warn about unreadable lines, not fail"
+    )
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar, no table")
+    p.set_defaults(func=_run_fit)
+
+
+def _split(values: Sequence[str] | None) -> tuple[str, ...]:
+    return tuple(v.strip() for item in values or () for v in item.split(",") if v.strip())
+
+
+def _run_fit(args: argparse.Namespace) -> int:
+    from sysid.fit import FitConfig
+    from sysid.identify import CanSpec, identify, read_inputs
+    from sysid.readers import DEFAULT_COMMAND, DEFAULT_RESPONSE, TableSpec
+    from sysid.report import actuator_toml, fit_json, step_png, tau_v_png, write_outputs
+    from sysid.steps import SegmentConfig
+
+    if args.max_plots < 0:
+        raise ValueError("--max-plots must be >= 0")
+    table = TableSpec(
+        time_col=args.time_col,
+        command_col=args.command_col,
+        response_cols=_split(args.response_col) or (2,),
+        delimiter=args.delimiter,
+        header=args.header,
+        time_unit=args.time_units,
+        command_unit=args.command_units or args.units,
+        response_unit=args.response_units or args.units,
+    )
+    can_spec = CanSpec(
+        dbc=args.dbc,
+        command=args.command or DEFAULT_COMMAND,
+        response=_split(args.response) or DEFAULT_RESPONSE,
+    )
+    logs = read_inputs(
+        args.logs,
+        fmt=args.format,
+        can_spec=can_spec,
+        table=table,
+        skip_bad_lines=args.skip_bad_lines,
+        progress=not args.quiet,
+    )
+    segment = SegmentConfig(
+        min_step_mps=args.min_step,
+        min_window_s=args.min_window,
+        max_gap_s=args.max_gap,
+        settle_tol=args.settle_tol,
+    )
+    ident = identify(logs, segment, FitConfig(max_dead_time_s=args.max_dead_time))
+    warnings = list(ident.warnings)
+    files: dict[str, bytes] = {}
+    toml, model = actuator_toml(
+        ident.summary, ident.tau_v, args.actuator_model, sources=ident.sources
+    )
+    if len(ident.fits) > args.max_plots:
+        warnings.append(
+            f"figures written for {args.max_plots} of {len(ident.fits)} steps (--max-plots)"
+        )
+    for k, f in enumerate(ident.fits[: args.max_plots]):
+        files[f"step_{k:03d}.png"] = step_png(f)
+    files["tau_v.png"] = tau_v_png(ident.tau_v, ident.summary)
+    files["actuator.toml"] = toml
+    files["fit.json"] = fit_json(
+        ident.fits,
+        ident.rejected,
+        ident.summary,
+        ident.tau_v,
+        sources=ident.sources,
+        warnings=warnings,
+    )
+    write_outputs(args.out, files)
+    for w in warnings:
+        print(f"warning: {w}", file=sys.stderr)
+    if not args.quiet:
+        _print_table(ident, model, args.out)
+    return EXIT_OK
+
+
+def _print_table(ident: Identification, model: str, out: Path) -> None:
+    print(
+        f"{'step':>4} {'source':<20} {'t [s]':>8} {'from':>6} {'to':>6} {'dir':<5} "
+        f"{'tau1 [s]':>8} {'tau [s]':>8} {'dead [s]':>8} {'fit %':>6} chosen"
+    )
+    for k, f in enumerate(ident.fits):
+        w, c = f.window, f.models[f.chosen or "fopdt"]
+        print(
+            f"{k:>4} {Path(w.source).name[:20]:<20} {w.t_step_s:>8.2f} {w.command_from:>6.2f} "
+            f"{w.command_to:>6.2f} {w.direction:<5} {f.models['first_order'].tau_s:>8.3f} "
+            f"{c.tau_s:>8.3f} {c.dead_time_s:>8.3f} {c.fit_pct:>6.1f} {f.chosen}"
+        )
+    s = ident.summary
+    print(
+        f"model {s['model']}: tau {s['tau_s']:.3f} s (accel {_fmt(s['tau_accel_s'])}, decel "
+        f"{_fmt(s['tau_decel_s'])}), dead time {_fmt(s['dead_time_s'])} s; planner "
+        f"{model} tau {s['planner']['tau_s']:.3f} s -> {out / 'actuator.toml'}"
+    )
+
+
+def _fmt(value: float | None) -> str:
+    return "-" if value is None else f"{value:.3f}"
+
+
+def _add_bench(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser(
+        "bench",
+        help="accuracy, CI coverage, model choice, real data and speed of the identification",
+    )
+    p.add_argument("--out", type=Path, default=Path("bench-out"), help="output folder")
+    p.add_argument("--quick", action="store_true", help="small batches (a smoke run)")
+    p.set_defaults(func=_run_bench)
+
+
+def _run_bench(args: argparse.Namespace) -> int:
+    from sysid.bench import run_bench
+
+    return run_bench(args.out, quick=args.quick)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``amdrive-sysid`` argument parser."""
+    parser = argparse.ArgumentParser(
+        prog="amdrive-sysid",
+        description="Step-response identification of the actuator time constant tau.",
+    )
+    parser.add_argument("--debug", action="store_true", help="print tracebacks on errors")
+    sub = parser.add_subparsers(dest="command_name", metavar="COMMAND")
+    sub.required = True
+    _add_fit(sub)
+    _add_bench(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``amdrive-sysid`` console script."""
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args))
+    except KeyboardInterrupt:
+        print("error: interrupted", file=sys.stderr)
+        return 130
+    except Exception as exc:  # the top-level handler: never a bare traceback
+        if args.debug:
+            traceback.print_exc()
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT if isinstance(exc, ValueError | FileNotFoundError) else EXIT_FAILURE
+
+
+if __name__ == "__main__":
+    sys.exit(main())
