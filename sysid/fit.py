@@ -131,12 +131,17 @@ class ModelFit:
 
 @dataclass(frozen=True)
 class StepFit:
-    """The fits of one step window and the model its data supports (lowest AICc)."""
+    """The fits of one step window and the model its data supports (lowest AICc).
+
+    ``t_rel`` (seconds since the step) and ``y`` are the samples fitted: the settle window
+    before the step and the step's window.
+    """
 
     window: StepWindow
     models: dict[str, ModelFit]
     chosen: str | None
     t_rel: FloatArray = field(repr=False)
+    y: FloatArray = field(repr=False)
 
     def to_dict(self) -> dict[str, Any]:
         """The JSON form of one entry of ``fit.json``'s ``steps``."""
@@ -150,7 +155,7 @@ class StepFit:
             "command_to": w.command_to,
             "direction": w.direction,
             "speed_mps": w.speed_mps,
-            "n_samples": int(w.y.size),
+            "n_samples": int(self.y.size),
             "models": {k: m.to_dict() for k, m in self.models.items()},
             "chosen": self.chosen,
         }
@@ -277,12 +282,16 @@ def fit_step(window: StepWindow, config: FitConfig = FitConfig()) -> StepFit:
     StepFit
         Every model's fit and the model with the lowest AICc among the successful ones.
     """
-    t = window.t_s - window.t_step_s
-    y = window.y
+    # The samples of the settle window before the step are fitted too: they pin the level
+    # y0, so no model can buy a better fit with a start level the vehicle never had.
+    t_after = window.t_s - window.t_step_s
+    t_before = window.t_before_s - window.t_step_s
+    t = np.concatenate((t_before, t_after))
+    y = np.concatenate((window.y_before, window.y))
     du = window.step
-    y0 = float(np.mean(window.y_before[-5:])) if window.y_before.size else float(y[0])
-    gain0, tau_fo0, tau0, theta0 = _initial_guess(t, y, y0, du)
-    span = float(t[-1]) if t.size else 1.0
+    y0 = float(np.mean(window.y_before[-5:])) if window.y_before.size else float(window.y[0])
+    gain0, tau_fo0, tau0, theta0 = _initial_guess(t_after, window.y, y0, du)
+    span = float(t_after[-1]) if t_after.size else 1.0
     max_theta = max(min(config.max_dead_time_s, 0.5 * span), 1e-6)
     theta0 = min(theta0, 0.9 * max_theta)
     tau_hi = 100.0 * max(span, 1e-3)
@@ -314,7 +323,7 @@ def fit_step(window: StepWindow, config: FitConfig = FitConfig()) -> StepFit:
 
     ok = {k: m for k, m in fits.items() if m.success and np.isfinite(m.aicc)}
     chosen = min(ok, key=lambda k: ok[k].aicc) if ok else None
-    return StepFit(window, fits, chosen, t)
+    return StepFit(window, fits, chosen, t, y)
 
 
 def fit_steps(

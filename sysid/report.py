@@ -151,9 +151,16 @@ def step_png(fit: StepFit) -> bytes:
     fig, (ax, axr) = plt.subplots(
         2, 1, figsize=(7, 5), sharex=True, gridspec_kw={"height_ratios": [3, 1]}
     )
-    ax.plot(t, w.y, ".", ms=2, color="0.4", label="measured")
-    ax.step([t[0], t[-1]], [w.command_to, w.command_to], "k--", lw=1, label="command")
-    dense = np.linspace(0.0, float(t[-1]), 400)
+    ax.plot(t, fit.y, ".", ms=2, color="0.4", label="measured")
+    ax.step(
+        [t[0], 0.0, t[-1]],
+        [w.command_from, w.command_to, w.command_to],
+        "k--",
+        where="post",
+        lw=1,
+        label="command",
+    )
+    dense = np.linspace(float(t[0]), float(t[-1]), 400)
     for name in MODELS:
         m = fit.models[name]
         if not m.success:
@@ -167,7 +174,7 @@ def step_png(fit: StepFit) -> bytes:
             label=f"{name}: tau {m.tau_s:.3g} s, dead {m.dead_time_s:.3g} s, "
             f"fit {m.fit_pct:.1f} %{mark}",
         )
-        axr.plot(t, w.y - m.predict(t, w.step), ".", ms=1.5, color=_COLOURS[name])
+        axr.plot(t, fit.y - m.predict(t, w.step), ".", ms=1.5, color=_COLOURS[name])
     axr.axhline(0.0, color="k", lw=0.5)
     ax.set_ylabel("speed [m/s]")
     axr.set_ylabel("residual [m/s]")

@@ -47,9 +47,10 @@ class SegmentConfig:
 class StepWindow:
     """One command step and the response samples of its window.
 
-    ``t_s`` and ``y`` are the response samples in ``[t_step_s, t_end_s)``; ``y_before`` the
-    samples in the settle window before the step. ``usable`` is False with ``reason`` when
-    the window is rejected.
+    ``t_s`` and ``y`` are the response samples in ``[t_step_s, t_end_s)``; ``t_before_s`` and
+    ``y_before`` the samples in the settle window before the step (at most
+    ``settle_window_s``, and not before the previous command change). ``usable`` is False
+    with ``reason`` when the window is rejected.
     """
 
     index: int
@@ -60,6 +61,7 @@ class StepWindow:
     command_to: float
     t_s: FloatArray
     y: FloatArray
+    t_before_s: FloatArray
     y_before: FloatArray
     usable: bool
     reason: str | None = None
@@ -170,6 +172,7 @@ def find_steps(log: StepLog, config: SegmentConfig = SegmentConfig()) -> list[St
                 command_to=u_to,
                 t_s=t_win,
                 y=y_win,
+                t_before_s=tr[before_lo:lo],
                 y_before=y_before,
                 usable=reason is None,
                 reason=reason,
