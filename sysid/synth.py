@@ -1,0 +1,235 @@
+"""Synthetic step-response logs with a known truth, for the tests and the benchmark.
+
+The plant is linear and time-invariant, so its response to a piecewise-constant command is the
+exact superposition of delayed step responses; nothing is integrated numerically. The wheel
+speeds carry independent Gaussian noise, are quantized to the DBC resolution (0.01 km/h), their
+timestamps jitter, and frames are dropped at random — the defects of a real log.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from sysid.fit import unit_step_first_order, unit_step_second_order
+from sysid.readers import FloatArray, Signal, StepLog
+
+#: A DBC with the two messages sysid reads by default, laid out per the amdrive CAN contract
+#: (CONTRACT.md: COUNTER byte 6 low nibble, CHECKSUM byte 7); the benchmark's logs use it so
+#: they do not depend on the vehicle DBC. The same layout is ``tests/data/sysid_vehicle.dbc``.
+SYNTH_DBC = """VERSION ""
+
+NS_ :
+
+BS_:
+
+BU_: VEHICLE AMDRIVE
+
+BO_ 176 WHEEL_SPEEDS: 8 VEHICLE
+ SG_ WHEEL_SPEED_FL : 0|12@1+ (0.01,0) [0|40.95] "km/h" AMDRIVE
+ SG_ WHEEL_SPEED_FR : 12|12@1+ (0.01,0) [0|40.95] "km/h" AMDRIVE
+ SG_ WHEEL_SPEED_RL : 24|12@1+ (0.01,0) [0|40.95] "km/h" AMDRIVE
+ SG_ WHEEL_SPEED_RR : 36|12@1+ (0.01,0) [0|40.95] "km/h" AMDRIVE
+ SG_ COUNTER : 48|4@1+ (1,0) [0|15] "" AMDRIVE
+ SG_ CHECKSUM : 56|8@1+ (1,0) [0|255] "" AMDRIVE
+
+BO_ 273 AMD_CONTROL_STATUS: 8 AMDRIVE
+ SG_ SPEED_SETPOINT : 0|16@1+ (0.01,0) [0|655.35] "m/s" VEHICLE
+ SG_ ACCEL_SETPOINT : 16|16@1- (0.001,0) [-32.768|32.767] "m/s^2" VEHICLE
+ SG_ YAW_RATE_SETPOINT : 32|16@1- (0.01,0) [-327.68|327.67] "deg/s" VEHICLE
+ SG_ COUNTER : 48|4@1+ (1,0) [0|15] "" VEHICLE
+ SG_ CHECKSUM : 56|8@1+ (1,0) [0|255] "" VEHICLE
+"""
+
+
+@dataclass(frozen=True)
+class Plant:
+    """The true actuator: ``first-order``/``fopdt`` (tau, dead time) or ``second_order``.
+
+    ``tau_of_speed`` optionally makes tau depend on the speed the step goes to (the tau(v)
+    the paper fits); it overrides ``tau_s`` for each step.
+    """
+
+    tau_s: float = 0.5
+    dead_time_s: float = 0.0
+    gain: float = 1.0
+    wn_radps: float = 0.0
+    zeta: float = 0.0
+    tau_of_speed: Callable[[float], float] | None = None
+
+    @property
+    def second_order(self) -> bool:
+        """Whether the plant is the second-order one (``wn_radps`` set)."""
+        return self.wn_radps > 0
+
+
+@dataclass(frozen=True)
+class SynthLog:
+    """A synthetic log: command and four wheel speeds, and the truth of each step."""
+
+    cmd_t_s: FloatArray
+    cmd_mps: FloatArray
+    wheel_t_s: FloatArray
+    wheels_kmh: FloatArray  # (n, 4): FL, FR, RL, RR
+    step_times_s: FloatArray
+    step_tau_s: FloatArray
+
+    def step_log(self, source: str = "synthetic") -> StepLog:
+        """The log as the readers would return it (mean wheel speed in m/s)."""
+        return StepLog(
+            source,
+            Signal("command", self.cmd_t_s, self.cmd_mps, "m/s"),
+            Signal("response", self.wheel_t_s, self.wheels_kmh.mean(axis=1) / 3.6, "m/s"),
+        )
+
+
+def simulate(
+    levels_mps: Sequence[float],
+    hold_s: float | Sequence[float],
+    plant: Plant,
+    *,
+    seed: int = 0,
+    wheel_dt_s: float = 0.01,
+    cmd_dt_s: float = 0.02,
+    noise_mps: float = 0.05,
+    quant_kmh: float = 0.01,
+    jitter_s: float = 0.002,
+    drop_prob: float = 0.02,
+    lead_s: float = 2.0,
+) -> SynthLog:
+    """Simulate a command that holds ``levels_mps[0]`` for ``lead_s``, then steps through the rest.
+
+    Parameters
+    ----------
+    levels_mps
+        Command levels; the first is the initial (settled) speed.
+    hold_s
+        How long each later level is held (one value or one per step).
+    plant
+        The truth.
+    seed
+        Seed of the noise, jitter and drops.
+    wheel_dt_s, cmd_dt_s
+        Frame periods of the wheel speeds and the command.
+    noise_mps
+        Standard deviation of each wheel's noise.
+    quant_kmh
+        Wheel speed resolution.
+    jitter_s
+        Timestamps are off by up to this much (uniform), keeping their order.
+    drop_prob
+        Probability of losing each frame.
+    lead_s
+        Time at the first level before the first step.
+    """
+    rng = np.random.default_rng(seed)
+    levels = np.asarray(levels_mps, float)
+    holds = np.broadcast_to(np.asarray(hold_s, float), (levels.size - 1,))
+    step_times = lead_s + np.concatenate(([0.0], np.cumsum(holds)[:-1]))
+    t_end = lead_s + float(np.sum(holds))
+    steps_du = np.diff(levels)
+    taus = np.array(
+        [
+            plant.tau_of_speed(float(v)) if plant.tau_of_speed is not None else plant.tau_s
+            for v in levels[1:]
+        ]
+    )
+
+    def stamps(period: float) -> FloatArray:
+        t = np.arange(0.0, t_end, period)
+        keep = rng.random(t.size) >= drop_prob
+        keep[0] = True
+        t = t[keep]
+        return t + rng.uniform(-jitter_s, jitter_s, t.size) if jitter_s > 0 else t
+
+    t_cmd_true = np.arange(0.0, t_end, cmd_dt_s)
+    # The command changes on its own frame grid: a step takes effect at the first command
+    # frame at or after its nominal time, which is the time the truth is simulated from.
+    k_first = np.searchsorted(t_cmd_true, step_times - 1e-12)
+    # The logged command stamp is 1 ms after its grid time; the plant reacts from the stamp.
+    step_times = t_cmd_true[np.minimum(k_first, t_cmd_true.size - 1)] + 0.001
+    keep_c = rng.random(t_cmd_true.size) >= drop_prob
+    keep_c[np.minimum(k_first, t_cmd_true.size - 1)] = True  # the step frames themselves
+    keep_c[0] = True
+    cmd_idx = np.flatnonzero(keep_c)
+    cmd_t = t_cmd_true[cmd_idx] + 0.001
+    level_idx = np.searchsorted(step_times, cmd_t, side="right")
+    cmd_v = np.round(levels[level_idx] / 0.01) * 0.01
+
+    def truth(t: FloatArray) -> FloatArray:
+        y = np.full(t.shape, plant.gain * levels[0])
+        for t_k, du, tau in zip(step_times, steps_du, taus, strict=True):
+            tt = t - t_k - plant.dead_time_s
+            if plant.second_order:
+                y += plant.gain * du * unit_step_second_order(tt, plant.wn_radps, plant.zeta)
+            else:
+                y += plant.gain * du * unit_step_first_order(tt, tau)
+        return y
+
+    wheel_true_t = stamps(wheel_dt_s) + 0.005
+    wheel_true_t = wheel_true_t[wheel_true_t > 0]
+    # Jitter shifts the stamp, not the physics: the truth is at the nominal sample instant.
+    nominal = np.round((wheel_true_t - 0.005) / wheel_dt_s) * wheel_dt_s + 0.005
+    v = truth(nominal)
+    wheels = v[:, None] + rng.normal(0.0, noise_mps, (v.size, 4))
+    kmh = np.clip(wheels * 3.6, 0.0, None)
+    if quant_kmh > 0:
+        kmh = np.round(kmh / quant_kmh) * quant_kmh
+    order = np.argsort(wheel_true_t, kind="stable")
+    return SynthLog(
+        cmd_t,
+        cmd_v,
+        wheel_true_t[order],
+        kmh[order],
+        step_times,
+        taus,
+    )
+
+
+def write_can_log(
+    path: str | os.PathLike[str], log: SynthLog, dbc_path: str | os.PathLike[str]
+) -> int:
+    """Write ``log`` as CAN frames (format by suffix, python-can's writers); frame count."""
+    import can
+    import cantools
+
+    db: Any = cantools.database.load_file(str(dbc_path))
+    wheels = db.get_message_by_name("WHEEL_SPEEDS")
+    status = db.get_message_by_name("AMD_CONTROL_STATUS")
+    frames: list[tuple[float, int, bytes]] = []
+    for i, (t, row) in enumerate(zip(log.wheel_t_s, log.wheels_kmh, strict=True)):
+        data = wheels.encode(
+            {
+                "WHEEL_SPEED_FL": min(row[0], 40.95),
+                "WHEEL_SPEED_FR": min(row[1], 40.95),
+                "WHEEL_SPEED_RL": min(row[2], 40.95),
+                "WHEEL_SPEED_RR": min(row[3], 40.95),
+                "COUNTER": i % 16,
+                "CHECKSUM": 0,
+            }
+        )
+        frames.append((float(t), wheels.frame_id, data))
+    for i, (t, v) in enumerate(zip(log.cmd_t_s, log.cmd_mps, strict=True)):
+        data = status.encode(
+            {
+                "SPEED_SETPOINT": float(v),
+                "ACCEL_SETPOINT": 0.0,
+                "YAW_RATE_SETPOINT": 0.0,
+                "COUNTER": i % 16,
+                "CHECKSUM": 0,
+            }
+        )
+        frames.append((float(t), status.frame_id, data))
+    frames.sort(key=lambda f: f[0])
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    with can.Logger(str(path)) as writer:
+        for t, frame_id, data in frames:
+            writer.on_message_received(
+                can.Message(timestamp=t, arbitration_id=frame_id, is_extended_id=False, data=data)
+            )
+    return len(frames)
