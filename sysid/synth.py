@@ -8,6 +8,7 @@ timestamps jitter, and frames are dropped at random — the defects of a real lo
 
 from __future__ import annotations
 
+import itertools
 import os
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -51,8 +52,8 @@ BO_ 273 AMD_CONTROL_STATUS: 8 AMDRIVE
 class Plant:
     """The true actuator: ``first-order``/``fopdt`` (tau, dead time) or ``second_order``.
 
-    ``tau_of_speed`` optionally makes tau depend on the speed the step goes to (the tau(v)
-    the paper fits); it overrides ``tau_s`` for each step.
+    ``tau_of_step(from_mps, to_mps)`` optionally gives each step its own tau (e.g. the tau(v)
+    the paper fits, or different acceleration and deceleration); it overrides ``tau_s``.
     """
 
     tau_s: float = 0.5
@@ -60,7 +61,7 @@ class Plant:
     gain: float = 1.0
     wn_radps: float = 0.0
     zeta: float = 0.0
-    tau_of_speed: Callable[[float], float] | None = None
+    tau_of_step: Callable[[float, float], float] | None = None
 
     @property
     def second_order(self) -> bool:
@@ -135,8 +136,8 @@ def simulate(
     steps_du = np.diff(levels)
     taus = np.array(
         [
-            plant.tau_of_speed(float(v)) if plant.tau_of_speed is not None else plant.tau_s
-            for v in levels[1:]
+            plant.tau_of_step(float(a), float(b)) if plant.tau_of_step is not None else plant.tau_s
+            for a, b in itertools.pairwise(levels)
         ]
     )
 

@@ -99,8 +99,8 @@ def test_first_order_truth_is_not_called_second_order() -> None:
 
 
 def test_summary_separates_accel_and_decel() -> None:
-    # tau depends on the target speed: steps up (to 8, 9 m/s) are slower than steps down.
-    plant = Plant(tau_of_speed=lambda v: 0.3 + 0.1 * v)
+    # steps up are slower than steps down
+    plant = Plant(tau_of_step=lambda a, b: 1.15 if b > a else 0.5)
     log = simulate([2.0, 8.0, 2.0, 9.0, 2.0], 6.0, plant, seed=5)
     fits = identify([log.step_log()]).fits
     summary = summarise(fits)
