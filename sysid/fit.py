@@ -51,13 +51,12 @@ def unit_step_first_order(t: FloatArray, tau_s: float) -> FloatArray:
     return -np.expm1(-tp / tau_s)
 
 
-def unit_step_second_order(t: FloatArray, wn_radps: float, zeta: float) -> FloatArray:
-    """Unit step response of wn^2 / (s^2 + 2 zeta wn s + wn^2), any zeta > 0; 0 for t < 0.
+def _second_order_terms(x: FloatArray, zeta: float) -> tuple[FloatArray, FloatArray]:
+    """``exp(-zeta x) cosh(r x)`` and ``exp(-zeta x) sinh(r x) / r``, r = sqrt(zeta^2 - 1).
 
-    Written with the (complex) root r = sqrt(zeta^2 - 1) so one formula covers under-,
-    critically and overdamped cases; exponents are kept non-positive so nothing overflows.
+    With the complex root one formula covers under-, critically and overdamped cases; the
+    exponents are kept non-positive so nothing overflows.
     """
-    x = wn_radps * np.maximum(t, 0.0)
     r = np.sqrt(complex(zeta * zeta - 1.0))
     e1 = np.exp(x * (-zeta + r))
     e2 = np.exp(x * (-zeta - r))
@@ -65,7 +64,13 @@ def unit_step_second_order(t: FloatArray, wn_radps: float, zeta: float) -> Float
         sinh_over_r = np.exp(-zeta * x) * x  # the limit of (e1 - e2) / (2 r) at r -> 0
     else:
         sinh_over_r = (e1 - e2) / (2.0 * r)
-    return np.real(1.0 - 0.5 * (e1 + e2) - zeta * sinh_over_r)
+    return np.real(0.5 * (e1 + e2)), np.real(sinh_over_r)
+
+
+def unit_step_second_order(t: FloatArray, wn_radps: float, zeta: float) -> FloatArray:
+    """Unit step response of wn^2 / (s^2 + 2 zeta wn s + wn^2), any zeta > 0; 0 for t < 0."""
+    cosh_t, sinh_t = _second_order_terms(wn_radps * np.maximum(t, 0.0), zeta)
+    return 1.0 - cosh_t - zeta * sinh_t
 
 
 def model_response(
@@ -81,6 +86,38 @@ def model_response(
     if name == "second_order":
         y0, k, wn, zeta, theta = p
         return y0 + k * du * unit_step_second_order(t - theta, wn, zeta)
+    raise KeyError(name)
+
+
+def model_jacobian(
+    name: str, p: Sequence[float] | FloatArray, t: FloatArray, du: float
+) -> FloatArray:
+    """Jacobian of :func:`model_response` with respect to ``p`` (analytic but for zeta)."""
+    jac = np.empty((t.size, len(p)))
+    jac[:, 0] = 1.0
+    if name in ("first_order", "fopdt"):
+        k, tau = p[1], p[2]
+        tt = np.maximum(t - (p[3] if name == "fopdt" else 0.0), 0.0)
+        decay = np.exp(-tt / tau)
+        jac[:, 1] = du * (1.0 - decay)
+        jac[:, 2] = -k * du * decay * tt / tau**2
+        if name == "fopdt":
+            jac[:, 3] = np.where(t > p[3], -k * du * decay / tau, 0.0)
+        return jac
+    if name == "second_order":
+        k, wn, zeta, theta = p[1:]
+        tt = np.maximum(t - theta, 0.0)
+        x = wn * tt
+        cosh_t, sinh_t = _second_order_terms(x, zeta)
+        # s(t) = g(wn t): ds/dwn = t g'(wn t), ds/dtheta = -wn g'(wn t), g'(x) = sinh_t
+        jac[:, 1] = du * (1.0 - cosh_t - zeta * sinh_t)
+        jac[:, 2] = k * du * tt * sinh_t
+        h = 1e-6 * max(1.0, zeta)
+        up = unit_step_second_order(tt, wn, zeta + h)
+        down = unit_step_second_order(tt, wn, zeta - h)
+        jac[:, 3] = k * du * (up - down) / (2 * h)
+        jac[:, 4] = np.where(t > theta, -k * du * wn * sinh_t, 0.0)
+        return jac
     raise KeyError(name)
 
 
@@ -199,13 +236,22 @@ def _fit_one(
     def residuals(p: FloatArray) -> FloatArray:
         return model_response(name, p, t, du) - y
 
+    def jacobian(p: FloatArray) -> FloatArray:
+        return model_jacobian(name, p, t, du)
+
     best = None
     lo, hi = np.asarray(lower), np.asarray(upper)
     for x0 in starts:
         margin = np.where(np.isfinite(hi - lo), 1e-9 * (hi - lo), 0.0)
         x0c = np.clip(np.asarray(x0, float), lo + margin, hi - margin)
         res = optimize.least_squares(
-            residuals, x0c, bounds=(lo, hi), x_scale="jac", method="trf", max_nfev=400
+            residuals,
+            x0c,
+            jac=jacobian,
+            bounds=(lo, hi),
+            x_scale="jac",
+            method="trf",
+            max_nfev=400,
         )
         if best is None or res.cost < best.cost:
             best = res

@@ -109,3 +109,24 @@ def test_summary_separates_accel_and_decel() -> None:
     assert summary["planner"]["tau_accel_s"] == pytest.approx(1.15, rel=0.05)
     assert summary["planner"]["tau_decel_s"] == pytest.approx(0.5, rel=0.05)
     assert summary["tau_accel_s"] > summary["tau_decel_s"]
+
+
+@pytest.mark.parametrize(
+    ("name", "params"),
+    [
+        ("first_order", [1.0, 0.9, 0.4]),
+        ("fopdt", [1.0, 0.9, 0.4, 0.13]),
+        ("second_order", [1.0, 0.9, 5.0, 0.5, 0.13]),
+        ("second_order", [1.0, 0.9, 5.0, 1.0, 0.13]),
+        ("second_order", [1.0, 0.9, 5.0, 2.5, 0.13]),
+    ],
+)
+def test_analytic_jacobian_matches_finite_differences(name: str, params: list[float]) -> None:
+    from scipy.optimize._numdiff import approx_derivative
+
+    from sysid.fit import model_jacobian, model_response
+
+    t = np.linspace(-0.5, 3.0, 351) + 0.0037  # keep samples off the kink at the dead time
+    p = np.asarray(params)
+    numeric = approx_derivative(lambda q: model_response(name, q, t, 2.0), p, method="3-point")
+    np.testing.assert_allclose(model_jacobian(name, p, t, 2.0), numeric, rtol=1e-5, atol=1e-6)
