@@ -184,8 +184,9 @@ def step_png(fit: StepFit) -> bytes:
         f"{w.command_from:.3g} -> {w.command_to:.3g} m/s ({w.direction})",
         fontsize=9,
     )
-    ax.legend(fontsize=7, loc="best")
-    fig.tight_layout()
+    ax.legend(fontsize=7, loc="lower right" if w.step > 0 else "upper right")
+    # fixed margins: tight_layout's text measuring costs more than drawing the figure
+    fig.subplots_adjust(left=0.11, right=0.98, top=0.94, bottom=0.1, hspace=0.08)
     return _png(fig)
 
 
@@ -223,7 +224,7 @@ def tau_v_png(tau_v: TauVFit, summary: Mapping[str, Any]) -> bytes:
     ax.set_ylabel("tau [s]")
     ax.set_title(tau_v.reason or "tau against speed", fontsize=8)
     ax.legend(fontsize=7)
-    fig.tight_layout()
+    fig.subplots_adjust(left=0.12, right=0.97, top=0.92, bottom=0.12)
     return _png(fig)
 
 
