@@ -202,13 +202,14 @@ def _add_bench(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     )
     p.add_argument("--out", type=Path, default=Path("bench-out"), help="output folder")
     p.add_argument("--quick", action="store_true", help="small batches (a smoke run)")
+    p.add_argument("--data", type=Path, help="shared data folder (default ../shared/data)")
     p.set_defaults(func=_run_bench)
 
 
 def _run_bench(args: argparse.Namespace) -> int:
     from sysid.bench import run_bench
 
-    return run_bench(args.out, quick=args.quick)
+    return run_bench(args.out, quick=args.quick, data_dir=args.data)
 
 
 def build_parser() -> argparse.ArgumentParser:
