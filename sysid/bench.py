@@ -215,7 +215,7 @@ def bench_speed(hours: float, seed: int = 3) -> dict[str, Any]:
         ident = identify(logs)
         t_fit = time.perf_counter() - t0
         t0 = time.perf_counter()
-        files = {f"step_{k:03d}.png": step_png(f) for k, f in enumerate(ident.fits[:50])}
+        files = {f"step_{k:03d}.png": step_png(f) for k, f in enumerate(ident.fits[:20])}
         files["tau_v.png"] = tau_v_png(ident.tau_v, ident.summary)
         files["actuator.toml"] = actuator_toml(ident.summary, ident.tau_v)[0]
         files["fit.json"] = fit_json(
@@ -240,7 +240,7 @@ def bench_speed(hours: float, seed: int = 3) -> dict[str, Any]:
         "read_decode_s": t_read,
         "segment_fit_s": t_fit,
         "render_write_s": t_out,
-        "figures": 50 if len(ident.fits) >= 50 else len(ident.fits),
+        "figures": min(20, len(ident.fits)),
         "fit_total_s": total,
         "target_s": 30.0,
         "tau_v_better_than_constant": ident.tau_v.better_than_constant,

@@ -90,7 +90,7 @@ def _add_fit(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         help="model written to actuator.toml (auto: tau-v only when it cross-validates better)",
     )
     out.add_argument(
-        "--max-plots", type=int, default=50, help="step figures written at most (0: none)"
+        "--max-plots", type=int, default=20, help="step figures written at most (0: none)"
     )
     p.add_argument(
         "--skip-bad-lines", action="store_true", help="warn about unreadable lines, not fail"
@@ -141,7 +141,25 @@ def _run_fit(args: argparse.Namespace) -> int:
         max_gap_s=args.max_gap,
         settle_tol=args.settle_tol,
     )
-    ident = identify(logs, segment, FitConfig(max_dead_time_s=args.max_dead_time))
+    bar = None
+    if not args.quiet:
+        from tqdm import tqdm
+
+        bar = tqdm(desc="fitting steps", unit=" steps", disable=None, leave=False)
+
+    def progress(done: int, total: int) -> None:
+        if bar is not None:
+            bar.total = total
+            bar.n = done
+            bar.refresh()
+
+    try:
+        ident = identify(
+            logs, segment, FitConfig(max_dead_time_s=args.max_dead_time), progress=progress
+        )
+    finally:
+        if bar is not None:
+            bar.close()
     warnings = list(ident.warnings)
     files: dict[str, bytes] = {}
     toml, model = actuator_toml(

@@ -40,9 +40,42 @@ PARAMS: dict[str, tuple[str, ...]] = {
 
 @dataclass(frozen=True)
 class FitConfig:
-    """Bounds of the fits: the longest dead time considered, in seconds."""
+    """Bounds of the fits and the quality a step's fit needs to count.
+
+    Attributes
+    ----------
+    max_dead_time_s
+        Longest dead time considered.
+    min_fit_pct
+        A step whose best model fits worse than this (NRMSE fit %) is left out: the vehicle
+        did not follow the command (an override, a brake, a limit) or the log is broken.
+    gain_range
+        A step whose first-order gain is outside this range did not respond to the command.
+    """
 
     max_dead_time_s: float = 1.0
+    min_fit_pct: float = 50.0
+    gain_range: tuple[float, float] = (0.2, 5.0)
+
+
+def quality_problem(fit: StepFit, config: FitConfig) -> str | None:
+    """Why a step fit should not count, or ``None`` when it is fine."""
+    if fit.chosen is None:
+        return "no model converged"
+    gain = fit.models["first_order"].gain
+    lo, hi = config.gain_range
+    if not lo <= gain <= hi:
+        return f"no proper response (gain {gain:.3g} outside {lo:g}..{hi:g})"
+    best = fit.models[fit.chosen]
+    if not best.fit_pct >= config.min_fit_pct:
+        return f"poor fit ({best.fit_pct:.0f} % < {config.min_fit_pct:.0f} % NRMSE fit)"
+    span = float(fit.window.t_end_s - fit.window.t_step_s)
+    if fit.models["first_order"].tau_s > span:
+        return (
+            f"window shorter than tau ({span:.3g} s < {fit.models['first_order'].tau_s:.3g} s): "
+            "hold the steps longer"
+        )
+    return None
 
 
 def unit_step_first_order(t: FloatArray, tau_s: float) -> FloatArray:
@@ -54,17 +87,22 @@ def unit_step_first_order(t: FloatArray, tau_s: float) -> FloatArray:
 def _second_order_terms(x: FloatArray, zeta: float) -> tuple[FloatArray, FloatArray]:
     """``exp(-zeta x) cosh(r x)`` and ``exp(-zeta x) sinh(r x) / r``, r = sqrt(zeta^2 - 1).
 
-    With the complex root one formula covers under-, critically and overdamped cases; the
-    exponents are kept non-positive so nothing overflows.
+    For zeta < 1 these are the cos/sin of the damped oscillation, for zeta > 1 sums of two
+    decaying exponentials (kept non-positive so nothing overflows), at zeta = 1 the limit.
+    Real arithmetic in each branch: complex exponentials cost twice as much.
     """
-    r = np.sqrt(complex(zeta * zeta - 1.0))
+    d = zeta * zeta - 1.0
+    if abs(d) < 1e-10:
+        decay = np.exp(-zeta * x)
+        return decay, decay * x
+    if d < 0:
+        wd = math.sqrt(-d)
+        decay = np.exp(-zeta * x)
+        return decay * np.cos(wd * x), decay * np.sin(wd * x) / wd
+    r = math.sqrt(d)
     e1 = np.exp(x * (-zeta + r))
     e2 = np.exp(x * (-zeta - r))
-    if abs(r) < 1e-6:
-        sinh_over_r = np.exp(-zeta * x) * x  # the limit of (e1 - e2) / (2 r) at r -> 0
-    else:
-        sinh_over_r = (e1 - e2) / (2.0 * r)
-    return np.real(0.5 * (e1 + e2)), np.real(sinh_over_r)
+    return 0.5 * (e1 + e2), (e1 - e2) / (2.0 * r)
 
 
 def unit_step_second_order(t: FloatArray, wn_radps: float, zeta: float) -> FloatArray:
@@ -251,6 +289,11 @@ def _fit_one(
             bounds=(lo, hi),
             x_scale="jac",
             method="trf",
+            # stop at 1e-7 relative change of the cost and the step: the parameters are then
+            # well inside a tenth of their standard error, and the AICc is exact to < 0.01
+            ftol=1e-7,
+            xtol=1e-7,
+            gtol=1e-7,
             max_nfev=400,
         )
         if best is None or res.cost < best.cost:
@@ -362,7 +405,8 @@ def fit_step(window: StepWindow, config: FitConfig = FitConfig()) -> StepFit:
     upper = [inf, inf, 1e4, 20.0, max_theta]
     starts = [
         [xf[0], xf[1], 2 * zeta / tau_f, zeta, th]
-        for zeta, th in ((0.7, theta_f), (1.0, 0.5 * theta_f), (2.0, 0.5 * theta_f))
+        # one start in the underdamped basin, one overdamped near the FOPDT solution
+        for zeta, th in ((0.7, theta_f), (2.0, 0.5 * theta_f))
     ]
     res, _ = _fit_one("second_order", t, y, du, starts=starts, lower=lower, upper=upper)
     fits["second_order"] = _summarise_fit("second_order", res, y, lower=lower, upper=upper)

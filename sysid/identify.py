@@ -4,12 +4,12 @@ from __future__ import annotations
 
 from collections import Counter
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
 from sysid.errors import NoUsableStepsError
-from sysid.fit import FitConfig, StepFit, fit_steps, summarise
+from sysid.fit import FitConfig, StepFit, fit_steps, quality_problem, summarise
 from sysid.readers import (
     DEFAULT_COMMAND,
     DEFAULT_RESPONSE,
@@ -80,9 +80,8 @@ class Identification:
 
     @property
     def rejected(self) -> tuple[StepWindow, ...]:
-        """Windows rejected by segmentation, and usable windows no model could fit."""
-        fitted = {(f.window.source, f.window.index) for f in self.fits}
-        return tuple(w for w in self.windows if (w.source, w.index) not in fitted)
+        """Windows rejected by segmentation or by the quality gate of their fit."""
+        return tuple(w for w in self.windows if not w.usable)
 
 
 def _reason_kind(reason: str | None) -> str:
@@ -116,18 +115,21 @@ def identify(
             + (", ..." if len(flat) > 8 else "")
         )
     usable = [w for w in windows if w.usable]
-    fits = [
-        f
-        for f in fit_steps(
-            usable,
-            fit,
-            progress=None if progress is None else (lambda i: progress(i, len(usable))),
-        )
-        if f.chosen is not None
-    ]
-    failed = len(usable) - len(fits)
-    if failed:
-        warnings.append(f"{failed} step(s) where no model converged were left out")
+    all_fits = fit_steps(
+        usable,
+        fit,
+        progress=None if progress is None else (lambda i: progress(i, len(usable))),
+    )
+    # A fitted step that fails the quality gate becomes a rejected window with its reason.
+    fits = []
+    by_key = {(w.source, w.index): k for k, w in enumerate(windows)}
+    for f in all_fits:
+        problem = quality_problem(f, fit)
+        if problem is None:
+            fits.append(f)
+        else:
+            k = by_key[(f.window.source, f.window.index)]
+            windows[k] = replace(windows[k], usable=False, reason=problem)
     kinds = Counter(_reason_kind(w.reason) for w in windows if not w.usable)
     rejected_text = ", ".join(f"{n} {k}" for k, n in kinds.most_common())
     if not fits:
@@ -144,9 +146,7 @@ def identify(
         )
         raise NoUsableStepsError(
             f"no usable step in {len(logs)} input(s): {len(windows)} window(s), "
-            f"rejected: {rejected_text or 'none'}"
-            + (f", {failed} not fitted" if failed else "")
-            + detail
+            f"rejected: {rejected_text or 'none'}" + detail
         )
     if kinds:
         warnings.append(

@@ -310,6 +310,7 @@ def read_can_log(
 
     wanted = {cmd_msg.frame_id: cmd_msg, resp_msg.frame_id: resp_msg}
     resp_names = [r.signal for r in resp_refs]
+    n_resp = len(resp_names)
     cmd_t: list[float] = []
     cmd_v: list[float] = []
     resp_t: list[float] = []
@@ -345,7 +346,7 @@ def read_can_log(
                 cmd_v.append(float(decoded[cmd_ref.signal]))
             if message is resp_msg:
                 resp_t.append(frame.timestamp)
-                resp_v.append(float(np.mean([float(decoded[n]) for n in resp_names])))
+                resp_v.append(sum(float(decoded[n]) for n in resp_names) / n_resp)
     finally:
         if bar is not None:
             bar.close()

@@ -25,6 +25,7 @@ from sysid.steps import StepWindow
 from sysid.tau_v import TauVFit
 
 ActuatorChoice = Literal["auto", "first-order", "tau-v"]
+PLOT_POINTS = 600
 _COLOURS = {"first_order": "tab:blue", "fopdt": "tab:orange", "second_order": "tab:green"}
 
 
@@ -147,11 +148,14 @@ def step_png(fit: StepFit) -> bytes:
     import matplotlib.pyplot as plt
 
     w = fit.window
-    t = fit.t_rel
+    # At most PLOT_POINTS samples are drawn (evenly picked); the fit used every sample.
+    pick = np.unique(np.linspace(0, fit.t_rel.size - 1, PLOT_POINTS).astype(int))
+    t = fit.t_rel[pick]
+    y = fit.y[pick]
     fig, (ax, axr) = plt.subplots(
         2, 1, figsize=(7, 5), sharex=True, gridspec_kw={"height_ratios": [3, 1]}
     )
-    ax.plot(t, fit.y, ".", ms=2, color="0.4", label="measured")
+    ax.plot(t, y, ".", ms=2, color="0.4", label="measured")
     ax.step(
         [t[0], 0.0, t[-1]],
         [w.command_from, w.command_to, w.command_to],
@@ -174,7 +178,7 @@ def step_png(fit: StepFit) -> bytes:
             label=f"{name}: tau {m.tau_s:.3g} s, dead {m.dead_time_s:.3g} s, "
             f"fit {m.fit_pct:.1f} %{mark}",
         )
-        axr.plot(t, fit.y - m.predict(t, w.step), ".", ms=1.5, color=_COLOURS[name])
+        axr.plot(t, y - m.predict(t, w.step), ".", ms=1.5, color=_COLOURS[name])
     axr.axhline(0.0, color="k", lw=0.5)
     ax.set_ylabel("speed [m/s]")
     axr.set_ylabel("residual [m/s]")

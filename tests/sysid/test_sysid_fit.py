@@ -130,3 +130,22 @@ def test_analytic_jacobian_matches_finite_differences(name: str, params: list[fl
     p = np.asarray(params)
     numeric = approx_derivative(lambda q: model_response(name, q, t, 2.0), p, method="3-point")
     np.testing.assert_allclose(model_jacobian(name, p, t, 2.0), numeric, rtol=1e-5, atol=1e-6)
+
+
+def test_steps_the_vehicle_did_not_follow_are_rejected_with_the_reason() -> None:
+    t = np.arange(0.0, 30.0, 0.01)
+    u = np.select([t < 5, t < 15, t < 25], [2.0, 6.0, 2.0], 6.0)
+    rng = np.random.default_rng(0)
+    # follows the first step, ignores the second (an override), the third is noise
+    y = np.full(t.shape, 2.0)
+    y += 4.0 * (1 - np.exp(-np.clip(t - 5.0, 0.0, None) / 0.5)) * (t < 15)
+    y += 4.0 * (t >= 15) * (t < 25)
+    y[t >= 25] = 2.0 + rng.normal(0.0, 1.0, int(np.sum(t >= 25)))
+    y[(t >= 15) & (t < 25)] += rng.normal(0.0, 0.02, int(np.sum((t >= 15) & (t < 25))))
+    log = StepLog("override", Signal("u", t, u), Signal("y", t, y))
+    ident = identify([log])
+    assert len(ident.fits) == 1
+    reasons = [w.reason or "" for w in ident.rejected]
+    assert reasons[0].startswith("no proper response (gain")
+    assert reasons[1].startswith("poor fit") or reasons[1].startswith("no proper response")
+    assert any("2 of 3 step window(s) rejected" in w for w in ident.warnings)
