@@ -507,9 +507,12 @@ def read_table(
     arr = np.asarray(values, dtype=float)
     if spec.time_unit not in TIME_UNITS_TO_S:
         raise SignalError(f"time unit {spec.time_unit!r} not one of {', '.join(TIME_UNITS_TO_S)}")
+    # Units given on the command line must be known: a typo would silently scale tau's gain.
     cmd_factor, cmd_warn = unit_factor(spec.command_unit, "command")
     resp_factor, resp_warn = unit_factor(spec.response_unit, "response")
-    warnings += [w for w in (cmd_warn, resp_warn) if w]
+    for problem in (cmd_warn, resp_warn):
+        if problem:
+            raise SignalError(problem.replace("; values used as they are", ""))
     t_s = arr[:, 0] * TIME_UNITS_TO_S[spec.time_unit]
     check_increasing(t_s, "time column", str(path))
     label = lambda c: names[c] if names else f"column {c}"  # noqa: E731

@@ -21,3 +21,12 @@ def shared_data_dir() -> Path:
 @pytest.fixture
 def dbc_path() -> Path:
     return FIXTURE_DBC
+
+
+@pytest.fixture
+def f1tenth_runs() -> list[Path]:
+    """The f1tenth measurement folders in run order; skips when the data is absent."""
+    folder = shared_data_dir() / "f1tenth-steps"
+    if not folder.is_dir():
+        pytest.skip(f"real data not found at {folder} (set AMDRIVE_SHARED_DATA to shared/data)")
+    return sorted(folder.glob("measurement_*"), key=lambda p: int(p.name.split("_")[-1]))

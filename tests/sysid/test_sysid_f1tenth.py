@@ -13,7 +13,6 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 from sysid.identify import identify
 from sysid.readers import read_shared_layout
@@ -22,20 +21,9 @@ MIN_FIT_PCT = 75.0
 MIN_MEDIAN_FIT_PCT = 90.0
 
 
-def _runs() -> list[Path]:
-    import os
-
-    env = os.environ.get("AMDRIVE_SHARED_DATA")
-    data = Path(env) if env else Path(__file__).resolve().parents[3] / "shared" / "data"
-    folder = data / "f1tenth-steps"
-    if not folder.is_dir():
-        pytest.skip(f"real data not found at {folder} (set AMDRIVE_SHARED_DATA to shared/data)")
-    return sorted(folder.glob("measurement_*"), key=lambda p: int(p.name.split("_")[-1]))
-
-
-def test_every_usable_f1tenth_run_fits_above_the_bound() -> None:
+def test_every_usable_f1tenth_run_fits_above_the_bound(f1tenth_runs: list[Path]) -> None:
     fits_pct = []
-    for run in _runs():
+    for run in f1tenth_runs:
         log = read_shared_layout(run)
         if np.ptp(log.command.value) == 0:
             continue  # constant command: no step in this run

@@ -137,6 +137,8 @@ def test_table_errors(tmp_path: Path) -> None:
     assert read_table(path, skip_bad_lines=True).command.t_s.size == 2
     with pytest.raises(SignalError, match=r"no response column 'v' \(columns: t, u, y\)"):
         read_table(path, TableSpec(response_cols=("v",)), skip_bad_lines=True)
+    with pytest.raises(SignalError, match="unit 'km/hr' is not a known speed unit"):
+        read_table(path, TableSpec(command_unit="km/hr"), skip_bad_lines=True)
     path.write_text("0,0,0\n1,0,0\n1,1,1\n")
     with pytest.raises(TimestampError, match="duplicated"):
         read_table(path)
