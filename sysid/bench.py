@@ -6,6 +6,7 @@ Four parts, printed and written to ``DIR/sysid.json``:
    log-uniform, dead time 0-0.3 s, 0.05 m/s noise on each wheel, 0.01 km/h quantization,
    +-2 ms timestamp jitter, 2 % dropped frames): median |tau error| (target <= 3 %) and how
    often the 95 % interval covers the truth (target >= 90 %), from the FOPDT fit.
+   ``accuracy_noisy`` repeats it with six times the noise and steps down to 0.3 m/s.
 2. ``second_order``: second-order truth (zeta 0.4-1.2): how often the AICc choice says so.
 3. ``real``: the f1tenth runs of ``shared/data/f1tenth-steps``: tau, dead time and fit % per
    run and their spread.
@@ -54,7 +55,9 @@ def _stats(values: list[float]) -> dict[str, float]:
     }
 
 
-def bench_accuracy(trials: int, seed: int = 2026) -> dict[str, Any]:
+def bench_accuracy(
+    trials: int, seed: int = 2026, *, noise_mps: float = 0.05, min_step_mps: float = 1.0
+) -> dict[str, Any]:
     """First-order-plus-dead-time truth: tau error and 95 % interval coverage per step."""
     rng = np.random.default_rng(seed)
     rel_err: list[float] = []
@@ -69,9 +72,10 @@ def bench_accuracy(trials: int, seed: int = 2026) -> dict[str, Any]:
         levels = [float(rng.uniform(1.0, 10.0))]
         while len(levels) < 5:
             nxt = float(rng.uniform(1.0, 10.0))
-            if abs(nxt - levels[-1]) >= 1.0:
+            if abs(nxt - levels[-1]) >= min_step_mps:
                 levels.append(nxt)
-        log = simulate(levels, 8 * tau + 2, Plant(tau_s=tau, dead_time_s=dead), seed=trial)
+        plant = Plant(tau_s=tau, dead_time_s=dead)
+        log = simulate(levels, 8 * tau + 2, plant, seed=trial, noise_mps=noise_mps)
         ident = identify([log.step_log(f"trial {trial}")])
         rejected += len(ident.rejected)
         for f in ident.fits:
@@ -85,8 +89,9 @@ def bench_accuracy(trials: int, seed: int = 2026) -> dict[str, Any]:
     elapsed = time.perf_counter() - t0
     err = np.asarray(rel_err)
     return {
-        "truth": "fopdt, tau 0.2-3 s log-uniform, dead time 0-0.3 s, noise 0.05 m/s per wheel, "
-        "0.01 km/h quantization, +-2 ms jitter, 2 % dropped frames, 4 steps per log",
+        "truth": f"fopdt, tau 0.2-3 s log-uniform, dead time 0-0.3 s, noise {noise_mps:g} m/s "
+        f"per wheel, steps >= {min_step_mps:g} m/s between 1 and 10 m/s, 0.01 km/h "
+        "quantization, +-2 ms jitter, 2 % dropped frames, 4 steps per log",
         "trials": trials,
         "steps": int(err.size),
         "rejected_windows": rejected,
@@ -261,6 +266,15 @@ def run_bench(out_dir: Path, *, quick: bool = False, data_dir: Path | None = Non
         f"(target <= 3), p90 {acc['p90_abs_tau_err_pct']:.2f} %, 95 % CI coverage "
         f"{acc['ci95_tau_coverage_pct']:.1f} % (target >= 90), dead-time CI coverage "
         f"{acc['ci95_dead_time_coverage_pct']:.1f} %, chosen {acc['chosen']}",
+        flush=True,
+    )
+    hard = bench_accuracy(4 if quick else 30, seed=99, noise_mps=0.3, min_step_mps=0.3)
+    result["accuracy_noisy"] = hard
+    print(
+        f"accuracy, 6x noise (0.3 m/s per wheel) and small steps (>= 0.3 m/s): "
+        f"{hard['steps']} steps, median |tau err| {hard['median_abs_tau_err_pct']:.2f} %, p90 "
+        f"{hard['p90_abs_tau_err_pct']:.2f} %, 95 % CI coverage "
+        f"{hard['ci95_tau_coverage_pct']:.1f} %, rejected windows {hard['rejected_windows']}",
         flush=True,
     )
     so = bench_second_order(4 if quick else 20)

@@ -49,13 +49,18 @@ class FitConfig:
     min_fit_pct
         A step whose best model fits worse than this (NRMSE fit %) is left out: the vehicle
         did not follow the command (an override, a brake, a limit) or the log is broken.
+        Kept low because a small step in noisy wheel speeds fits at 20-50 % and still
+        determines tau well; ``max_tau_rel_se`` judges that.
     gain_range
         A step whose first-order gain is outside this range did not respond to the command.
+    max_tau_rel_se
+        A step whose first-order tau has a larger relative standard error is left out.
     """
 
     max_dead_time_s: float = 1.0
-    min_fit_pct: float = 50.0
+    min_fit_pct: float = 10.0
     gain_range: tuple[float, float] = (0.2, 5.0)
+    max_tau_rel_se: float = 0.25
 
 
 def quality_problem(fit: StepFit, config: FitConfig) -> str | None:
@@ -69,6 +74,12 @@ def quality_problem(fit: StepFit, config: FitConfig) -> str | None:
     best = fit.models[fit.chosen]
     if not best.fit_pct >= config.min_fit_pct:
         return f"poor fit ({best.fit_pct:.0f} % < {config.min_fit_pct:.0f} % NRMSE fit)"
+    fo = fit.models["first_order"]
+    if not fo.se["tau_s"] <= config.max_tau_rel_se * fo.tau_s:
+        return (
+            f"tau not determined (first-order tau {fo.tau_s:.3g} s +- {fo.se['tau_s']:.2g} s, "
+            f"more than {100 * config.max_tau_rel_se:.0f} %)"
+        )
     span = float(fit.window.t_end_s - fit.window.t_step_s)
     if fit.models["first_order"].tau_s > span:
         return (
