@@ -141,7 +141,7 @@ def model_response(
 def model_jacobian(
     name: str, p: Sequence[float] | FloatArray, t: FloatArray, du: float
 ) -> FloatArray:
-    """Jacobian of :func:`model_response` with respect to ``p`` (analytic but for zeta)."""
+    """Jacobian of :func:`model_response` with respect to ``p`` (analytic)."""
     jac = np.empty((t.size, len(p)))
     jac[:, 0] = 1.0
     if name in ("first_order", "fopdt"):
@@ -161,10 +161,13 @@ def model_jacobian(
         # s(t) = g(wn t): ds/dwn = t g'(wn t), ds/dtheta = -wn g'(wn t), g'(x) = sinh_t
         jac[:, 1] = du * (1.0 - cosh_t - zeta * sinh_t)
         jac[:, 2] = k * du * tt * sinh_t
-        h = 1e-6 * max(1.0, zeta)
-        up = unit_step_second_order(tt, wn, zeta + h)
-        down = unit_step_second_order(tt, wn, zeta - h)
-        jac[:, 3] = k * du * (up - down) / (2 * h)
+        # dg/dzeta = (S - x C) / (zeta^2 - 1); at zeta -> 1 its series -x^3/3 - d x^5/30
+        d = zeta * zeta - 1.0
+        if abs(d) < 1e-4:
+            dg_dzeta = np.exp(-zeta * x) * (-(x**3) / 3.0 - d * x**5 / 30.0)
+        else:
+            dg_dzeta = (sinh_t - x * cosh_t) / d
+        jac[:, 3] = k * du * dg_dzeta
         jac[:, 4] = np.where(t > theta, -k * du * wn * sinh_t, 0.0)
         return jac
     raise KeyError(name)

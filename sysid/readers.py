@@ -7,7 +7,10 @@ unusable raise a :class:`~sysid.errors.SysidInputError` subclass naming the file
 
 CAN logs are read with python-can's readers (``can.LogReader``: ``.log`` candump, ``.asc``,
 ``.blf``, ``.trc``, ``.csv``, ``.mf4``, ``.db``, each optionally ``.gz``) and decoded with
-cantools; only the frames of the messages named are decoded.
+cantools; only the frames of the messages named are decoded. Unreadable lines of ``.log`` and
+python-can ``.csv`` logs are found, counted and named by line; the other formats follow their
+python-can reader (the ``.asc`` reader skips lines it does not recognise, a corrupt ``.blf``
+object ends the read with an error).
 """
 
 from __future__ import annotations

@@ -118,6 +118,8 @@ def test_summary_separates_accel_and_decel() -> None:
         ("fopdt", [1.0, 0.9, 0.4, 0.13]),
         ("second_order", [1.0, 0.9, 5.0, 0.5, 0.13]),
         ("second_order", [1.0, 0.9, 5.0, 1.0, 0.13]),
+        ("second_order", [1.0, 0.9, 5.0, 1.0 + 3e-5, 0.13]),
+        ("second_order", [1.0, 0.9, 5.0, 1.01, 0.13]),
         ("second_order", [1.0, 0.9, 5.0, 2.5, 0.13]),
     ],
 )
