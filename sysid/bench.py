@@ -219,6 +219,14 @@ def bench_speed(hours: float, seed: int = 3) -> dict[str, Any]:
         t0 = time.perf_counter()
         ident = identify(logs)
         t_fit = time.perf_counter() - t0
+        # accuracy through the whole CAN path: FOPDT tau of each step against its truth
+        rel_err, covered = [], []
+        for f in ident.fits:
+            k = int(np.argmin(np.abs(log.step_times_s - f.window.t_step_s)))
+            truth = float(log.step_tau_s[k])
+            m = f.models["fopdt"]
+            rel_err.append(abs(m.tau_s - truth) / truth)
+            covered.append(m.ci95["tau_s"][0] <= truth <= m.ci95["tau_s"][1])
         t0 = time.perf_counter()
         files = {f"step_{k:03d}.png": step_png(f) for k, f in enumerate(ident.fits[:20])}
         files["tau_v.png"] = tau_v_png(ident.tau_v, ident.summary)
@@ -249,6 +257,8 @@ def bench_speed(hours: float, seed: int = 3) -> dict[str, Any]:
         "fit_total_s": total,
         "target_s": 30.0,
         "tau_v_better_than_constant": ident.tau_v.better_than_constant,
+        "median_abs_tau_err_pct": float(100 * np.median(rel_err)),
+        "ci95_tau_coverage_pct": float(100 * np.mean(covered)),
     }
 
 
@@ -309,7 +319,9 @@ def run_bench(out_dir: Path, *, quick: bool = False, data_dir: Path | None = Non
     print(
         f"speed: {speed['frames']} frames ({speed['log_mb']:.1f} MB), {speed['steps_fitted']} "
         f"steps: read {speed['read_decode_s']:.1f} s + fit {speed['segment_fit_s']:.1f} s + "
-        f"outputs {speed['render_write_s']:.1f} s = {speed['fit_total_s']:.1f} s (target <= 30)",
+        f"outputs {speed['render_write_s']:.1f} s = {speed['fit_total_s']:.1f} s (target <= 30); "
+        f"through CAN: median |tau err| {speed['median_abs_tau_err_pct']:.2f} %, CI coverage "
+        f"{speed['ci95_tau_coverage_pct']:.1f} %",
         flush=True,
     )
     write_outputs(out_dir, {"sysid.json": (json.dumps(result, indent=2) + "\n").encode()})
