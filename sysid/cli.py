@@ -81,6 +81,12 @@ def _add_fit(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     seg.add_argument(
         "--settle-tol", type=float, default=0.1, help="allowed drift before a step (of the step)"
     )
+    seg.add_argument(
+        "--command-deadband",
+        type=float,
+        default=0.0,
+        help="command changes within this band [m/s] do not start a new step (default 0)",
+    )
     seg.add_argument("--max-dead-time", type=float, default=1.0, help="longest dead time [s]")
     out = p.add_argument_group("outputs")
     out.add_argument(
@@ -140,6 +146,7 @@ def _run_fit(args: argparse.Namespace) -> int:
         min_window_s=args.min_window,
         max_gap_s=args.max_gap,
         settle_tol=args.settle_tol,
+        command_deadband_mps=args.command_deadband,
     )
     bar = None
     if not args.quiet:

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
+from numpy.typing import NDArray
 
 from sysid.readers import FloatArray, StepLog
 
@@ -33,6 +34,8 @@ class SegmentConfig:
         How far before the step the response is checked to be settled.
     settle_tol
         Largest drift of the response before the step, as a fraction of the step size.
+    command_deadband_mps
+        Command changes within this band around the held level do not start a new window.
     """
 
     min_step_mps: float = 0.05
@@ -41,6 +44,7 @@ class SegmentConfig:
     max_gap_s: float | None = None
     settle_window_s: float = 1.0
     settle_tol: float = 0.1
+    command_deadband_mps: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -97,6 +101,27 @@ def _drift(t_s: FloatArray, y: FloatArray) -> float:
     return float(abs(slope) * (t_s[-1] - t_s[0]))
 
 
+def command_changes(u: FloatArray, deadband: float = 0.0) -> NDArray[np.intp]:
+    """Indices where the command takes a new level.
+
+    With ``deadband`` 0 every change counts (down to float rounding); otherwise the level is
+    held until the command leaves the band ``level +- deadband``, so a setpoint that flickers
+    by a quantization step does not cut the window.
+    """
+    if u.size < 2:
+        return np.zeros(0, dtype=np.intp)
+    scale = max(float(np.max(np.abs(u))), 1.0)
+    if deadband <= 0:
+        return np.flatnonzero(np.abs(np.diff(u)) > 1e-9 * scale) + 1
+    out = []
+    level = float(u[0])
+    for i in range(1, u.size):
+        if abs(float(u[i]) - level) > deadband:
+            out.append(i)
+            level = float(u[i])
+    return np.asarray(out, dtype=np.intp)
+
+
 def find_steps(log: StepLog, config: SegmentConfig = SegmentConfig()) -> list[StepWindow]:
     """Cut ``log`` into one window per command change, usable or rejected with a reason.
 
@@ -118,8 +143,7 @@ def find_steps(log: StepLog, config: SegmentConfig = SegmentConfig()) -> list[St
         return []
     gap_r = _max_gap(tr, config.max_gap_s)
     gap_c = _max_gap(tc, config.max_gap_s)
-    scale = max(float(np.max(np.abs(uc))), 1.0)
-    changes = np.flatnonzero(np.abs(np.diff(uc)) > 1e-9 * scale) + 1
+    changes = command_changes(uc, config.command_deadband_mps)
     windows: list[StepWindow] = []
     for n, k in enumerate(changes):
         t_step = float(tc[k])
@@ -129,7 +153,8 @@ def find_steps(log: StepLog, config: SegmentConfig = SegmentConfig()) -> list[St
         before_lo = np.searchsorted(tr, max(t_prev, t_step - config.settle_window_s), "left")
         t_win, y_win = tr[lo:hi], yr[lo:hi]
         y_before = yr[before_lo:lo]
-        u_from, u_to = float(uc[k - 1]), float(uc[k])
+        # the levels are the held values: the sample before the change and the change itself
+        u_from, u_to = float(uc[changes[n - 1]] if n > 0 else uc[0]), float(uc[k])
         step = abs(u_to - u_from)
         reason = None
         if step < config.min_step_mps:

@@ -88,3 +88,15 @@ def test_thresholds_are_configurable() -> None:
     log = _log([(0, 1.0), (3, 4.0), (3.5, 2.0)])
     windows = find_steps(log, SegmentConfig(min_window_s=0.4, min_samples=10))
     assert windows[0].usable
+
+
+def test_a_flickering_setpoint_is_one_step_within_the_deadband() -> None:
+    log = _log([(0, 1.0), (3, 4.0)])
+    u = log.command.value.copy()
+    u[(log.command.t_s > 5.0) & (np.arange(u.size) % 7 == 0)] += 0.01  # quantization flicker
+    flicker = StepLog("test", Signal("u", log.command.t_s, u), log.response)
+    assert len(find_steps(flicker)) > 10
+    (w,) = find_steps(flicker, SegmentConfig(command_deadband_mps=0.015))
+    assert w.usable
+    assert (w.command_from, w.command_to) == (1.0, 4.0)
+    assert w.t_end_s > 19.0
