@@ -202,30 +202,40 @@ def write_can_log(
     db: Any = cantools.database.load_file(str(dbc_path))
     wheels = db.get_message_by_name("WHEEL_SPEEDS")
     status = db.get_message_by_name("AMD_CONTROL_STATUS")
+
+    def template(message: Any) -> dict[str, float]:
+        # every signal of the message gets a value in its range (0 where allowed), so this
+        # works with any DBC that has the contract's messages, not only the fixture
+        out = {}
+        for sig in message.signals:
+            lo = sig.minimum if sig.minimum is not None else 0.0
+            hi = sig.maximum if sig.maximum is not None else 0.0
+            out[sig.name] = min(max(0.0, lo), hi) if hi >= lo else 0.0
+        return out
+
+    def limit(message: Any, name: str) -> float:
+        top = message.get_signal_by_name(name).maximum
+        return float(top) if top is not None else np.inf
+
+    wheel_names = ("WHEEL_SPEED_FL", "WHEEL_SPEED_FR", "WHEEL_SPEED_RL", "WHEEL_SPEED_RR")
+    wheel_max = [limit(wheels, n) for n in wheel_names]
+    base_w, base_s = template(wheels), template(status)
+    has_counter_w = "COUNTER" in base_w
+    has_counter_s = "COUNTER" in base_s
     frames: list[tuple[float, int, bytes]] = []
     for i, (t, row) in enumerate(zip(log.wheel_t_s, log.wheels_kmh, strict=True)):
-        data = wheels.encode(
-            {
-                "WHEEL_SPEED_FL": min(row[0], 40.95),
-                "WHEEL_SPEED_FR": min(row[1], 40.95),
-                "WHEEL_SPEED_RL": min(row[2], 40.95),
-                "WHEEL_SPEED_RR": min(row[3], 40.95),
-                "COUNTER": i % 16,
-                "CHECKSUM": 0,
-            }
-        )
-        frames.append((float(t), wheels.frame_id, data))
+        values = dict(base_w)
+        for name, v, top in zip(wheel_names, row, wheel_max, strict=True):
+            values[name] = min(float(v), top)
+        if has_counter_w:
+            values["COUNTER"] = i % 16
+        frames.append((float(t), wheels.frame_id, wheels.encode(values)))
     for i, (t, v) in enumerate(zip(log.cmd_t_s, log.cmd_mps, strict=True)):
-        data = status.encode(
-            {
-                "SPEED_SETPOINT": float(v),
-                "ACCEL_SETPOINT": 0.0,
-                "YAW_RATE_SETPOINT": 0.0,
-                "COUNTER": i % 16,
-                "CHECKSUM": 0,
-            }
-        )
-        frames.append((float(t), status.frame_id, data))
+        values = dict(base_s)
+        values["SPEED_SETPOINT"] = float(v)
+        if has_counter_s:
+            values["COUNTER"] = i % 16
+        frames.append((float(t), status.frame_id, status.encode(values)))
     frames.sort(key=lambda f: f[0])
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     with can.Logger(str(path)) as writer:

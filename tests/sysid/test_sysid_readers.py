@@ -154,3 +154,19 @@ def test_shared_layout_with_one_input_per_interval(tmp_path: Path) -> None:
     (tmp_path / "input.csv").write_text("0,0.4\n")
     with pytest.raises(LogReadError, match="row counts do not match"):
         read_shared_layout(tmp_path)
+
+
+def test_default_vehicle_dbc_and_default_signals(tmp_path: Path, synth: SynthLog) -> None:
+    """The contract: the vehicle DBC has the default command and the four wheel speeds."""
+    from sysid.readers import default_dbc_path
+
+    dbc = default_dbc_path()
+    if not dbc.is_file():
+        pytest.skip(f"{dbc} is not on this branch yet (the can stream writes it)")
+    path = tmp_path / "drive.log"
+    write_can_log(path, synth, dbc)
+    log = read_can_log(path, progress=False)  # default DBC, default signals
+    np.testing.assert_allclose(log.command.value, synth.cmd_mps, atol=0.006)
+    np.testing.assert_allclose(
+        log.response.value, synth.wheels_kmh.mean(axis=1) / 3.6, atol=0.01 / 3.6
+    )
