@@ -1,1 +1,15 @@
-"""Step-response identification of the actuator time constant tau from logged drives."""
+"""Step-response identification of the actuator time constant tau from logged drives.
+
+Modules, in pipeline order:
+
+- :mod:`sysid.readers`  CAN logs (python-can readers + a DBC), CSV/TSV tables, shared-data folders
+- :mod:`sysid.steps`    segmentation into step windows, rejections with their reason
+- :mod:`sysid.fit`      first-order, FOPDT and SOPDT fits per step, intervals, NRMSE, AICc
+- :mod:`sysid.tau_v`    tau against speed with cross-validated Gaussian RBFs
+- :mod:`sysid.identify` the pipeline (read, segment, fit, quality gate, summary)
+- :mod:`sysid.report`   ``fit.json``, ``actuator.toml``, figures, atomic writes
+- :mod:`sysid.cli`      ``amdrive-sysid fit`` / ``bench``; :mod:`sysid.bench`, :mod:`sysid.synth`
+
+Errors: :mod:`sysid.errors` (base :class:`~sysid.errors.SysidError`). ``sysid`` never imports
+``drive``.
+"""
