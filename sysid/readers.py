@@ -215,7 +215,7 @@ def _iter_can_frames(path: Path, bad: _BadLines) -> Iterator[Any]:
     else:
         try:
             reader = can.LogReader(path)
-        except (ValueError, OSError) as e:
+        except Exception as e:  # the readers raise their own parse errors (BLFParseError, ...)
             raise LogReadError(f"{path}: cannot open as a CAN log: {e}") from e
         try:
             yield from reader

@@ -199,3 +199,10 @@ def test_argument_errors_exit_2(capsys: pytest.CaptureFixture[str]) -> None:
         cli.main(["fit"])
     assert exc.value.code == 2
     assert "LOG" in capsys.readouterr().err
+
+
+def test_error_corrupt_binary_log(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    path = tmp_path / "junk.blf"
+    path.write_bytes(bytes(range(256)) * 8)
+    status, _, err = _run(["fit", str(path), "--dbc", str(DBC)], capsys)
+    _assert_clean_failure(status, err, 2, "junk.blf: cannot open as a CAN log")
