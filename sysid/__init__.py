@@ -2,9 +2,12 @@
 
 Modules, in pipeline order:
 
-- :mod:`sysid.readers`  CAN logs (python-can readers + a DBC), CSV/TSV tables, shared-data folders
+- :mod:`sysid.readers`  CAN logs (python-can readers + a DBC), common types and checks
+- :mod:`sysid.tables`   CSV/TSV tables and shared-data folders
 - :mod:`sysid.steps`    segmentation into step windows, rejections with their reason
-- :mod:`sysid.fit`      first-order, FOPDT and SOPDT fits per step, intervals, NRMSE, AICc
+- :mod:`sysid.models`   first-order, FOPDT and SOPDT step responses and Jacobians
+- :mod:`sysid.fit`      per-step fits, intervals, NRMSE, AICc, quality gate
+- :mod:`sysid.summary`  pooled tau (accel, decel, all) and the model the data supports
 - :mod:`sysid.tau_v`    tau against speed with cross-validated Gaussian RBFs
 - :mod:`sysid.identify` the pipeline (read, segment, fit, quality gate, summary)
 - :mod:`sysid.report`   ``fit.json``, ``actuator.toml``, figures, atomic writes

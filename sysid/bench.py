@@ -28,9 +28,9 @@ from typing import Any
 import numpy as np
 
 from sysid.identify import CanSpec, identify, read_inputs
-from sysid.readers import read_shared_layout
 from sysid.report import actuator_toml, fit_json, step_png, tau_v_png, write_outputs
 from sysid.synth import SYNTH_DBC, Plant, simulate, write_can_log
+from sysid.tables import read_shared_layout
 
 
 def default_data_dir() -> Path:

@@ -112,9 +112,10 @@ def _split(values: Sequence[str] | None) -> tuple[str, ...]:
 def _run_fit(args: argparse.Namespace) -> int:
     from sysid.fit import FitConfig
     from sysid.identify import CanSpec, identify, read_inputs
-    from sysid.readers import DEFAULT_COMMAND, DEFAULT_RESPONSE, TableSpec
+    from sysid.readers import DEFAULT_COMMAND, DEFAULT_RESPONSE
     from sysid.report import actuator_toml, fit_json, step_png, tau_v_png, write_outputs
     from sysid.steps import SegmentConfig
+    from sysid.tables import TableSpec
 
     if args.max_plots < 0:
         raise ValueError("--max-plots must be >= 0")

@@ -1,4 +1,4 @@
-"""Per-step model fits with scipy's least squares, their uncertainty, and the summary.
+"""Per-step model fits with scipy's least squares, their uncertainty and quality gate.
 
 Each usable step window is fitted on its raw samples, with ``t`` the time since the command
 step, ``du`` the command change and ``y0`` the response level before it:
@@ -27,15 +27,9 @@ from typing import Any
 import numpy as np
 from scipy import optimize, stats
 
+from sysid.models import PARAMS, model_jacobian, model_response
 from sysid.readers import FloatArray
 from sysid.steps import StepWindow
-
-MODELS = ("first_order", "fopdt", "second_order")
-PARAMS: dict[str, tuple[str, ...]] = {
-    "first_order": ("y0", "gain", "tau_s"),
-    "fopdt": ("y0", "gain", "tau_s", "dead_time_s"),
-    "second_order": ("y0", "gain", "wn_radps", "zeta", "dead_time_s"),
-}
 
 
 @dataclass(frozen=True)
@@ -87,90 +81,6 @@ def quality_problem(fit: StepFit, config: FitConfig) -> str | None:
             "hold the steps longer"
         )
     return None
-
-
-def unit_step_first_order(t: FloatArray, tau_s: float) -> FloatArray:
-    """Unit step response of 1 / (tau s + 1); zero for ``t < 0``."""
-    tp = np.maximum(t, 0.0)
-    return -np.expm1(-tp / tau_s)
-
-
-def _second_order_terms(x: FloatArray, zeta: float) -> tuple[FloatArray, FloatArray]:
-    """``exp(-zeta x) cosh(r x)`` and ``exp(-zeta x) sinh(r x) / r``, r = sqrt(zeta^2 - 1).
-
-    For zeta < 1 these are the cos/sin of the damped oscillation, for zeta > 1 sums of two
-    decaying exponentials (kept non-positive so nothing overflows), at zeta = 1 the limit.
-    Real arithmetic in each branch: complex exponentials cost twice as much.
-    """
-    d = zeta * zeta - 1.0
-    if abs(d) < 1e-10:
-        decay = np.exp(-zeta * x)
-        return decay, decay * x
-    if d < 0:
-        wd = math.sqrt(-d)
-        decay = np.exp(-zeta * x)
-        return decay * np.cos(wd * x), decay * np.sin(wd * x) / wd
-    r = math.sqrt(d)
-    e1 = np.exp(x * (-zeta + r))
-    e2 = np.exp(x * (-zeta - r))
-    return 0.5 * (e1 + e2), (e1 - e2) / (2.0 * r)
-
-
-def unit_step_second_order(t: FloatArray, wn_radps: float, zeta: float) -> FloatArray:
-    """Unit step response of wn^2 / (s^2 + 2 zeta wn s + wn^2), any zeta > 0; 0 for t < 0."""
-    cosh_t, sinh_t = _second_order_terms(wn_radps * np.maximum(t, 0.0), zeta)
-    return 1.0 - cosh_t - zeta * sinh_t
-
-
-def model_response(
-    name: str, p: Sequence[float] | FloatArray, t: FloatArray, du: float
-) -> FloatArray:
-    """Response of model ``name`` with parameters ``p`` (order of :data:`PARAMS`)."""
-    if name == "first_order":
-        y0, k, tau = p
-        return y0 + k * du * unit_step_first_order(t, tau)
-    if name == "fopdt":
-        y0, k, tau, theta = p
-        return y0 + k * du * unit_step_first_order(t - theta, tau)
-    if name == "second_order":
-        y0, k, wn, zeta, theta = p
-        return y0 + k * du * unit_step_second_order(t - theta, wn, zeta)
-    raise KeyError(name)
-
-
-def model_jacobian(
-    name: str, p: Sequence[float] | FloatArray, t: FloatArray, du: float
-) -> FloatArray:
-    """Jacobian of :func:`model_response` with respect to ``p`` (analytic)."""
-    jac = np.empty((t.size, len(p)))
-    jac[:, 0] = 1.0
-    if name in ("first_order", "fopdt"):
-        k, tau = p[1], p[2]
-        tt = np.maximum(t - (p[3] if name == "fopdt" else 0.0), 0.0)
-        decay = np.exp(-tt / tau)
-        jac[:, 1] = du * (1.0 - decay)
-        jac[:, 2] = -k * du * decay * tt / tau**2
-        if name == "fopdt":
-            jac[:, 3] = np.where(t > p[3], -k * du * decay / tau, 0.0)
-        return jac
-    if name == "second_order":
-        k, wn, zeta, theta = p[1:]
-        tt = np.maximum(t - theta, 0.0)
-        x = wn * tt
-        cosh_t, sinh_t = _second_order_terms(x, zeta)
-        # s(t) = g(wn t): ds/dwn = t g'(wn t), ds/dtheta = -wn g'(wn t), g'(x) = sinh_t
-        jac[:, 1] = du * (1.0 - cosh_t - zeta * sinh_t)
-        jac[:, 2] = k * du * tt * sinh_t
-        # dg/dzeta = (S - x C) / (zeta^2 - 1); at zeta -> 1 its series -x^3/3 - d x^5/30
-        d = zeta * zeta - 1.0
-        if abs(d) < 1e-4:
-            dg_dzeta = np.exp(-zeta * x) * (-(x**3) / 3.0 - d * x**5 / 30.0)
-        else:
-            dg_dzeta = (sinh_t - x * cosh_t) / d
-        jac[:, 3] = k * du * dg_dzeta
-        jac[:, 4] = np.where(t > theta, -k * du * wn * sinh_t, 0.0)
-        return jac
-    raise KeyError(name)
 
 
 @dataclass(frozen=True)
@@ -442,103 +352,3 @@ def fit_steps(
         if progress is not None:
             progress(i + 1)
     return out
-
-
-# --------------------------------------------------------------------------------------------
-# Summary
-
-
-def pooled(values: FloatArray, se: FloatArray) -> dict[str, Any]:
-    """Pooled estimate of per-step values: inverse-variance mean, median and spread.
-
-    The standard error of the weighted mean is inflated by the Birge ratio when the steps
-    scatter more than their own standard errors say (e.g. tau changing with speed).
-    """
-    values = np.asarray(values, float)
-    se = np.asarray(se, float)
-    n = int(values.size)
-    if n == 0:
-        return {"n": 0}
-    good = np.isfinite(se) & (se > 0)
-    if good.any():
-        # A step with an implausibly small se would take all the weight: floor it at a
-        # tenth of the median se.
-        se_f = np.maximum(se[good], 0.1 * float(np.median(se[good])))
-        w = 1.0 / se_f**2
-        mean = float(np.sum(w * values[good]) / np.sum(w))
-        se_mean = float(1.0 / np.sqrt(np.sum(w)))
-        if good.sum() > 1:
-            chi2 = float(np.sum(w * (values[good] - mean) ** 2)) / (good.sum() - 1)
-            se_mean *= max(1.0, math.sqrt(chi2))
-    else:
-        mean, se_mean = float(np.mean(values)), float("nan")
-    return {
-        "n": n,
-        "mean": mean,
-        "se": se_mean,
-        "median": float(np.median(values)),
-        "std": float(np.std(values, ddof=1)) if n > 1 else 0.0,
-        "min": float(np.min(values)),
-        "max": float(np.max(values)),
-    }
-
-
-def summarise(fits: Sequence[StepFit]) -> dict[str, Any]:
-    """Summary of all step fits: the model the data supports, pooled tau per direction.
-
-    ``model`` is the model with the lowest AICc summed over the steps (the AICc of fitting
-    every step with that model); ``tau_s``/``tau_accel_s``/``tau_decel_s``/``dead_time_s``
-    are its pooled values: the median over the steps. The inverse-variance mean is in
-    ``by_model`` too, but on real data one step with small, non-white residuals takes most
-    of its weight (f1tenth run 1), so the headline is the median. ``planner`` holds the
-    first-order tau the planner uses (its model has no dead time, so that fit's tau absorbs
-    any delay).
-    """
-    by_model: dict[str, Any] = {}
-    for name in MODELS:
-        ok = [f for f in fits if f.models[name].success]
-        entry: dict[str, Any] = {"n_steps": len(ok)}
-        for label, subset in (
-            ("all", ok),
-            ("accel", [f for f in ok if f.window.direction == "accel"]),
-            ("decel", [f for f in ok if f.window.direction == "decel"]),
-        ):
-            tau = np.array([f.models[name].tau_s for f in subset])
-            tau_se = np.array([f.models[name].se["tau_s"] for f in subset])
-            entry[f"tau_{label}"] = pooled(tau, tau_se)
-        dead = np.array([f.models[name].dead_time_s for f in ok])
-        dead_se = np.array([f.models[name].se.get("dead_time_s", 0.0) for f in ok])
-        entry["dead_time"] = pooled(dead, dead_se)
-        entry["fit_pct"] = pooled(np.array([f.models[name].fit_pct for f in ok]), np.zeros(len(ok)))
-        entry["aicc_sum"] = float(sum(f.models[name].aicc for f in ok)) if ok else None
-        by_model[name] = entry
-    comparable = [f for f in fits if all(f.models[m].success for m in MODELS)]
-    model = (
-        min(MODELS, key=lambda m: sum(f.models[m].aicc for f in comparable)) if comparable else None
-    )
-    votes = {m: sum(1 for f in fits if f.chosen == m) for m in MODELS}
-
-    def val(name: str | None, key: str) -> float | None:
-        if name is None:
-            return None
-        got = by_model[name][key].get("median")
-        return None if got is None else float(got)
-
-    return {
-        "model": model,
-        "tau_s": val(model, "tau_all"),
-        "tau_accel_s": val(model, "tau_accel"),
-        "tau_decel_s": val(model, "tau_decel"),
-        "dead_time_s": by_model[model]["dead_time"].get("median") if model else None,
-        "n_steps": len(fits),
-        "n_accel": sum(1 for f in fits if f.window.direction == "accel"),
-        "n_decel": sum(1 for f in fits if f.window.direction == "decel"),
-        "model_votes": votes,
-        "planner": {
-            "model": "first-order",
-            "tau_s": val("first_order", "tau_all"),
-            "tau_accel_s": val("first_order", "tau_accel"),
-            "tau_decel_s": val("first_order", "tau_decel"),
-        },
-        "by_model": by_model,
-    }

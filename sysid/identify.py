@@ -9,19 +9,18 @@ from pathlib import Path
 from typing import Any
 
 from sysid.errors import NoUsableStepsError
-from sysid.fit import FitConfig, StepFit, fit_steps, quality_problem, summarise
+from sysid.fit import FitConfig, StepFit, fit_steps, quality_problem
 from sysid.readers import (
     DEFAULT_COMMAND,
     DEFAULT_RESPONSE,
     Format,
     StepLog,
-    TableSpec,
     detect_format,
     read_can_log,
-    read_shared_layout,
-    read_table,
 )
 from sysid.steps import SegmentConfig, StepWindow, find_steps
+from sysid.summary import summarise
+from sysid.tables import TableSpec, read_shared_layout, read_table
 from sysid.tau_v import TauVFit, fit_tau_v
 
 

@@ -15,7 +15,6 @@ object ends the read with an error).
 
 from __future__ import annotations
 
-import csv
 import importlib.resources
 import io
 import os
@@ -167,7 +166,7 @@ class _CountingLines:
 
 
 @dataclass
-class _BadLines:
+class BadLines:
     count: int = 0
     first: list[str] = field(default_factory=list)
 
@@ -180,7 +179,7 @@ class _BadLines:
         return f"{self.count} unreadable line(s) (first: {'; '.join(self.first)})"
 
 
-def _iter_can_frames(path: Path, bad: _BadLines) -> Iterator[Any]:
+def _iter_can_frames(path: Path, bad: BadLines) -> Iterator[Any]:
     """Frames of a CAN log; for line formats an unreadable line is counted and skipped."""
     import can
 
@@ -318,7 +317,7 @@ def read_can_log(
     cmd_v: list[float] = []
     resp_t: list[float] = []
     resp_v: list[float] = []
-    bad = _BadLines()
+    bad = BadLines()
     undecodable = 0
     error_frames = 0
     frames = 0
@@ -410,168 +409,6 @@ def _message(db: Any, ref: SignalRef, dbc_path: Path) -> Any:
             f"(signals: {names})"
         ) from e
     return message
-
-
-# --------------------------------------------------------------------------------------------
-# Plain tables
-
-
-@dataclass(frozen=True)
-class TableSpec:
-    """Where the columns of a plain CSV/TSV table are and what their units are.
-
-    Columns are names (needs a header) or 0-based indices. ``header`` ``None`` detects one:
-    the first row is a header when any field is not a number.
-    """
-
-    time_col: str | int = 0
-    command_col: str | int = 1
-    response_cols: tuple[str | int, ...] = (2,)
-    delimiter: str | None = None
-    header: bool | None = None
-    time_unit: str = "s"
-    command_unit: str = "m/s"
-    response_unit: str = "m/s"
-
-
-def _is_number(text: str) -> bool:
-    try:
-        float(text)
-    except ValueError:
-        return False
-    return True
-
-
-def read_table(
-    path: str | os.PathLike[str], spec: TableSpec = TableSpec(), *, skip_bad_lines: bool = False
-) -> StepLog:
-    """Read a CSV/TSV table with time, command and response columns.
-
-    Raises
-    ------
-    LogReadError, SignalError, TimestampError
-    """
-    path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8", errors="replace")
-    except OSError as e:
-        raise LogReadError(f"{path}: cannot read: {e.strerror or e}") from e
-    delimiter = spec.delimiter
-    if delimiter is None:
-        if path.suffix.lower() == ".tsv":
-            delimiter = "\t"
-        else:
-            try:
-                delimiter = csv.Sniffer().sniff(text[:4096], delimiters=",;\t ").delimiter
-            except csv.Error:
-                delimiter = ","
-    rows = [(n, r) for n, r in enumerate(csv.reader(io.StringIO(text), delimiter=delimiter), 1)]
-    rows = [(n, [c.strip() for c in r]) for n, r in rows if any(c.strip() for c in r)]
-    if not rows:
-        raise LogReadError(f"{path}: empty table")
-    header = spec.header
-    if header is None:
-        header = not all(_is_number(c) for c in rows[0][1])
-    names: list[str] = rows[0][1] if header else []
-    data_rows = rows[1:] if header else rows
-
-    def column(col: str | int, what: str) -> int:
-        if isinstance(col, int) or (isinstance(col, str) and col.isdigit()):
-            return int(col)
-        if not names:
-            raise SignalError(f"{path}: {what} column {col!r} named but the table has no header")
-        if col not in names:
-            raise SignalError(f"{path}: no {what} column {col!r} (columns: {', '.join(names)})")
-        return names.index(col)
-
-    cols = [column(spec.time_col, "time"), column(spec.command_col, "command")]
-    cols += [column(c, "response") for c in spec.response_cols]
-    width = max(cols) + 1
-    values: list[list[float]] = []
-    bad = _BadLines()
-    for lineno, row in data_rows:
-        try:
-            if len(row) < width:
-                raise ValueError(f"{len(row)} fields, need {width}")
-            vals = [float(row[c]) for c in cols]
-            if not all(np.isfinite(vals)):
-                raise ValueError("not finite")
-        except ValueError as e:
-            bad.add(f"line {lineno}: {delimiter.join(row)[:60]!r} ({e})")
-            continue
-        values.append(vals)
-    warnings: list[str] = []
-    if bad.count:
-        if not skip_bad_lines:
-            raise LogReadError(f"{path}: {bad.describe()}; --skip-bad-lines skips them")
-        warnings.append(f"{path}: skipped {bad.describe()}")
-    if not values:
-        raise LogReadError(f"{path}: no readable data rows")
-    arr = np.asarray(values, dtype=float)
-    if spec.time_unit not in TIME_UNITS_TO_S:
-        raise SignalError(f"time unit {spec.time_unit!r} not one of {', '.join(TIME_UNITS_TO_S)}")
-    # Units given on the command line must be known: a typo would silently scale tau's gain.
-    cmd_factor, cmd_warn = unit_factor(spec.command_unit, "command")
-    resp_factor, resp_warn = unit_factor(spec.response_unit, "response")
-    for problem in (cmd_warn, resp_warn):
-        if problem:
-            raise SignalError(problem.replace("; values used as they are", ""))
-    t_s = arr[:, 0] * TIME_UNITS_TO_S[spec.time_unit]
-    check_increasing(t_s, "time column", str(path))
-    label = lambda c: names[c] if names else f"column {c}"  # noqa: E731
-    return StepLog(
-        str(path),
-        Signal(label(cols[1]), t_s, arr[:, 1] * cmd_factor, "m/s"),
-        Signal(
-            ", ".join(label(c) for c in cols[2:]),
-            t_s,
-            arr[:, 2:].mean(axis=1) * resp_factor,
-            "m/s",
-        ),
-        tuple(warnings),
-    )
-
-
-# --------------------------------------------------------------------------------------------
-# Shared-data layout (f1tenth-steps)
-
-
-def read_shared_layout(folder: str | os.PathLike[str]) -> StepLog:
-    """Read a measurement folder of ``time.csv``, ``input.csv``, ``trajectory.csv``.
-
-    The layout of ``shared/data/f1tenth-steps/measurement_N`` (header-less CSV, one row per
-    sample): ``time.csv`` t [s]; ``input.csv`` steering [rad], commanded velocity [m/s];
-    ``trajectory.csv`` x [m], y [m], heading [rad], measured velocity [m/s]. ``input.csv``
-    may have one row fewer than the others: input i then acts from time i to time i + 1.
-    """
-    folder = Path(folder)
-    arrays: dict[str, FloatArray] = {}
-    for name, min_cols in (("time", 1), ("input", 2), ("trajectory", 4)):
-        file = folder / f"{name}.csv"
-        try:
-            arr = np.loadtxt(file, delimiter=",", ndmin=2)
-        except OSError as e:
-            raise LogReadError(f"{file}: cannot read ({e})") from e
-        except ValueError as e:
-            raise LogReadError(f"{file}: unreadable line: {e}") from e
-        if arr.shape[1] < min_cols:
-            raise LogReadError(f"{file}: {arr.shape[1]} column(s), expected {min_cols}")
-        arrays[name] = arr
-    n_t, n_u, n_x = (len(arrays[k]) for k in ("time", "input", "trajectory"))
-    # The measurements hold one input per interval (N inputs for N + 1 states, the usual
-    # trajectory-data convention): input i acts from time i to time i + 1.
-    if n_x != n_t or n_u not in (n_t, n_t - 1) or n_t < 2:
-        raise LogReadError(
-            f"{folder}: row counts do not match: time.csv {n_t}, input.csv {n_u}, "
-            f"trajectory.csv {n_x} (expected equal, or one input fewer)"
-        )
-    t_s = arrays["time"][:, 0]
-    check_increasing(t_s, "time.csv", str(folder))
-    return StepLog(
-        str(folder),
-        Signal("input.csv commanded velocity", t_s[:n_u], arrays["input"][:, 1], "m/s"),
-        Signal("trajectory.csv measured velocity", t_s, arrays["trajectory"][:, 3], "m/s"),
-    )
 
 
 def is_shared_layout(path: Path) -> bool:

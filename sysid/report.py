@@ -20,7 +20,8 @@ from typing import Any, Literal
 import numpy as np
 
 from sysid.errors import OutputError
-from sysid.fit import MODELS, StepFit
+from sysid.fit import StepFit
+from sysid.models import MODELS
 from sysid.steps import StepWindow
 from sysid.tau_v import TauVFit
 

@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from sysid.fit import unit_step_first_order, unit_step_second_order
+from sysid.models import unit_step_first_order, unit_step_second_order
 from sysid.readers import FloatArray, Signal, StepLog
 
 #: A DBC with the two messages sysid reads by default, laid out per the amdrive CAN contract

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from sysid.identify import identify
-from sysid.readers import read_shared_layout
+from sysid.tables import read_shared_layout
 
 MIN_FIT_PCT = 75.0
 MIN_MEDIAN_FIT_PCT = 90.0

@@ -6,10 +6,12 @@ import numpy as np
 import pytest
 from scipy import signal
 
-from sysid.fit import fit_step, summarise, unit_step_second_order
+from sysid.fit import fit_step
 from sysid.identify import identify
+from sysid.models import unit_step_second_order
 from sysid.readers import Signal, StepLog
 from sysid.steps import find_steps
+from sysid.summary import summarise
 from sysid.synth import Plant, simulate
 
 
@@ -126,7 +128,7 @@ def test_summary_separates_accel_and_decel() -> None:
 def test_analytic_jacobian_matches_finite_differences(name: str, params: list[float]) -> None:
     from scipy.optimize._numdiff import approx_derivative
 
-    from sysid.fit import model_jacobian, model_response
+    from sysid.models import model_jacobian, model_response
 
     t = np.linspace(-0.5, 3.0, 351) + 0.0037  # keep samples off the kink at the dead time
     p = np.asarray(params)

@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 
 from sysid.errors import LogReadError, SignalError, TimestampError
-from sysid.readers import TableSpec, read_can_log, read_shared_layout, read_table
+from sysid.readers import read_can_log
 from sysid.synth import Plant, SynthLog, simulate, write_can_log
+from sysid.tables import TableSpec, read_shared_layout, read_table
 
 
 @pytest.fixture(scope="module")
