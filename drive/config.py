@@ -1,0 +1,394 @@
+"""The daemon's configuration: one frozen pydantic model tree, loaded from TOML.
+
+Sources, later ones override earlier ones field by field (tables are merged deeply):
+
+1. the defaults below, which run on a bench (virtual bus, Zenoh on loopback only);
+2. the files named by the top-level ``include`` list of the config file (paths relative to it),
+   e.g. the ``actuator.toml`` the identification tool writes (``[planner.actuator]``);
+3. the config file itself;
+4. environment variables ``AMDRIVE__<SECTION>__<FIELD>[__<KEY>...]`` (case-insensitive), whose
+   value is read as a TOML value (``20``, ``true``, ``[1.0, 2.0]``, ``"text"``) or else taken as
+   a plain string: ``AMDRIVE__CONTROL__COMMAND_RATE_HZ=20``.
+
+The result is validated once; any bad value raises :class:`~drive.errors.ConfigError` whose
+message names the field path and its source, e.g. ``control.command_rate_hz: must be > 0``.
+
+The ``planner`` section is passed through as a table: the planner validates it
+(``planner.PlannerConfig``), so this module never duplicates the planner's rules.
+"""
+
+from __future__ import annotations
+
+import itertools
+import os
+import re
+import tomllib
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
+
+from drive.errors import ConfigError
+
+ENV_PREFIX = "AMDRIVE__"
+
+PositiveFloat = Annotated[float, Field(gt=0.0, allow_inf_nan=False)]
+NonNegFloat = Annotated[float, Field(ge=0.0, allow_inf_nan=False)]
+FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
+Percent = Annotated[float, Field(ge=0.0, le=100.0, allow_inf_nan=False)]
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+
+class VehicleConfig(_Section):
+    """Geometry and hard limits of the car."""
+
+    id: Annotated[str, Field(pattern=r"^[A-Za-z0-9_-]{1,64}$")] = "bench"
+    wheelbase_m: Annotated[float, Field(gt=0.5, le=10.0, allow_inf_nan=False)] = 2.7
+    # steering-wheel angle / road-wheel angle
+    steering_ratio: Annotated[float, Field(gt=1.0, le=50.0, allow_inf_nan=False)] = 15.0
+    max_road_wheel_angle_rad: Annotated[float, Field(gt=0.0, le=1.2, allow_inf_nan=False)] = 0.55
+    max_speed_mps: Annotated[float, Field(gt=0.0, le=70.0, allow_inf_nan=False)] = 25.0
+
+
+class BusConfig(_Section):
+    """Where the CAN frames go; read by the bus module (``can.Bus(**...)``)."""
+
+    interface: str = "virtual"
+    channel: str = "vcan0"
+    bitrate: Annotated[int, Field(gt=0, le=8_000_000)] = 500_000
+    # None: the DBC shipped with amdrive (can_dbc/amdrive_vehicle.dbc)
+    dbc: str | None = None
+
+
+class CalibrationMap(_Section):
+    """Pedal position (%) over a regular (speed, acceleration) grid.
+
+    For the throttle map ``accels_mps2`` are accelerations, for the brake map decelerations
+    (positive numbers). ``pedal_pct[i][j]`` is the pedal at ``speeds_mps[i]``, ``accels_mps2[j]``.
+    """
+
+    speeds_mps: tuple[NonNegFloat, ...]
+    accels_mps2: tuple[FiniteFloat, ...]
+    pedal_pct: tuple[tuple[Percent, ...], ...]
+
+    @model_validator(mode="after")
+    def _check_grid(self) -> CalibrationMap:
+        for name in ("speeds_mps", "accels_mps2"):
+            axis = getattr(self, name)
+            if len(axis) < 2:
+                raise ValueError(f"{name} needs at least 2 points")
+            if any(b <= a for a, b in itertools.pairwise(axis)):
+                raise ValueError(f"{name} must be strictly increasing")
+        if len(self.pedal_pct) != len(self.speeds_mps) or any(
+            len(row) != len(self.accels_mps2) for row in self.pedal_pct
+        ):
+            raise ValueError(
+                f"pedal_pct must be {len(self.speeds_mps)} rows of {len(self.accels_mps2)} values"
+            )
+        for row in self.pedal_pct:
+            if any(b < a for a, b in itertools.pairwise(row)):
+                raise ValueError("pedal_pct must not decrease with acceleration")
+        return self
+
+
+def _default_throttle_map() -> CalibrationMap:
+    # A mid-size car on a level road: about 8 % pedal per m/s^2 plus drag compensation.
+    speeds = (0.0, 5.0, 10.0, 20.0, 30.0)
+    accels = (0.0, 0.5, 1.0, 2.0, 3.0, 4.0)
+    rows = tuple(
+        tuple(min(100.0, 2.0 + 0.25 * v + 8.0 * a + 1.5 * a * v / 10.0) for a in accels)
+        for v in speeds
+    )
+    return CalibrationMap(speeds_mps=speeds, accels_mps2=accels, pedal_pct=rows)
+
+
+def _default_brake_map() -> CalibrationMap:
+    # About 10 % pedal per m/s^2 of deceleration, a little less at low speed.
+    speeds = (0.0, 5.0, 10.0, 20.0, 30.0)
+    decels = (0.0, 1.0, 2.0, 4.0, 6.0, 8.0)
+    rows = tuple(
+        tuple(min(100.0, 10.0 * d * (0.9 if v < 5.0 else 1.0)) for d in decels) for v in speeds
+    )
+    return CalibrationMap(speeds_mps=speeds, accels_mps2=decels, pedal_pct=rows)
+
+
+class ControlConfig(_Section):
+    """Loop rates and the longitudinal and lateral controllers."""
+
+    plan_rate_hz: Annotated[float, Field(gt=0.0, le=100.0, allow_inf_nan=False)] = 10.0
+    command_rate_hz: Annotated[float, Field(gt=0.0, le=1000.0, allow_inf_nan=False)] = 50.0
+    # sample the plan this far ahead of now to cover the actuator's transport delay
+    lookahead_s: Annotated[float, Field(ge=0.0, le=1.0, allow_inf_nan=False)] = 0.0
+    throttle_map: CalibrationMap = Field(default_factory=_default_throttle_map)
+    brake_map: CalibrationMap = Field(default_factory=_default_brake_map)
+    # speed PI: accel demand = kp * (v_cmd - v) + ki * integral + feed-forward accel
+    kp_per_s: NonNegFloat = 1.5
+    ki_per_s2: NonNegFloat = 0.2
+    integral_limit_mps2: NonNegFloat = 1.0
+    # acceleration of the car with no pedal (drag, engine braking): the middle of the dead band
+    coast_accel_mps2: Annotated[float, Field(ge=-3.0, le=0.0, allow_inf_nan=False)] = -0.3
+    # no pedal while the demand is within +-dead_band/2 of the coast acceleration
+    dead_band_mps2: Annotated[float, Field(ge=0.0, le=2.0, allow_inf_nan=False)] = 0.2
+    # below this speed the curvature is computed at this speed (no division by ~0)
+    low_speed_guard_mps: Annotated[float, Field(gt=0.0, le=5.0, allow_inf_nan=False)] = 1.0
+
+    @model_validator(mode="after")
+    def _check_rates(self) -> ControlConfig:
+        if self.command_rate_hz < self.plan_rate_hz:
+            raise ValueError("command_rate_hz must be >= plan_rate_hz")
+        return self
+
+
+def _default_timeouts() -> dict[str, float]:
+    # 5 cycles of the 10 ms frames, 5 cycles of the 20 ms frames
+    return {
+        "wheel_speeds": 0.05,
+        "imu": 0.05,
+        "steering": 0.05,
+        "driver_input": 0.1,
+        "dbw_status": 0.1,
+    }
+
+
+class SafetyConfig(_Section):
+    """The safety gate: watchdogs, override thresholds, command limits, fallback and stop."""
+
+    # every required input and the age after which it is stale
+    input_timeouts_s: dict[str, PositiveFloat] = Field(default_factory=_default_timeouts)
+    # a plan older than this (or a failed solve) starts the fallback on the previous plan
+    plan_timeout_s: PositiveFloat = 0.25
+    fallback_horizon_s: PositiveFloat = 1.0
+    # controlled stop: brake ramp to this deceleration, steering held
+    stop_decel_mps2: Annotated[float, Field(gt=0.0, le=10.0, allow_inf_nan=False)] = 3.0
+    stop_brake_rate_pct_per_s: PositiveFloat = 50.0
+    standstill_speed_mps: PositiveFloat = 0.1
+    standstill_hold_s: NonNegFloat = 0.5
+    # a latched fault clears after its cause has been absent this long (and never while engaged)
+    fault_clear_s: NonNegFloat = 1.0
+    # driver override thresholds
+    steer_torque_override_nm: PositiveFloat = 2.5
+    accel_pedal_override_pct: Percent = 5.0
+    brake_pedal_override_pct: Percent = 5.0
+    # the DBW kit must report enabled this soon after we engage
+    dbw_enable_timeout_s: PositiveFloat = 0.5
+    # command limits
+    max_throttle_pct: Percent = 60.0
+    max_brake_pct: Percent = 80.0
+    throttle_rate_pct_per_s: PositiveFloat = 100.0
+    brake_rate_pct_per_s: PositiveFloat = 200.0
+    max_accel_mps2: Annotated[float, Field(gt=0.0, le=10.0, allow_inf_nan=False)] = 4.0
+    min_accel_mps2: Annotated[float, Field(lt=0.0, ge=-12.0, allow_inf_nan=False)] = -6.0
+    max_jerk_mps3: PositiveFloat = 10.0
+    max_steer_wheel_angle_rad: Annotated[float, Field(gt=0.0, le=20.0, allow_inf_nan=False)] = 8.0
+    max_lat_accel_mps2: Annotated[float, Field(gt=0.0, le=15.0, allow_inf_nan=False)] = 3.0
+    # steering-wheel rate limit, interpolated over speed
+    steer_rate_speeds_mps: tuple[NonNegFloat, ...] = (0.0, 5.0, 15.0, 30.0)
+    steer_rate_limits_radps: tuple[PositiveFloat, ...] = (6.0, 4.0, 2.0, 1.0)
+
+    @model_validator(mode="after")
+    def _check(self) -> SafetyConfig:
+        if len(self.steer_rate_speeds_mps) != len(self.steer_rate_limits_radps):
+            raise ValueError("steer_rate_speeds_mps and steer_rate_limits_radps differ in length")
+        if not self.steer_rate_speeds_mps:
+            raise ValueError("steer_rate_speeds_mps must not be empty")
+        speeds = self.steer_rate_speeds_mps
+        if any(b <= a for a, b in itertools.pairwise(speeds)):
+            raise ValueError("steer_rate_speeds_mps must be strictly increasing")
+        return self
+
+
+class ZenohConfig(_Section):
+    """The Zenoh session. Defaults: peer on loopback only, no multicast scouting."""
+
+    enabled: bool = True
+    mode: Literal["peer", "client"] = "peer"
+    listen: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
+    connect: tuple[str, ...] = ()
+    multicast_scouting: bool = False
+    # a full Zenoh JSON5 config (TLS, ACL); its settings are applied first, then the fields above
+    config_file: str | None = None
+    # None: vehicle.id
+    vehicle_id: Annotated[str, Field(pattern=r"^[A-Za-z0-9_-]{1,64}$")] | None = None
+    publish_queue: Annotated[int, Field(gt=0, le=100_000)] = 256
+    # inputs (goal, obstacles, pose) older than this are rejected
+    input_max_age_s: PositiveFloat = 0.5
+    # use a pose received over Zenoh instead of dead reckoning
+    external_pose: bool = False
+
+    @field_validator("listen", "connect")
+    @classmethod
+    def _check_endpoints(cls, value: tuple[str, ...]) -> tuple[str, ...]:
+        for endpoint in value:
+            if not re.fullmatch(r"(tcp|udp|tls|quic|unixsock-stream)/.+", endpoint):
+                raise ValueError(f"{endpoint!r} is not a Zenoh endpoint like tcp/127.0.0.1:7447")
+        return value
+
+
+class LoggingConfig(_Section):
+    """Process log level and the CAN frame log (written by ``drive/framelog.py``)."""
+
+    level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = "INFO"
+    frame_log_path: str | None = None  # None: no frame log
+    frame_log_format: Literal["blf", "asc", "log", "csv", "trc", "mf4"] = "blf"
+    rotation_max_bytes: Annotated[int, Field(gt=0)] = 64 * 1024 * 1024
+    rotation_keep: Annotated[int, Field(ge=1, le=10_000)] = 20
+
+
+class DriveConfig(_Section):
+    """The whole daemon configuration."""
+
+    vehicle: VehicleConfig = Field(default_factory=VehicleConfig)
+    bus: BusConfig = Field(default_factory=BusConfig)
+    # validated by planner.PlannerConfig; [planner.actuator] is what sysid writes
+    planner: dict[str, Any] = Field(default_factory=dict)
+    control: ControlConfig = Field(default_factory=ControlConfig)
+    safety: SafetyConfig = Field(default_factory=SafetyConfig)
+    zenoh: ZenohConfig = Field(default_factory=ZenohConfig)
+    logging: LoggingConfig = Field(default_factory=LoggingConfig)
+
+    @property
+    def vehicle_id(self) -> str:
+        """The vehicle id of the Zenoh key space ``amdrive/<vehicle_id>/...``."""
+        return self.zenoh.vehicle_id or self.vehicle.id
+
+
+def load_config(
+    path: str | os.PathLike[str] | None = None,
+    *,
+    env: Mapping[str, str] | None = None,
+) -> DriveConfig:
+    """Load and validate the daemon configuration.
+
+    Parameters
+    ----------
+    path
+        The TOML config file; ``None`` for the defaults only.
+    env
+        Environment for ``AMDRIVE__...`` overrides; ``None`` reads ``os.environ``, pass ``{}``
+        for none.
+
+    Raises
+    ------
+    ConfigError
+        A file is missing or not TOML, an override names no field, or a value is invalid; the
+        message names the field path and where the value came from.
+    """
+    # start from the defaults so that tables (e.g. safety.input_timeouts_s) merge key by key
+    data: dict[str, Any] = DriveConfig().model_dump(mode="python")
+    source = "defaults"
+    if path is not None:
+        file_path = Path(path)
+        main = _read_toml(file_path)
+        includes = main.pop("include", [])
+        if not isinstance(includes, list) or not all(isinstance(i, str) for i in includes):
+            raise ConfigError(f"{file_path}: include: must be a list of file names")
+        for include in includes:
+            inc_path = Path(include)
+            if not inc_path.is_absolute():
+                inc_path = file_path.parent / inc_path
+            _merge(data, _read_toml(inc_path))
+        _merge(data, main)
+        source = str(file_path)
+    env_map = os.environ if env is None else env
+    overrides = _env_overrides(env_map)
+    if overrides:
+        _merge(data, overrides)
+        source += " + AMDRIVE__ environment"
+    return validate_config(data, source=source)
+
+
+def validate_config(data: Mapping[str, Any], *, source: str = "config") -> DriveConfig:
+    """Validate a config table; raise :class:`ConfigError` naming the first bad fields."""
+    try:
+        return DriveConfig.model_validate(data)
+    except ValidationError as e:
+        raise ConfigError(f"{source}: " + "; ".join(_format_errors(e))) from e
+
+
+def _format_errors(error: ValidationError) -> list[str]:
+    lines = []
+    for item in error.errors():
+        loc = ".".join(str(p) for p in item["loc"] if not str(p).startswith("function-"))
+        msg = _short_message(item)
+        lines.append(f"{loc}: {msg}" if loc else msg)
+    return lines
+
+
+def _short_message(item: Any) -> str:
+    ctx = item.get("ctx") or {}
+    kind = item["type"]
+    bounds = {
+        "greater_than": ">",
+        "greater_than_equal": ">=",
+        "less_than": "<",
+        "less_than_equal": "<=",
+    }
+    if kind in bounds:
+        limit = next(iter(ctx.values()))
+        return f"must be {bounds[kind]} {limit} (got {item.get('input')!r})"
+    if kind == "extra_forbidden":
+        return "unknown field"
+    if kind == "finite_number":
+        return "must be a finite number"
+    msg = str(item["msg"])
+    return msg.removeprefix("Value error, ")
+
+
+def _read_toml(path: Path) -> dict[str, Any]:
+    try:
+        with path.open("rb") as f:
+            return tomllib.load(f)
+    except FileNotFoundError as e:
+        raise ConfigError(f"{path}: no such config file") from e
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{path}: not valid TOML: {e}") from e
+    except OSError as e:
+        raise ConfigError(f"{path}: cannot read: {e.strerror}") from e
+
+
+def _merge(into: dict[str, Any], other: Mapping[str, Any]) -> None:
+    for key, value in other.items():
+        if isinstance(value, Mapping) and isinstance(into.get(key), dict):
+            _merge(into[key], value)
+        elif isinstance(value, Mapping):
+            into[key] = {}
+            _merge(into[key], value)
+        else:
+            into[key] = value
+
+
+def _env_overrides(env: Mapping[str, str]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for name in sorted(env):
+        if not name.upper().startswith(ENV_PREFIX):
+            continue
+        parts = [p.lower() for p in name[len(ENV_PREFIX) :].split("__")]
+        if not parts or any(not p for p in parts):
+            raise ConfigError(f"{name}: malformed override name (AMDRIVE__SECTION__FIELD)")
+        node = out
+        for part in parts[:-1]:
+            child = node.setdefault(part, {})
+            if not isinstance(child, dict):
+                raise ConfigError(f"{name}: {part} is both a value and a table")
+            node = child
+        node[parts[-1]] = _parse_env_value(env[name])
+    return out
+
+
+def _parse_env_value(text: str) -> Any:
+    # a TOML value (number, bool, array, quoted string) or else the text itself
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text
