@@ -1,0 +1,598 @@
+"""The safety gate between the controllers and the command frames.
+
+One small module, independent of the planner, modelled on panda's safety layer and Autoware's
+``vehicle_cmd_gate``. It is pure: :meth:`SafetyGate.update` takes the inputs of one command tick
+and the time (an injected monotonic clock, ns) and returns the commands to send and the events
+to publish. It does no I/O apart from logging each event.
+
+States (the ``SYSTEM_STATE`` value table of ``AMD_HEARTBEAT``):
+
+``DISENGAGED``
+    Nothing is commanded: neutral values, every enable off.
+``ENGAGED``
+    The controllers' request is sent through the limits.
+``FALLBACK``
+    The plan is late or the planner failed: the controllers keep following the previous plan
+    shifted in time (the daemon samples it at the current time) for at most
+    ``safety.fallback_horizon_s``, then a controlled stop.
+``STOPPING``
+    Controlled stop: throttle zero, brake ramped to the pedal for ``safety.stop_decel_mps2``,
+    steering held, then disengage once at standstill (or after a deadline without speed).
+``FAULT``
+    Disengaged with a latched fault; engaging is refused until every fault has cleared (its
+    cause absent for ``safety.fault_clear_s``).
+
+Transitions:
+
+- DISENGAGED → ENGAGED only on a rising edge of the engage request while every required input
+  is fresh, the plan is fresh, no pedal or steering override is active and no fault is latched.
+  A held button never re-engages: re-engaging needs a new press.
+- Brake pedal, steering torque above threshold, a DBW override of brake or steering, or the
+  cancel button → disengaged at once (the driver has the car). The accelerator pedal (or the
+  DBW throttle override) only blocks the longitudinal commands while pressed.
+- A required input older than its timeout, a non-finite input or request, a DBW fault or command
+  timeout, or the DBW kit not enabled after engaging → fault latched → STOPPING.
+- Plan older than ``safety.plan_timeout_s`` or a failed solve → FALLBACK; fresh plan → ENGAGED;
+  fallback longer than the horizon → fault ``planner_timeout`` → STOPPING.
+
+Limits on every active command: throttle and brake ranges, never both pedals, throttle rise and
+brake rates (the actuator-side jerk limit), acceleration setpoint range and jerk, steering-wheel
+angle, lateral acceleration (``v^2 tan(delta)/L``) and the speed-dependent steering rate. Rate
+limits use the elapsed time clamped to two nominal periods, so a stalled loop never buys a
+large step. The angle and lateral-acceleration limits are hard: where the lateral limit shrinks
+faster than the rate limit allows (speed rising), the angle sits on the limit.
+"""
+
+from __future__ import annotations
+
+import enum
+import logging
+import math
+from collections.abc import Callable, Mapping
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from drive.config import SafetyConfig, VehicleConfig
+
+log = logging.getLogger(__name__)
+
+# speed below which the lateral-acceleration limit is evaluated at this speed
+_LAT_LIMIT_MIN_SPEED_MPS = 1.0
+
+
+class SystemState(enum.StrEnum):
+    """The gate state; values are the ``SYSTEM_STATE`` value-table names of the DBC."""
+
+    DISENGAGED = "DISENGAGED"
+    ENGAGED = "ENGAGED"
+    FALLBACK = "FALLBACK"
+    STOPPING = "STOPPING"
+    FAULT = "FAULT"
+
+
+_ACTIVE = frozenset({SystemState.ENGAGED, SystemState.FALLBACK, SystemState.STOPPING})
+
+
+@dataclass(frozen=True, slots=True)
+class ActuatorRequest:
+    """What the controllers would like to send (before the gate)."""
+
+    throttle_pct: float
+    brake_pct: float
+    steer_wheel_angle_rad: float
+    speed_setpoint_mps: float = 0.0
+    accel_setpoint_mps2: float = 0.0
+    yaw_rate_setpoint_radps: float = 0.0
+
+
+@dataclass(frozen=True, slots=True)
+class GateInputs:
+    """The inputs of one command tick.
+
+    ``input_stamps_ns`` maps each required input (the keys of ``safety.input_timeouts_s``) to
+    the monotonic time of its last *valid* frame (good counter and checksum), or ``None`` if
+    none arrived yet. ``plan_stamp_ns`` is the stamp of the newest good plan; ``planner_ok`` is
+    false when the last solve failed. ``request`` may be ``None`` while there is no plan.
+    """
+
+    input_stamps_ns: Mapping[str, int | None]
+    speed_mps: float
+    steer_wheel_angle_rad: float
+    brake_pressed: bool = False
+    brake_pedal_pct: float = 0.0
+    accel_pedal_pct: float = 0.0
+    steer_torque_nm: float = 0.0
+    engage_button: bool = False
+    cancel_button: bool = False
+    dbw_enabled: bool = False
+    override_brake: bool = False
+    override_throttle: bool = False
+    override_steer: bool = False
+    dbw_fault_code: int = 0
+    dbw_cmd_timeout: bool = False
+    plan_stamp_ns: int | None = None
+    planner_ok: bool = True
+    request: ActuatorRequest | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class GateCommands:
+    """The commands of one tick, named as the command quantities of the CAN mapping."""
+
+    throttle_pct: float
+    throttle_enable: bool
+    brake_pct: float
+    brake_enable: bool
+    steer_wheel_angle_cmd_rad: float
+    steer_wheel_rate_limit_radps: float
+    steer_enable: bool
+    enable_request: bool
+    system_state: str
+    speed_setpoint_mps: float
+    accel_setpoint_mps2: float
+    yaw_rate_setpoint_radps: float
+
+    def as_quantities(self) -> dict[str, float | bool | str]:
+        """The commands as a ``{quantity: value}`` mapping for the DBC mapping layer."""
+        return asdict(self)
+
+
+@dataclass(frozen=True, slots=True)
+class SafetyEvent:
+    """A state transition, a fault latched or cleared, or a refused engage request."""
+
+    stamp_ns: int
+    kind: str  # "transition" | "fault" | "fault_cleared" | "engage_refused"
+    state_from: str
+    state_to: str
+    reason: str
+    detail: str = ""
+
+
+@dataclass(slots=True)
+class _Last:
+    throttle_pct: float = 0.0
+    brake_pct: float = 0.0
+    steer_rad: float = 0.0
+    accel_mps2: float = 0.0
+    longitudinal_on: bool = False
+
+
+@dataclass(slots=True)
+class _Fault:
+    since_ns: int
+    last_seen_ns: int
+    detail: str = ""
+
+
+@dataclass(slots=True)
+class GateCounters:
+    """Counts since start, for telemetry."""
+
+    ticks: int = 0
+    engagements: int = 0
+    engage_refused: int = 0
+    overrides: int = 0
+    faults: int = 0
+    fallbacks: int = 0
+    stops: int = 0
+    by_fault: dict[str, int] = field(default_factory=dict)
+
+
+def _finite(*values: float) -> bool:
+    return all(math.isfinite(v) for v in values)
+
+
+def _request_finite(req: ActuatorRequest) -> bool:
+    return _finite(
+        req.throttle_pct,
+        req.brake_pct,
+        req.steer_wheel_angle_rad,
+        req.speed_setpoint_mps,
+        req.accel_setpoint_mps2,
+        req.yaw_rate_setpoint_radps,
+    )
+
+
+class SafetyGate:
+    """The engage state machine, the watchdogs and the command limits.
+
+    Parameters
+    ----------
+    safety, vehicle
+        The ``safety`` and ``vehicle`` config sections.
+    command_period_s
+        Nominal command period; rate limits use the elapsed time clamped to twice this.
+    brake_pct_for_decel
+        ``(speed_mps, decel_mps2) -> brake_pct``: the brake calibration map, used for the
+        controlled stop (the longitudinal controller's feed-forward).
+    """
+
+    def __init__(
+        self,
+        safety: SafetyConfig,
+        vehicle: VehicleConfig,
+        *,
+        command_period_s: float,
+        brake_pct_for_decel: Callable[[float, float], float],
+    ) -> None:
+        if not command_period_s > 0.0:
+            raise ValueError("command_period_s must be > 0")
+        self._cfg = safety
+        self._veh = vehicle
+        self._period_s = command_period_s
+        self._brake_for_decel = brake_pct_for_decel
+        self._rate_speeds = np.asarray(safety.steer_rate_speeds_mps, dtype=float)
+        self._rate_limits = np.asarray(safety.steer_rate_limits_radps, dtype=float)
+        self._state = SystemState.DISENGAGED
+        self._faults: dict[str, _Fault] = {}
+        self._last = _Last()
+        self._last_now_ns: int | None = None
+        self._prev_engage_button = True  # a button held at start-up is not a press
+        self._engaged_since_ns = 0
+        self._fallback_since_ns = 0
+        self._stop_deadline_ns = 0
+        self._standstill_since_ns: int | None = None
+        self._last_finite_speed_mps = 0.0
+        self._stop_brake_target_pct = 0.0
+        self.counters = GateCounters()
+
+    # ------------------------------------------------------------------ queries
+    @property
+    def state(self) -> SystemState:
+        """The current state."""
+        return self._state
+
+    @property
+    def faults(self) -> frozenset[str]:
+        """The names of the latched faults."""
+        return frozenset(self._faults)
+
+    def steer_rate_limit_radps(self, speed_mps: float) -> float:
+        """The steering-wheel rate limit at a speed (interpolated over the config table)."""
+        v = speed_mps if math.isfinite(speed_mps) else self._last_finite_speed_mps
+        return float(np.interp(abs(v), self._rate_speeds, self._rate_limits))
+
+    def steer_angle_limit_rad(self, speed_mps: float) -> float:
+        """The steering-wheel angle limit at a speed: angle range and lateral acceleration."""
+        v = max(abs(speed_mps), _LAT_LIMIT_MIN_SPEED_MPS)
+        road_wheel = math.atan(self._cfg.max_lat_accel_mps2 * self._veh.wheelbase_m / (v * v))
+        return min(self._cfg.max_steer_wheel_angle_rad, road_wheel * self._veh.steering_ratio)
+
+    # ------------------------------------------------------------------ update
+    def update(self, inputs: GateInputs, now_ns: int) -> tuple[GateCommands, list[SafetyEvent]]:
+        """Run one command tick.
+
+        Returns
+        -------
+        commands
+            The commands to send now (neutral with every enable off unless active).
+        events
+            Transitions, faults and refusals of this tick, in order (each already logged).
+        """
+        events: list[SafetyEvent] = []
+        dt_s = self._elapsed_s(now_ns)
+        self.counters.ticks += 1
+        speed = inputs.speed_mps
+        if math.isfinite(speed):
+            self._last_finite_speed_mps = speed
+        speed_for_limits = self._last_finite_speed_mps
+
+        press = inputs.engage_button and not self._prev_engage_button
+        self._prev_engage_button = inputs.engage_button
+
+        # faults: conditions of this tick, latched
+        conditions = self._fault_conditions(inputs, now_ns)
+        for name, detail in conditions.items():
+            self._latch(name, detail, now_ns, events)
+
+        steer_override = (
+            inputs.override_steer
+            or not math.isfinite(inputs.steer_torque_nm)
+            or abs(inputs.steer_torque_nm) > self._cfg.steer_torque_override_nm
+        )
+        brake_override = (
+            inputs.brake_pressed
+            or inputs.override_brake
+            or not math.isfinite(inputs.brake_pedal_pct)
+            or inputs.brake_pedal_pct > self._cfg.brake_pedal_override_pct
+        )
+        accel_override = (
+            inputs.override_throttle
+            or not math.isfinite(inputs.accel_pedal_pct)
+            or inputs.accel_pedal_pct > self._cfg.accel_pedal_override_pct
+        )
+        plan_fresh = (
+            inputs.planner_ok
+            and inputs.plan_stamp_ns is not None
+            and 0 <= now_ns - inputs.plan_stamp_ns <= self._cfg.plan_timeout_s * 1e9
+        )
+
+        # state machine
+        if self._state in _ACTIVE:
+            if brake_override or steer_override or inputs.cancel_button:
+                reason = (
+                    "brake_override"
+                    if brake_override
+                    else "steer_override"
+                    if steer_override
+                    else "cancel"
+                )
+                if reason != "cancel":
+                    self.counters.overrides += 1
+                self._disengage(reason, now_ns, events)
+            elif self._state is SystemState.STOPPING:
+                if self._stop_done(inputs, now_ns):
+                    self._disengage("stop_complete", now_ns, events)
+            elif self._faults:
+                self._start_stop(", ".join(sorted(self._faults)), inputs, now_ns, events)
+            elif self._state is SystemState.ENGAGED and not plan_fresh:
+                self.counters.fallbacks += 1
+                self._fallback_since_ns = now_ns
+                self._go(SystemState.FALLBACK, "plan_late_or_failed", now_ns, events)
+            elif self._state is SystemState.FALLBACK:
+                if plan_fresh:
+                    self._go(SystemState.ENGAGED, "plan_recovered", now_ns, events)
+                elif now_ns - self._fallback_since_ns >= self._cfg.fallback_horizon_s * 1e9:
+                    self._latch("planner_timeout", "fallback horizon exceeded", now_ns, events)
+                    self._start_stop("planner_timeout", inputs, now_ns, events)
+        else:
+            self._clear_faults(now_ns, events)
+            resting = SystemState.FAULT if self._faults else SystemState.DISENGAGED
+            if self._state is not resting:
+                self._go(
+                    resting, "faults latched" if self._faults else "faults cleared", now_ns, events
+                )
+            if press:
+                refusal = self._engage_refusal(
+                    inputs, plan_fresh, brake_override, steer_override, accel_override
+                )
+                if refusal:
+                    self.counters.engage_refused += 1
+                    st = self._state.value
+                    self._event(events, SafetyEvent(now_ns, "engage_refused", st, st, refusal))
+                else:
+                    self.counters.engagements += 1
+                    self._engaged_since_ns = now_ns
+                    self._last = _Last(steer_rad=self._measured_steer(inputs))
+                    self._go(SystemState.ENGAGED, "engage_request", now_ns, events)
+
+        commands = self._commands(inputs, speed_for_limits, dt_s, accel_override)
+        return commands, events
+
+    # ------------------------------------------------------------------ faults
+    def _fault_conditions(self, inputs: GateInputs, now_ns: int) -> dict[str, str]:
+        found: dict[str, str] = {}
+        for name, timeout_s in self._cfg.input_timeouts_s.items():
+            stamp = inputs.input_stamps_ns.get(name)
+            if stamp is None:
+                found[f"input_stale:{name}"] = "never received"
+            elif now_ns - stamp > timeout_s * 1e9:
+                found[f"input_stale:{name}"] = f"age {(now_ns - stamp) / 1e9:.3f} s"
+        if not _finite(inputs.speed_mps, inputs.steer_wheel_angle_rad):
+            found["nonfinite_input"] = (
+                f"speed {inputs.speed_mps}, steer {inputs.steer_wheel_angle_rad}"
+            )
+        if inputs.dbw_fault_code != 0:
+            found["dbw_fault"] = f"code {inputs.dbw_fault_code}"
+        if inputs.dbw_cmd_timeout:
+            found["dbw_cmd_timeout"] = "the DBW kit reports our commands late"
+        if self._state in _ACTIVE:
+            req = inputs.request
+            if req is None:
+                found["no_request"] = "no controller request while engaged"
+            elif not _request_finite(req):
+                found["nonfinite_request"] = repr(req)
+            if (
+                not inputs.dbw_enabled
+                and now_ns - self._engaged_since_ns > self._cfg.dbw_enable_timeout_s * 1e9
+            ):
+                found["dbw_not_enabled"] = "the DBW kit does not report enabled"
+        return found
+
+    def _latch(self, name: str, detail: str, now_ns: int, events: list[SafetyEvent]) -> None:
+        fault = self._faults.get(name)
+        if fault is not None:
+            fault.last_seen_ns = now_ns
+            return
+        self._faults[name] = _Fault(since_ns=now_ns, last_seen_ns=now_ns, detail=detail)
+        self.counters.faults += 1
+        self.counters.by_fault[name] = self.counters.by_fault.get(name, 0) + 1
+        st = self._state.value
+        self._event(events, SafetyEvent(now_ns, "fault", st, st, name, detail))
+
+    def _clear_faults(self, now_ns: int, events: list[SafetyEvent]) -> None:
+        clear_ns = self._cfg.fault_clear_s * 1e9
+        for name in sorted(self._faults):
+            if now_ns - self._faults[name].last_seen_ns >= clear_ns:
+                del self._faults[name]
+                st = self._state.value
+                self._event(events, SafetyEvent(now_ns, "fault_cleared", st, st, name))
+
+    def _engage_refusal(
+        self,
+        inputs: GateInputs,
+        plan_fresh: bool,
+        brake_override: bool,
+        steer_override: bool,
+        accel_override: bool,
+    ) -> str:
+        reasons = [f"fault {name}" for name in sorted(self._faults)]
+        if brake_override:
+            reasons.append("brake pressed")
+        if steer_override:
+            reasons.append("steering torque")
+        if accel_override:
+            reasons.append("accelerator pressed")
+        if inputs.cancel_button:
+            reasons.append("cancel pressed")
+        if not plan_fresh:
+            reasons.append("no fresh plan")
+        req = inputs.request
+        if req is None or not _request_finite(req):
+            reasons.append("no usable controller request")
+        angle = inputs.steer_wheel_angle_rad
+        if math.isfinite(angle) and abs(angle) > self.steer_angle_limit_rad(inputs.speed_mps):
+            # engaging would have to yank the wheel back inside the limit
+            reasons.append("steering angle beyond the limit at this speed")
+        return "; ".join(reasons)
+
+    # ------------------------------------------------------------------ transitions
+    def _go(self, to: SystemState, reason: str, now_ns: int, events: list[SafetyEvent]) -> None:
+        self._event(events, SafetyEvent(now_ns, "transition", self._state.value, to.value, reason))
+        self._state = to
+
+    def _disengage(self, reason: str, now_ns: int, events: list[SafetyEvent]) -> None:
+        self._go(
+            SystemState.FAULT if self._faults else SystemState.DISENGAGED, reason, now_ns, events
+        )
+        self._last = _Last()
+
+    def _start_stop(
+        self, reason: str, inputs: GateInputs, now_ns: int, events: list[SafetyEvent]
+    ) -> None:
+        self.counters.stops += 1
+        v0 = abs(self._last_finite_speed_mps)
+        stop_s = 1.5 * v0 / self._cfg.stop_decel_mps2 + self._cfg.standstill_hold_s + 1.0
+        self._stop_deadline_ns = now_ns + int(stop_s * 1e9)
+        self._standstill_since_ns = None
+        target = self._brake_for_decel(v0, self._cfg.stop_decel_mps2)
+        if not math.isfinite(target):
+            target = self._cfg.max_brake_pct
+        self._stop_brake_target_pct = min(max(target, 0.0), self._cfg.max_brake_pct)
+        self._go(SystemState.STOPPING, reason, now_ns, events)
+
+    def _stop_done(self, inputs: GateInputs, now_ns: int) -> bool:
+        stamp = inputs.input_stamps_ns.get("wheel_speeds")
+        timeout = self._cfg.input_timeouts_s.get("wheel_speeds")
+        speed_valid = math.isfinite(inputs.speed_mps) and (
+            timeout is None or (stamp is not None and now_ns - stamp <= timeout * 1e9)
+        )
+        if speed_valid and abs(inputs.speed_mps) <= self._cfg.standstill_speed_mps:
+            if self._standstill_since_ns is None:
+                self._standstill_since_ns = now_ns
+            if now_ns - self._standstill_since_ns >= self._cfg.standstill_hold_s * 1e9:
+                return True
+        else:
+            self._standstill_since_ns = None
+        return now_ns >= self._stop_deadline_ns
+
+    def _event(self, events: list[SafetyEvent], event: SafetyEvent) -> None:
+        events.append(event)
+        level = logging.INFO if event.kind in ("transition", "fault_cleared") else logging.WARNING
+        log.log(
+            level,
+            "safety %s %s -> %s: %s %s",
+            event.kind,
+            event.state_from,
+            event.state_to,
+            event.reason,
+            event.detail,
+        )
+
+    # ------------------------------------------------------------------ commands
+    def _elapsed_s(self, now_ns: int) -> float:
+        last = self._last_now_ns
+        self._last_now_ns = now_ns
+        if last is None:
+            return self._period_s
+        return min(max(now_ns - last, 0) / 1e9, 2.0 * self._period_s)
+
+    def _measured_steer(self, inputs: GateInputs) -> float:
+        angle = inputs.steer_wheel_angle_rad
+        if not math.isfinite(angle):
+            return 0.0
+        limit = self._cfg.max_steer_wheel_angle_rad
+        return min(max(angle, -limit), limit)
+
+    def _commands(
+        self, inputs: GateInputs, speed_mps: float, dt_s: float, accel_override: bool
+    ) -> GateCommands:
+        cfg = self._cfg
+        rate_limit = self.steer_rate_limit_radps(speed_mps)
+        if self._state not in _ACTIVE:
+            self._last = _Last(steer_rad=self._measured_steer(inputs))
+            return GateCommands(
+                throttle_pct=0.0,
+                throttle_enable=False,
+                brake_pct=0.0,
+                brake_enable=False,
+                steer_wheel_angle_cmd_rad=self._last.steer_rad,
+                steer_wheel_rate_limit_radps=rate_limit,
+                steer_enable=False,
+                enable_request=False,
+                system_state=self._state.value,
+                speed_setpoint_mps=0.0,
+                accel_setpoint_mps2=0.0,
+                yaw_rate_setpoint_radps=0.0,
+            )
+
+        last = self._last
+        stopping = self._state is SystemState.STOPPING
+        req = inputs.request
+        if stopping or req is None or not _request_finite(req):
+            want_throttle = 0.0
+            want_brake = self._stop_brake_target_pct
+            want_accel = -cfg.stop_decel_mps2
+            want_steer = last.steer_rad  # held
+            speed_sp, yaw_sp = 0.0, 0.0
+            brake_rate = min(cfg.stop_brake_rate_pct_per_s, cfg.brake_rate_pct_per_s)
+        else:
+            want_throttle = req.throttle_pct
+            want_brake = req.brake_pct
+            want_accel = req.accel_setpoint_mps2
+            want_steer = req.steer_wheel_angle_rad
+            speed_sp = min(max(req.speed_setpoint_mps, 0.0), self._veh.max_speed_mps)
+            yaw_limit = cfg.max_lat_accel_mps2 / max(abs(speed_mps), _LAT_LIMIT_MIN_SPEED_MPS)
+            yaw_sp = min(max(req.yaw_rate_setpoint_radps, -yaw_limit), yaw_limit)
+            brake_rate = cfg.brake_rate_pct_per_s
+
+        # longitudinal
+        if accel_override:
+            throttle, brake, long_on = 0.0, 0.0, False
+        else:
+            long_on = True
+            prev_throttle = last.throttle_pct if last.longitudinal_on else 0.0
+            prev_brake = last.brake_pct if last.longitudinal_on else 0.0
+            throttle = min(max(want_throttle, 0.0), cfg.max_throttle_pct)
+            brake = min(max(want_brake, 0.0), cfg.max_brake_pct)
+            # releasing the throttle is always allowed; pressing it is rate limited
+            throttle = min(throttle, prev_throttle + cfg.throttle_rate_pct_per_s * dt_s)
+            step = brake_rate * dt_s
+            brake = min(max(brake, prev_brake - step), prev_brake + step)
+            if brake > 0.0:
+                # never both pedals: the brake wins, and the throttle waits for its release
+                throttle = 0.0
+        accel = min(max(want_accel, cfg.min_accel_mps2), cfg.max_accel_mps2)
+        jerk_step = cfg.max_jerk_mps3 * dt_s
+        accel = min(max(accel, last.accel_mps2 - jerk_step), last.accel_mps2 + jerk_step)
+
+        # lateral: angle and lateral-acceleration limits are hard, the rate limit applies inside
+        angle_limit = self.steer_angle_limit_rad(speed_mps)
+        steer = min(max(want_steer, -angle_limit), angle_limit)
+        step = rate_limit * dt_s
+        steer = min(max(steer, last.steer_rad - step), last.steer_rad + step)
+        steer = min(max(steer, -angle_limit), angle_limit)
+
+        self._last = _Last(
+            throttle_pct=throttle,
+            brake_pct=brake,
+            steer_rad=steer,
+            accel_mps2=accel,
+            longitudinal_on=long_on,
+        )
+        return GateCommands(
+            throttle_pct=throttle,
+            throttle_enable=long_on,
+            brake_pct=brake,
+            brake_enable=long_on,
+            steer_wheel_angle_cmd_rad=steer,
+            steer_wheel_rate_limit_radps=rate_limit,
+            steer_enable=True,
+            enable_request=True,
+            system_state=self._state.value,
+            speed_setpoint_mps=speed_sp,
+            accel_setpoint_mps2=accel,
+            yaw_rate_setpoint_radps=yaw_sp,
+        )
