@@ -142,6 +142,9 @@ class ControlConfig(_Section):
     dead_band_mps2: Annotated[float, Field(ge=0.0, le=2.0, allow_inf_nan=False)] = 0.2
     # below this speed the curvature is computed at this speed (no division by ~0)
     low_speed_guard_mps: Annotated[float, Field(gt=0.0, le=5.0, allow_inf_nan=False)] = 1.0
+    # asked to stand still and slower than this: hold the brake at standstill_brake_pct
+    standstill_speed_mps: Annotated[float, Field(gt=0.0, le=2.0, allow_inf_nan=False)] = 0.2
+    standstill_brake_pct: Percent = 20.0
 
     @model_validator(mode="after")
     def _check_rates(self) -> ControlConfig:
@@ -159,6 +162,17 @@ def _default_timeouts() -> dict[str, float]:
         "driver_input": 0.1,
         "dbw_status": 0.1,
     }
+
+
+class EstimatorConfig(_Section):
+    """State estimation from the wheel speeds and the IMU."""
+
+    # a wheel further than max(abs, rel * |median|) from the median of the four is rejected
+    wheel_outlier_abs_mps: PositiveFloat = 0.5
+    wheel_outlier_rel: Annotated[float, Field(ge=0.0, le=1.0, allow_inf_nan=False)] = 0.05
+    yaw_rate_bias_radps: FiniteFloat = 0.0
+    # an external pose older than this is not used (dead reckoning continues from it)
+    external_pose_max_age_s: PositiveFloat = 0.5
 
 
 class SafetyConfig(_Section):
@@ -253,6 +267,7 @@ class DriveConfig(_Section):
     # validated by planner.PlannerConfig; [planner.actuator] is what sysid writes
     planner: dict[str, Any] = Field(default_factory=dict)
     control: ControlConfig = Field(default_factory=ControlConfig)
+    estimator: EstimatorConfig = Field(default_factory=EstimatorConfig)
     safety: SafetyConfig = Field(default_factory=SafetyConfig)
     zenoh: ZenohConfig = Field(default_factory=ZenohConfig)
     logging: LoggingConfig = Field(default_factory=LoggingConfig)
