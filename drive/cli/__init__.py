@@ -21,10 +21,12 @@ from collections.abc import Sequence
 _SUBCOMMANDS: dict[str | None, list[str]] = {
     None: [],
     "bench": ["drive.cli.bench_planner"],
+    "telemetry": ["drive.cli.telemetry"],
 }
 
 _GROUP_HELP = {
     "bench": "benchmarks that print numbers and write JSON",
+    "telemetry": "watch and record the Zenoh telemetry",
 }
 
 EXIT_OK = 0

@@ -1,0 +1,183 @@
+"""``amdrive telemetry echo|record|schemas``: watch, record and describe the Zenoh telemetry.
+
+``echo`` and ``record`` join as a Zenoh *client* of the daemon: they connect to the daemon's
+``listen`` endpoints from the config (loopback by default) or to ``--connect`` endpoints (the
+car from a laptop), and never listen themselves. ``record`` writes MCAP with JSON messages and
+their JSON schemas (``jsonschema`` encoding), which Foxglove and PlotJuggler open.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any, BinaryIO
+
+_POLL_S = 0.005
+
+
+def add_subparser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--config", type=Path, help="daemon config TOML (its [zenoh] section)")
+    common.add_argument(
+        "--connect",
+        action="append",
+        metavar="ENDPOINT",
+        help="Zenoh endpoint to connect to, e.g. tcp/10.0.0.2:7447 (repeatable; "
+        "default: the config's zenoh.listen)",
+    )
+    common.add_argument("--count", type=int, help="stop after this many messages")
+    common.add_argument("--duration", type=float, help="stop after this many seconds")
+
+    echo = subparsers.add_parser(
+        "echo", parents=[common], help="print messages of a key expression as JSON lines"
+    )
+    echo.add_argument("keyexpr", help="key expression, e.g. 'amdrive/bench/**'")
+    echo.set_defaults(func=_echo)
+
+    record = subparsers.add_parser(
+        "record", parents=[common], help="record messages to an MCAP file (JSON + schemas)"
+    )
+    record.add_argument("file", type=Path, help="output .mcap file")
+    record.add_argument(
+        "--keyexpr", default="amdrive/**", help="key expression (default: amdrive/**)"
+    )
+    record.set_defaults(func=_record)
+
+    schemas = subparsers.add_parser("schemas", help="write the JSON schemas of every message")
+    schemas.add_argument("--out", type=Path, default=Path("deploy/schemas"), help="folder")
+    schemas.set_defaults(func=_schemas)
+
+
+def _client_config(args: argparse.Namespace) -> Any:
+    from drive.config import ZenohConfig, load_config
+    from drive.telemetry import zenoh_config
+
+    cfg = load_config(args.config).zenoh if args.config else load_config(None).zenoh
+    connect = tuple(args.connect) if args.connect else cfg.listen
+    client = ZenohConfig(
+        mode="client",
+        listen=(),
+        connect=connect,
+        multicast_scouting=False,
+        config_file=cfg.config_file,
+    )
+    return zenoh_config(client)
+
+
+def _drain(args: argparse.Namespace, keyexpr: str, handle: Any) -> int:
+    """Subscribe and call ``handle(sample)`` until --count, --duration or Ctrl-C."""
+    import zenoh
+
+    from drive.errors import TelemetryError
+
+    if args.count is not None and args.count < 1:
+        raise ValueError("--count must be >= 1")
+    conf = _client_config(args)
+    try:
+        session = zenoh.open(conf)
+    except Exception as e:
+        raise TelemetryError(f"cannot connect to zenoh: {e}") from e
+    n = 0
+    deadline = None if args.duration is None else time.monotonic() + args.duration
+    with session:
+        sub = session.declare_subscriber(keyexpr, zenoh.handlers.RingChannel(1024))
+        try:
+            while deadline is None or time.monotonic() < deadline:
+                sample = sub.try_recv()
+                if sample is None:
+                    time.sleep(_POLL_S)
+                    continue
+                handle(sample)
+                n += 1
+                if args.count is not None and n >= args.count:
+                    break
+        except KeyboardInterrupt:
+            pass
+        finally:
+            sub.undeclare()
+    return n
+
+
+def _echo(args: argparse.Namespace) -> int:
+    def handle(sample: Any) -> None:
+        payload = sample.payload.to_bytes()
+        try:
+            text = json.dumps(json.loads(payload), separators=(",", ":"))
+        except (UnicodeDecodeError, json.JSONDecodeError):
+            text = json.dumps({"raw": payload.hex()})
+        print(f"{sample.key_expr} {text}", flush=True)
+
+    _drain(args, args.keyexpr, handle)
+    return 0
+
+
+class McapJsonWriter:
+    """MCAP with one channel per key, JSON messages, the topic's JSON schema when known."""
+
+    def __init__(self, stream: BinaryIO) -> None:
+        from mcap.writer import Writer
+
+        self._writer = Writer(stream)
+        self._writer.start(profile="", library="amdrive")
+        self._channels: dict[str, int] = {}
+        self._schemas: dict[str, int] = {}
+        self.messages = 0
+
+    def write(self, key_expr: str, payload: bytes, log_time_ns: int) -> None:
+        """Add one message on the channel of its key."""
+        channel = self._channels.get(key_expr)
+        if channel is None:
+            channel = self._writer.register_channel(
+                topic=key_expr, message_encoding="json", schema_id=self._schema_for(key_expr)
+            )
+            self._channels[key_expr] = channel
+        self._writer.add_message(
+            channel, log_time=log_time_ns, data=payload, publish_time=log_time_ns,
+            sequence=self.messages,
+        )  # fmt: skip
+        self.messages += 1
+
+    def finish(self) -> None:
+        """Write the summary; the file is complete after this."""
+        self._writer.finish()
+
+    def _schema_for(self, key_expr: str) -> int:
+        from drive.messages import json_schema, schema_name, topic_of
+
+        topic = topic_of(key_expr)
+        if topic is None:
+            return 0  # schemaless JSON
+        if topic not in self._schemas:
+            self._schemas[topic] = self._writer.register_schema(
+                name=schema_name(topic),
+                encoding="jsonschema",
+                data=json.dumps(json_schema(topic)).encode(),
+            )
+        return self._schemas[topic]
+
+
+def _record(args: argparse.Namespace) -> int:
+    args.file.parent.mkdir(parents=True, exist_ok=True)
+    with args.file.open("wb") as stream:
+        writer = McapJsonWriter(stream)
+        try:
+            _drain(
+                args,
+                args.keyexpr,
+                lambda s: writer.write(str(s.key_expr), s.payload.to_bytes(), time.time_ns()),
+            )
+        finally:
+            writer.finish()  # a complete file even after Ctrl-C or an error
+    print(f"{writer.messages} messages -> {args.file}", file=sys.stderr)
+    return 0
+
+
+def _schemas(args: argparse.Namespace) -> int:
+    from drive.messages import write_schemas
+
+    for path in write_schemas(args.out):
+        print(path)
+    return 0

@@ -1,0 +1,210 @@
+"""Inputs over Zenoh: goal, obstacles and external pose, validated before use.
+
+Keys ``amdrive/<vehicle_id>/input/goal``, ``.../input/obstacles``, ``.../input/pose`` (JSON,
+models in :mod:`drive.messages`). A message is rejected and counted, by reason, when it is not
+JSON of its model (``malformed``), has a non-finite or out-of-range value (``invalid``), is older
+than ``zenoh.input_max_age_s`` (``stale``) or stamped further than that in the future
+(``future``, a clock problem on the sender). An accepted message replaces the previous one of its
+topic; the planner reads the latest with its monotonic reception stamp (the message's age at
+reception subtracted), so its age is known at every use.
+
+:func:`parse_input` is the pure validation; :class:`ZenohInputs` subscribes with
+``handlers.RingChannel`` (a slow consumer never starves the link) drained by its own thread.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+from pydantic import BaseModel, ValidationError
+
+from drive.errors import InputError, TelemetryError
+from drive.messages import INPUT_TOPICS, InputStatsMsg, key
+
+log = logging.getLogger(__name__)
+
+REJECT_REASONS = ("malformed", "invalid", "stale", "future")
+
+
+class InputRejected(InputError):
+    """An input message was rejected; ``reason`` is one of :data:`REJECT_REASONS`."""
+
+    def __init__(self, reason: str, message: str) -> None:
+        super().__init__(f"{reason}: {message}")
+        self.reason = reason
+
+
+def parse_input(topic: str, payload: bytes, *, now_wall_ns: int, max_age_s: float) -> BaseModel:
+    """Validate one input message.
+
+    Raises
+    ------
+    InputRejected
+        With ``reason`` ``malformed``, ``invalid``, ``stale`` or ``future``.
+    """
+    model = INPUT_TOPICS.get(topic)
+    if model is None:
+        raise InputRejected("malformed", f"unknown input topic {topic!r}")
+    try:
+        data = json.loads(payload)
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise InputRejected("malformed", f"{topic}: not JSON: {e}") from e
+    if not isinstance(data, dict):
+        raise InputRejected("malformed", f"{topic}: not a JSON object")
+    try:
+        msg = model.model_validate(data)
+    except ValidationError as e:
+        first = e.errors()[0]
+        loc = ".".join(str(p) for p in first["loc"])
+        kind = "malformed" if first["type"] in ("missing", "extra_forbidden") else "invalid"
+        raise InputRejected(kind, f"{topic}: {loc}: {first['msg']}") from e
+    age_s = (now_wall_ns - msg.stamp_ns) / 1e9  # type: ignore[attr-defined]
+    if age_s > max_age_s:
+        raise InputRejected("stale", f"{topic}: {age_s:.3f} s old")
+    if age_s < -max_age_s:
+        raise InputRejected("future", f"{topic}: stamped {-age_s:.3f} s in the future")
+    return msg
+
+
+@dataclass(frozen=True, slots=True)
+class Received:
+    """An accepted input and when its data was measured, on the local monotonic clock."""
+
+    message: BaseModel
+    stamp_mono_ns: int
+
+    def age_s(self, now_mono_ns: int) -> float:
+        """Age of the data at ``now_mono_ns``."""
+        return (now_mono_ns - self.stamp_mono_ns) / 1e9
+
+
+class InputStore:
+    """The latest accepted message per input topic, and the counters (thread-safe)."""
+
+    def __init__(
+        self,
+        *,
+        max_age_s: float,
+        wall_clock_ns: Callable[[], int] = time.time_ns,
+        mono_clock_ns: Callable[[], int] = time.monotonic_ns,
+    ) -> None:
+        self._max_age_s = max_age_s
+        self._wall = wall_clock_ns
+        self._mono = mono_clock_ns
+        self._lock = threading.Lock()
+        self._latest: dict[str, Received] = {}
+        self.accepted = dict.fromkeys(INPUT_TOPICS, 0)
+        self.rejected = {t: dict.fromkeys(REJECT_REASONS, 0) for t in INPUT_TOPICS}
+        self._last_log = 0.0
+
+    def offer(self, topic: str, payload: bytes) -> bool:
+        """Validate and store one message; return whether it was accepted."""
+        now_wall, now_mono = self._wall(), self._mono()
+        try:
+            msg = parse_input(topic, payload, now_wall_ns=now_wall, max_age_s=self._max_age_s)
+        except InputRejected as e:
+            with self._lock:
+                if topic in self.rejected:
+                    self.rejected[topic][e.reason] += 1
+            if time.monotonic() - self._last_log > 5.0:  # rate-limited
+                self._last_log = time.monotonic()
+                log.warning("input rejected: %s", e)
+            return False
+        age_ns = max(now_wall - msg.stamp_ns, 0)  # type: ignore[attr-defined]
+        with self._lock:
+            self._latest[topic] = Received(msg, now_mono - age_ns)
+            self.accepted[topic] += 1
+        return True
+
+    def latest(self, topic: str) -> Received | None:
+        """The latest accepted message of a topic (``None`` before the first)."""
+        with self._lock:
+            return self._latest.get(topic)
+
+    def stats(self, stamp_ns: int | None = None) -> InputStatsMsg:
+        """The counters as a message."""
+        with self._lock:
+            return InputStatsMsg(
+                stamp_ns=self._wall() if stamp_ns is None else stamp_ns,
+                accepted=dict(self.accepted),
+                rejected={t: dict(r) for t, r in self.rejected.items()},
+            )
+
+
+class ZenohInputs:
+    """Subscribes the input topics of a vehicle and feeds an :class:`InputStore`.
+
+    Parameters
+    ----------
+    session
+        An open ``zenoh.Session``.
+    vehicle_id
+        The vehicle id of the key space.
+    store
+        Where accepted messages go.
+    ring_size
+        Samples a subscriber holds before dropping the oldest.
+    poll_s
+        How often the worker drains the subscribers when they are empty.
+    """
+
+    def __init__(
+        self,
+        session: Any,
+        vehicle_id: str,
+        store: InputStore,
+        *,
+        ring_size: int = 16,
+        poll_s: float = 0.002,
+    ) -> None:
+        import zenoh
+
+        self.store = store
+        self._poll_s = poll_s
+        self._stop = threading.Event()
+        try:
+            self._subscribers = {
+                topic: session.declare_subscriber(
+                    key(vehicle_id, topic), zenoh.handlers.RingChannel(ring_size)
+                )
+                for topic in INPUT_TOPICS
+            }
+        except Exception as e:
+            raise TelemetryError(f"cannot subscribe the inputs: {e}") from e
+        self._thread = threading.Thread(target=self._run, name="amdrive-inputs", daemon=True)
+        self._thread.start()
+
+    def close(self) -> None:
+        """Stop the worker and undeclare the subscribers (before closing the session)."""
+        self._stop.set()
+        self._thread.join(2.0)
+        for sub in self._subscribers.values():
+            try:
+                sub.undeclare()
+            except Exception as e:
+                log.debug("undeclare: %s", e)
+
+    def __enter__(self) -> ZenohInputs:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def _run(self) -> None:
+        # polling try_recv: a blocking recv cannot be woken up for a clean shutdown
+        while not self._stop.is_set():
+            got = False
+            for topic, sub in self._subscribers.items():
+                sample = sub.try_recv()
+                while sample is not None:
+                    got = True
+                    self.store.offer(topic, sample.payload.to_bytes())
+                    sample = sub.try_recv()
+            if not got:
+                self._stop.wait(self._poll_s)

@@ -1,0 +1,97 @@
+"""``amdrive telemetry echo|record|schemas`` against a publisher on loopback."""
+
+from __future__ import annotations
+
+import json
+import threading
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+from drive_zenoh_helpers import free_port, peer
+
+from drive import cli
+from drive.messages import SafetyEventMsg, key, schema_files
+
+
+@pytest.fixture
+def publishing() -> Iterator[str]:
+    """A peer publishing safety events of vehicle t1 at 50 Hz; yields its endpoint."""
+    port = free_port()
+    stop = threading.Event()
+    with peer(port) as session:
+        pub = session.declare_publisher(key("t1", "safety/event"))
+        other = session.declare_publisher("elsewhere/raw")
+
+        def run() -> None:
+            i = 0
+            while not stop.is_set():
+                msg = SafetyEventMsg(
+                    stamp_ns=i,
+                    kind="transition",
+                    state_from="A",
+                    state_to="B",
+                    reason="test",
+                    detail="",
+                )
+                pub.put(msg.model_dump_json().encode())
+                other.put(b"\x00\x01")
+                i += 1
+                stop.wait(0.02)
+
+        thread = threading.Thread(target=run)
+        thread.start()
+        try:
+            yield f"tcp/127.0.0.1:{port}"
+        finally:
+            stop.set()
+            thread.join()
+            pub.undeclare()
+            other.undeclare()
+
+
+def test_echo_prints_json_lines(publishing: str, capsys: pytest.CaptureFixture[str]) -> None:
+    status = cli.main(["telemetry", "echo", "amdrive/t1/**", "--connect", publishing,
+                       "--count", "3", "--duration", "20"])  # fmt: skip
+    assert status == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert len(lines) == 3
+    key_expr, text = lines[0].split(" ", 1)
+    assert key_expr == "amdrive/t1/safety/event"
+    assert json.loads(text)["reason"] == "test"
+
+
+def test_record_writes_mcap_with_schemas(publishing: str, tmp_path: Path) -> None:
+    from mcap.reader import make_reader
+
+    out = tmp_path / "rec.mcap"
+    status = cli.main(["telemetry", "record", str(out), "--keyexpr", "**", "--connect",
+                       publishing, "--count", "10", "--duration", "20"])  # fmt: skip
+    assert status == 0
+    with out.open("rb") as f:
+        reader = make_reader(f)
+        messages = list(reader.iter_messages())
+        summary = reader.get_summary()
+    assert len(messages) == 10
+    assert summary is not None
+    topics = {c.topic: c for c in summary.channels.values()}
+    assert "amdrive/t1/safety/event" in topics
+    channel = topics["amdrive/t1/safety/event"]
+    schema = summary.schemas[channel.schema_id]
+    assert schema.encoding == "jsonschema" and schema.name == "amdrive.SafetyEventMsg"
+    assert json.loads(schema.data)["title"] == "SafetyEventMsg"
+    if "elsewhere/raw" in topics:
+        assert topics["elsewhere/raw"].schema_id == 0
+    for _, ch, msg in messages:
+        if ch.topic == "amdrive/t1/safety/event":
+            assert SafetyEventMsg.model_validate_json(msg.data).reason == "test"
+
+
+def test_schemas_command_writes_every_schema(tmp_path: Path) -> None:
+    assert cli.main(["telemetry", "schemas", "--out", str(tmp_path)]) == 0
+    assert {p.name for p in tmp_path.iterdir()} == set(schema_files())
+
+
+def test_bad_count_is_a_usage_error(capsys: pytest.CaptureFixture[str]) -> None:
+    assert cli.main(["telemetry", "echo", "x/**", "--count", "0"]) == 2
+    assert "error: --count must be >= 1" in capsys.readouterr().err

@@ -1,0 +1,123 @@
+"""drive.zenoh_inputs: validation of goal, obstacles and pose; the store; Zenoh loopback."""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+import pytest
+from drive_zenoh_helpers import free_port, peer, wait_for
+
+from drive.messages import GoalMsg, ObstaclesMsg, key
+from drive.zenoh_inputs import InputRejected, InputStore, ZenohInputs, parse_input
+
+NOW = 1_700_000_000_000_000_000
+
+
+def goal(**kw: Any) -> bytes:
+    data: dict[str, Any] = {"stamp_ns": NOW, "x_m": 10.0, "y_m": -3.0, "theta_rad": 0.5}
+    data.update(kw)
+    return json.dumps(data).encode()
+
+
+def obstacles(trajectory: list[dict[str, float]], radius: float = 1.0) -> bytes:
+    return json.dumps(
+        {"stamp_ns": NOW, "obstacles": [{"id": "car", "radius_m": radius,
+                                          "trajectory": trajectory}]}
+    ).encode()  # fmt: skip
+
+
+def parse(topic: str, payload: bytes) -> Any:
+    return parse_input(topic, payload, now_wall_ns=NOW, max_age_s=0.5)
+
+
+def test_valid_goal_and_obstacles() -> None:
+    msg = parse("input/goal", goal())
+    assert isinstance(msg, GoalMsg) and msg.x_m == 10.0
+    obs = parse(
+        "input/obstacles",
+        obstacles([{"t_s": 0, "x_m": 1, "y_m": 2}, {"t_s": 1, "x_m": 2, "y_m": 2}]),
+    )
+    assert isinstance(obs, ObstaclesMsg) and obs.obstacles[0].trajectory[1].x_m == 2
+
+
+@pytest.mark.parametrize(
+    ("payload", "reason"),
+    [
+        (b"not json", "malformed"),
+        (b"[1, 2]", "malformed"),
+        (goal(x_m=None).replace(b"null", b"NaN"), "invalid"),
+        (goal(x_m=float("inf")), "invalid"),
+        (goal(x_m=1e7), "invalid"),
+        (goal(theta_rad=100.0), "invalid"),
+        (goal(extra=1), "malformed"),
+        (json.dumps({"stamp_ns": NOW, "x_m": 1.0}).encode(), "malformed"),
+        (goal(stamp_ns=NOW - 600_000_000), "stale"),
+        (goal(stamp_ns=NOW + 600_000_000), "future"),
+        (goal(stamp_ns=-1), "invalid"),
+    ],
+)
+def test_bad_goal_is_rejected_with_its_reason(payload: bytes, reason: str) -> None:
+    with pytest.raises(InputRejected) as exc:
+        parse("input/goal", payload)
+    assert exc.value.reason == reason
+    assert isinstance(exc.value, ValueError)
+
+
+@pytest.mark.parametrize(
+    ("trajectory", "radius"),
+    [
+        ([{"t_s": 1, "x_m": 0, "y_m": 0}, {"t_s": 0.5, "x_m": 0, "y_m": 0}], 1.0),
+        ([{"t_s": 0, "x_m": 0, "y_m": 0}], 0.0),
+        ([{"t_s": 0, "x_m": 0, "y_m": 0}], 500.0),
+        ([], 1.0),
+    ],
+)
+def test_bad_obstacles_are_invalid(trajectory: list[dict[str, float]], radius: float) -> None:
+    with pytest.raises(InputRejected) as exc:
+        parse("input/obstacles", obstacles(trajectory, radius))
+    assert exc.value.reason == "invalid"
+
+
+def test_store_keeps_the_latest_with_its_monotonic_stamp_and_counts() -> None:
+    wall, mono = [NOW], [5_000_000_000]
+    store = InputStore(max_age_s=0.5, wall_clock_ns=lambda: wall[0], mono_clock_ns=lambda: mono[0])
+    assert store.latest("input/goal") is None
+    assert store.offer("input/goal", goal(stamp_ns=NOW - 100_000_000))  # 0.1 s old on arrival
+    got = store.latest("input/goal")
+    assert got is not None and got.stamp_mono_ns == 4_900_000_000
+    assert got.age_s(5_200_000_000) == pytest.approx(0.3)
+    assert not store.offer("input/goal", goal(x_m=float("nan")))
+    assert not store.offer("input/goal", b"{")
+    wall[0] += 10**9
+    assert not store.offer("input/goal", goal())  # now 1 s old
+    assert store.latest("input/goal") is got  # the rejected ones changed nothing
+    stats = store.stats()
+    assert stats.accepted["input/goal"] == 1
+    assert stats.rejected["input/goal"] == {"malformed": 1, "invalid": 1, "stale": 1, "future": 0}
+
+
+def test_inputs_arrive_over_zenoh_and_bad_ones_are_counted() -> None:
+    import time
+
+    port = free_port()
+    with peer(port) as car, peer(free_port(), connect=port) as perception:
+        store = InputStore(max_age_s=5.0)
+        inputs = ZenohInputs(car, "car1", store)
+        pub = perception.declare_publisher(key("car1", "input/goal"))
+        try:
+
+            def sent() -> bool:
+                pub.put(goal(stamp_ns=time.time_ns()))
+                pub.put(b"garbage")
+                time.sleep(0.02)
+                return store.latest("input/goal") is not None and (
+                    store.rejected["input/goal"]["malformed"] > 0
+                )
+
+            assert wait_for(sent)
+        finally:
+            pub.undeclare()
+            inputs.close()
+    latest = store.latest("input/goal")
+    assert latest is not None and isinstance(latest.message, GoalMsg)
