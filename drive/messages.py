@@ -186,22 +186,32 @@ class GoalMsg(_Msg):
 
 
 class PredictedPoint(BaseModel):
-    """An obstacle's predicted centre at ``t_s`` after the message stamp."""
+    """An obstacle's predicted reference point at ``t_s`` after the message stamp."""
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
     t_s: Annotated[float, Field(ge=0.0, le=60.0, allow_inf_nan=False)]
     x_m: Coord
     y_m: Coord
+    theta_rad: Angle = 0.0
 
 
 class Obstacle(BaseModel):
-    """A circle with a predicted trajectory (a vehicle is a union of such circles)."""
+    """Circles of one radius along the heading of a predicted reference point.
+
+    The shape of ``planner.Obstacle``: circle ``k`` is centred ``circle_offsets_m[k]`` along
+    the heading from the reference point; the daemon resamples the trajectory onto the plan's
+    time grid (a road edge is a row of static circles).
+    """
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
     id: Annotated[str, Field(min_length=1, max_length=64)]
     radius_m: Annotated[float, Field(gt=0.0, le=50.0, allow_inf_nan=False)]
+    circle_offsets_m: Annotated[
+        list[Annotated[float, Field(ge=-50.0, le=50.0, allow_inf_nan=False)]],
+        Field(min_length=1, max_length=16),
+    ] = [0.0]  # pydantic copies mutable defaults
     trajectory: Annotated[list[PredictedPoint], Field(min_length=1, max_length=200)]
 
     @model_validator(mode="after")
