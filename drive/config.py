@@ -142,7 +142,9 @@ class ControlConfig(_Section):
     dead_band_mps2: Annotated[float, Field(ge=0.0, le=2.0, allow_inf_nan=False)] = 0.2
     # below this speed the curvature is computed at this speed (no division by ~0)
     low_speed_guard_mps: Annotated[float, Field(gt=0.0, le=5.0, allow_inf_nan=False)] = 1.0
-    # asked to stand still and slower than this: hold the brake at standstill_brake_pct
+    # commanded below standstill_cmd_mps and slower than standstill_speed_mps: hold the brake
+    # at standstill_brake_pct (a plan starting from rest commands small speeds: keep it small)
+    standstill_cmd_mps: Annotated[float, Field(ge=0.0, le=1.0, allow_inf_nan=False)] = 0.05
     standstill_speed_mps: Annotated[float, Field(gt=0.0, le=2.0, allow_inf_nan=False)] = 0.2
     standstill_brake_pct: Percent = 20.0
 

@@ -113,7 +113,7 @@ class SpeedController:
         if not math.isfinite(accel_ff_mps2):
             accel_ff_mps2 = 0.0
 
-        if speed_cmd_mps <= cfg.standstill_speed_mps and speed_mps <= cfg.standstill_speed_mps:
+        if speed_cmd_mps <= cfg.standstill_cmd_mps and speed_mps <= cfg.standstill_speed_mps:
             # hold the car at standstill: neither creep on the throttle nor integrate
             self.reset()
             brake = min(cfg.standstill_brake_pct, self._max_brake)

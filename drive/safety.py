@@ -282,8 +282,14 @@ class SafetyGate:
         press = inputs.engage_button and not self._prev_engage_button
         self._prev_engage_button = inputs.engage_button
 
+        plan_fresh = (
+            inputs.planner_ok
+            and inputs.plan_stamp_ns is not None
+            and 0 <= now_ns - inputs.plan_stamp_ns <= self._cfg.plan_timeout_s * 1e9
+        )
+
         # faults: conditions of this tick, latched
-        conditions = self._fault_conditions(inputs, now_ns)
+        conditions = self._fault_conditions(inputs, now_ns, plan_fresh)
         for name, detail in conditions.items():
             self._latch(name, detail, now_ns, events)
 
@@ -302,11 +308,6 @@ class SafetyGate:
             inputs.override_throttle
             or not math.isfinite(inputs.accel_pedal_pct)
             or inputs.accel_pedal_pct > self._cfg.accel_pedal_override_pct
-        )
-        plan_fresh = (
-            inputs.planner_ok
-            and inputs.plan_stamp_ns is not None
-            and 0 <= now_ns - inputs.plan_stamp_ns <= self._cfg.plan_timeout_s * 1e9
         )
 
         # state machine
@@ -362,8 +363,13 @@ class SafetyGate:
         return commands, events
 
     # ------------------------------------------------------------------ faults
-    def _fault_conditions(self, inputs: GateInputs, now_ns: int) -> dict[str, str]:
+    def _fault_conditions(
+        self, inputs: GateInputs, now_ns: int, plan_fresh: bool
+    ) -> dict[str, str]:
         found: dict[str, str] = {}
+        if "planner_timeout" in self._faults and not plan_fresh:
+            # latched by the fallback expiring; it clears only once plans are fresh again
+            found["planner_timeout"] = "plan still late or failed"
         for name, timeout_s in self._cfg.input_timeouts_s.items():
             stamp = inputs.input_stamps_ns.get(name)
             if stamp is None:

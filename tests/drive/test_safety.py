@@ -484,3 +484,13 @@ def test_commands_are_named_as_the_contract_command_quantities() -> None:
 def test_bad_command_period_is_rejected() -> None:
     with pytest.raises(ValueError, match="command_period_s"):
         SafetyGate(CFG, VEH, command_period_s=0.0, brake_pct_for_decel=brake_map)
+
+
+def test_planner_timeout_stays_latched_until_plans_are_fresh_again() -> None:
+    d = engaged()
+    while "planner_timeout" not in d.gate.faults:
+        d.tick(planner_ok=False)
+    d.run(500, planner_ok=False, speed_mps=0.0)  # stopped, planner still failing
+    assert d.gate.state is SystemState.FAULT and "planner_timeout" in d.gate.faults
+    d.run(int(CFG.fault_clear_s * 50) + 1, speed_mps=0.0)  # fresh plans again
+    assert d.gate.state is SystemState.DISENGAGED and not d.gate.faults
