@@ -194,3 +194,9 @@ def test_publishes_over_zenoh_on_loopback() -> None:
             sub.undeclare()
     assert str(got[0].key_expr) == "amdrive/car1/safety/event"
     assert SafetyEventMsg.model_validate_json(got[0].payload.to_bytes()).reason == "r7"
+
+
+def test_port_in_use_is_a_telemetry_error() -> None:
+    port = free_port()
+    with peer(port), pytest.raises(TelemetryError, match="cannot open the zenoh session"):
+        peer(port)
