@@ -20,7 +20,7 @@ from collections.abc import Sequence
 # group -> list of (module, ...). A group of None means a top-level subcommand.
 _SUBCOMMANDS: dict[str | None, list[str]] = {
     None: [],
-    "bench": ["drive.cli.bench_planner"],
+    "bench": ["drive.cli.bench_planner", "drive.cli.bench_tick"],
     "telemetry": ["drive.cli.telemetry"],
 }
 
