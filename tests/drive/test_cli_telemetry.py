@@ -95,3 +95,9 @@ def test_schemas_command_writes_every_schema(tmp_path: Path) -> None:
 def test_bad_count_is_a_usage_error(capsys: pytest.CaptureFixture[str]) -> None:
     assert cli.main(["telemetry", "echo", "x/**", "--count", "0"]) == 2
     assert "error: --count must be >= 1" in capsys.readouterr().err
+
+
+def test_no_daemon_to_connect_to_is_an_error(capsys: pytest.CaptureFixture[str]) -> None:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"  # nobody listens there
+    assert cli.main(["telemetry", "echo", "x/**", "--connect", endpoint, "--count", "1"]) == 1
+    assert "error: cannot connect to zenoh" in capsys.readouterr().err
