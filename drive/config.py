@@ -25,7 +25,7 @@ import re
 import tomllib
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, TypeVar
 
 from pydantic import (
     BaseModel,
@@ -39,6 +39,8 @@ from pydantic import (
 from drive.errors import ConfigError
 
 ENV_PREFIX = "AMDRIVE__"
+
+_M = TypeVar("_M", bound=BaseModel)
 
 PositiveFloat = Annotated[float, Field(gt=0.0, allow_inf_nan=False)]
 NonNegFloat = Annotated[float, Field(ge=0.0, allow_inf_nan=False)]
@@ -333,10 +335,22 @@ def validate_config(data: Mapping[str, Any], *, source: str = "config") -> Drive
         raise ConfigError(f"{source}: " + "; ".join(_format_errors(e))) from e
 
 
-def _format_errors(error: ValidationError) -> list[str]:
+def validate_section(model: type[_M], data: Any, *, path: str, source: str = "config") -> _M:
+    """Validate a pass-through section (e.g. ``planner`` with ``planner.PlannerConfig``).
+
+    Errors name the field under ``path``: ``planner.horizon_steps: must be > 0 (got 0)``.
+    """
+    try:
+        return model.model_validate(data)
+    except ValidationError as e:
+        raise ConfigError(f"{source}: " + "; ".join(_format_errors(e, prefix=path))) from e
+
+
+def _format_errors(error: ValidationError, prefix: str = "") -> list[str]:
     lines = []
     for item in error.errors():
-        loc = ".".join(str(p) for p in item["loc"] if not str(p).startswith("function-"))
+        parts = [str(p) for p in item["loc"] if not str(p).startswith("function-")]
+        loc = ".".join([prefix, *parts] if prefix else parts)
         msg = _short_message(item)
         lines.append(f"{loc}: {msg}" if loc else msg)
     return lines

@@ -126,3 +126,17 @@ def test_bad_zenoh_endpoint() -> None:
 def test_malformed_override_name() -> None:
     with pytest.raises(ConfigError, match="malformed override"):
         load_config(None, env={"AMDRIVE__CONTROL__": "1"})
+
+
+def test_pass_through_section_errors_name_the_field() -> None:
+    from pydantic import BaseModel, Field
+
+    from drive.config import validate_section
+
+    class Section(BaseModel):
+        horizon_steps: int = Field(50, gt=0)
+
+    cfg = validate_config({"planner": {"horizon_steps": 0}})
+    with pytest.raises(ConfigError, match=r"planner\.horizon_steps: must be > 0 \(got 0\)"):
+        validate_section(Section, cfg.planner, path="planner")
+    assert validate_section(Section, {"horizon_steps": 3}, path="planner").horizon_steps == 3
