@@ -138,6 +138,9 @@ class ControlConfig(_Section):
     kp_per_s: NonNegFloat = 1.5
     ki_per_s2: NonNegFloat = 0.2
     integral_limit_mps2: NonNegFloat = 1.0
+    # integrate only while |v_cmd - v| is within this band: during a speed change the error is
+    # the actuator lag by design, integrating it would only overshoot
+    integral_band_mps: PositiveFloat = 0.5
     # acceleration of the car with no pedal (drag, engine braking): the middle of the dead band
     coast_accel_mps2: Annotated[float, Field(ge=-3.0, le=0.0, allow_inf_nan=False)] = -0.3
     # no pedal while the demand is within +-dead_band/2 of the coast acceleration

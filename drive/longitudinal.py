@@ -5,8 +5,9 @@ the speed error; the demand is turned into a pedal position through the calibrat
 (throttle and brake pedal over speed and acceleration, tables in ``[control]``), which is the
 feed-forward inverse model of the car. Between throttle and brake a dead band around the
 car's coasting acceleration keeps the pedals from chattering. Anti-windup: the integrator is
-clamped and stops integrating while the pedal it drives is saturated in the direction of the
-error (conditional integration).
+clamped, integrates only while the speed error is within ``control.integral_band_mps`` (during a
+speed change the error is the actuator's lag by design), and stops integrating while the pedal it
+drives is saturated in the direction of the error (conditional integration).
 
 The closed-loop response of this controller plus the car, from speed setpoint to speed, is the
 first-order actuator the planner models and the identification tool measures (tau).
@@ -121,7 +122,9 @@ class SpeedController:
 
         error = speed_cmd_mps - speed_mps
         integral_limit = cfg.integral_limit_mps2 / cfg.ki_per_s2 if cfg.ki_per_s2 > 0 else 0.0
-        candidate = min(max(self._integral_m_s + error * dt_s, -integral_limit), integral_limit)
+        integrating = abs(error) <= cfg.integral_band_mps
+        step = error * dt_s if integrating else 0.0
+        candidate = min(max(self._integral_m_s + step, -integral_limit), integral_limit)
         throttle, brake, demand, saturated = self._pedals(
             speed_mps, accel_ff_mps2 + cfg.kp_per_s * error + cfg.ki_per_s2 * candidate
         )

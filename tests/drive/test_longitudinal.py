@@ -115,3 +115,13 @@ def test_closed_loop_reaches_the_setpoint_on_a_mismatched_plant() -> None:
         speeds.append(v)
     assert speeds[-1] == pytest.approx(10.0, abs=0.05)
     assert max(speeds) < 11.0  # no large overshoot
+
+
+def test_no_integration_outside_the_band() -> None:
+    c = controller(kp_per_s=1.0, ki_per_s2=0.5, integral_limit_mps2=10.0, integral_band_mps=0.5)
+    for _ in range(200):
+        out = c.update(10.8, 10.0, 0.02)  # error 0.8: a speed change in progress
+    assert out.integral_mps2 == 0.0
+    for _ in range(100):
+        out = c.update(10.3, 10.0, 0.02)  # error 0.3: integrates
+    assert out.integral_mps2 == pytest.approx(0.5 * 0.3 * 2.0)
