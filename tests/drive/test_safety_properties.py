@@ -367,3 +367,64 @@ def test_engaged_with_any_request_stays_within_limits(reqs: list[Any], speed: fl
         )
         if not finite:
             assert gate.state in (SystemState.STOPPING, SystemState.FAULT)
+
+
+@settings(max_examples=60, derandomize=True, deadline=None)
+@given(
+    v_cmd=st.lists(st.one_of(st.floats(-50.0, 80.0), wild), min_size=50, max_size=50),
+    yaw=st.lists(st.one_of(st.floats(-3.0, 3.0), wild), min_size=51, max_size=51),
+    v_body=st.lists(st.floats(-10.0, 60.0), min_size=51, max_size=51),
+    speed=st.floats(0.0, 30.0),
+    finite=st.booleans(),
+)
+def test_any_planner_output_gives_commands_within_limits(
+    v_cmd: list[float], yaw: list[float], v_body: list[float], speed: float, finite: bool
+) -> None:
+    """Through the whole core: plan (any values) -> sampler -> controllers -> gate."""
+    from types import SimpleNamespace
+
+    from drive.config import DriveConfig
+    from drive.core import DriveCore
+
+    core = DriveCore(DriveConfig())
+    if finite:  # half the plans are valid (huge values included), half carry NaN/inf
+        v_cmd = list(np.nan_to_num(v_cmd, nan=0.0, posinf=1e9, neginf=-1e9))
+        yaw = list(np.nan_to_num(yaw, nan=0.0, posinf=1e9, neginf=-1e9))
+    t = np.arange(51) * 0.1
+    plan = SimpleNamespace(
+        t_s=t, x_m=speed * t, y_m=np.zeros(51), theta_rad=np.zeros(51),
+        theta_dot_radps=np.array(yaw), v_mps=np.array(v_body),
+        theta_ddot_radps2=np.zeros(50), v_cmd_mps=np.array(v_cmd), ok=True, status="solved",
+    )  # fmt: skip
+    now = 10**12
+    prev: GateCommands | None = None
+    engaged_seen = False
+    for i in range(60):
+        now += 20_000_000
+        for group, values in {
+            "wheel_speeds": dict.fromkeys(
+                ("wheel_speed_fl_mps", "wheel_speed_fr_mps", "wheel_speed_rl_mps",
+                 "wheel_speed_rr_mps"), speed),
+            "imu": {"yaw_rate_radps": 0.0, "accel_lon_mps2": 0.0},
+            "steering": {"steer_wheel_angle_rad": 0.0},
+            "driver_input": {"engage_button": float(i == 2)},
+            "dbw_status": {"dbw_enabled": 1.0},
+        }.items():  # fmt: skip
+            core.on_frame(group, values, now)
+        if i % 5 == 0:
+            core.on_plan(plan, now)  # an invalid plan is refused: the gate sees no fresh plan
+        out = core.tick(now)
+        t_in = Tick(
+            dt_ns=20_000_000, ages=dict.fromkeys(CFG.input_timeouts_s, 0.0), speed_mps=speed,
+            steer_wheel_angle_rad=0.0, brake_pressed=False, brake_pedal_pct=0.0,
+            accel_pedal_pct=0.0, steer_torque_nm=0.0, engage_button=i == 2,
+            cancel_button=False, dbw_enabled=True, override_steer=False,
+            override_throttle=False, dbw_fault_code=0, plan_age_s=0.0, planner_ok=True,
+            request=None,
+        )  # fmt: skip
+        check_tick(core.gate, t_in, out.commands, prev, dt_s=0.02, speed_used=speed,
+                   prev_button=i - 1 == 2)  # fmt: skip
+        prev = out.commands
+        engaged_seen = engaged_seen or out.commands.system_state == "ENGAGED"
+    if finite:
+        assert engaged_seen  # a valid plan, however wild, is followed (within the limits)
