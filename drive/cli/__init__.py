@@ -22,11 +22,13 @@ _SUBCOMMANDS: dict[str | None, list[str]] = {
     None: [],
     "bench": ["drive.cli.bench_planner", "drive.cli.bench_tick"],
     "telemetry": ["drive.cli.telemetry"],
+    "config": ["drive.cli.config_cmd"],
 }
 
 _GROUP_HELP = {
     "bench": "benchmarks that print numbers and write JSON",
     "telemetry": "watch and record the Zenoh telemetry",
+    "config": "validate and show the daemon config",
 }
 
 EXIT_OK = 0
