@@ -191,6 +191,47 @@ class TelemetryPublisher:
                     log.warning("telemetry put on %s failed: %s", topic, e)
 
 
+class NullPublisher:
+    """The publisher's interface when Zenoh is unavailable: every message is counted dropped.
+
+    Telemetry is not needed to drive (the inputs are: without them nothing is planned and the
+    gate refuses to engage), so the daemon keeps its loop running and reports the drops.
+    """
+
+    def __init__(self, reason: str) -> None:
+        self.reason = reason
+        self.published = 0
+        self.dropped = 0
+        self.errors = 0
+
+    @property
+    def topics(self) -> list[str]:
+        """Every output topic (all dropped)."""
+        return list(OUTPUT_TOPICS)
+
+    def publish(self, topic: str, message: BaseModel) -> None:
+        """Count the message as dropped."""
+        self.dropped += 1
+
+    def stats(self, stamp_ns: int | None = None) -> TelemetryStatsMsg:
+        """The counters as a message."""
+        return TelemetryStatsMsg(
+            stamp_ns=time.time_ns() if stamp_ns is None else stamp_ns,
+            queued=0,
+            published=0,
+            dropped=self.dropped,
+            errors=self.errors,
+        )
+
+    def publish_stats(self) -> None:
+        """Nothing to publish on."""
+        self.dropped += 1
+
+    def close(self, timeout_s: float = 2.0) -> bool:
+        """Nothing to flush; False: nothing was ever published."""
+        return False
+
+
 def schema_dir() -> Path:
     """Where the committed JSON schemas live (``deploy/schemas`` of the source tree)."""
     return Path(__file__).resolve().parent.parent / "deploy" / "schemas"

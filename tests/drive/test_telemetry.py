@@ -200,3 +200,13 @@ def test_port_in_use_is_a_telemetry_error() -> None:
     port = free_port()
     with peer(port), pytest.raises(TelemetryError, match="cannot open the zenoh session"):
         peer(port)
+
+
+def test_null_publisher_counts_everything_dropped() -> None:
+    from drive.telemetry import NullPublisher
+
+    pub = NullPublisher("zenoh unavailable")
+    for i in range(3):
+        pub.publish("safety/event", event(i))
+    assert pub.stats().dropped == 3 and pub.stats().published == 0
+    assert not pub.close() and "state" in pub.topics
