@@ -20,11 +20,20 @@ from collections.abc import Sequence
 # group -> list of (module, ...). A group of None means a top-level subcommand.
 _SUBCOMMANDS: dict[str | None, list[str]] = {
     None: [],
-    "bench": ["drive.cli.bench_planner", "drive.cli.bench_can", "drive.cli.bench_sysid"],
+    "bench": [
+        "drive.cli.bench_planner",
+        "drive.cli.bench_can",
+        "drive.cli.bench_sysid",
+        "drive.cli.bench_tick",
+    ],
+    "telemetry": ["drive.cli.telemetry"],
+    "config": ["drive.cli.config_cmd"],
 }
 
 _GROUP_HELP = {
     "bench": "benchmarks that print numbers and write JSON",
+    "telemetry": "watch and record the Zenoh telemetry",
+    "config": "validate and show the daemon config",
 }
 
 EXIT_OK = 0
