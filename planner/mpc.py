@@ -1,0 +1,146 @@
+"""Receding-horizon wrapper: one solver set up once, warm-started from the previous plan."""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Sequence
+from typing import Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from planner.am import AmSolver, make_plan
+from planner.errors import SolverError
+from planner.joint import JointSolver
+from planner.models import angular_maps
+from planner.plan import Plan
+from planner.problem import AnyObstacle, EgoState, Goal, PlannerConfig
+from planner.scp import Scene, make_scene, roll, straight_guess
+
+FloatArray = NDArray[np.float64]
+
+
+def shift_inputs(plan: Plan, elapsed_s: float, dt_s: float) -> tuple[FloatArray, FloatArray]:
+    """The previous plan's inputs re-sampled on a grid starting ``elapsed_s`` later.
+
+    Input ``k`` of a plan acts over ``(t_k, t_k+1]``; the new input ``j`` takes the old input
+    active at the middle of its interval. Past the old horizon ``θ̈`` is 0 and ``v_c`` holds.
+    """
+    n = len(plan.v_cmd_mps)
+    t_mid = elapsed_s + (np.arange(n) + 0.5) * dt_s
+    idx = np.floor(t_mid / dt_s).astype(int)
+    beyond = idx >= n
+    idx = np.clip(idx, 0, n - 1)
+    theta_ddot = np.where(beyond, 0.0, plan.theta_ddot_radps2[idx])
+    v_cmd = plan.v_cmd_mps[idx]
+    return theta_ddot, v_cmd
+
+
+class MpcPlanner:
+    """The planner the daemon calls every tick.
+
+    Parameters
+    ----------
+    config
+        The validated ``[planner]`` section; fixes the horizon and thus the QP patterns.
+    solver
+        ``"am"`` (alternating minimization, the default) or ``"joint"`` (the SCP baseline).
+    """
+
+    def __init__(self, config: PlannerConfig, solver: Literal["am", "joint"] = "am") -> None:
+        self.config = config
+        self.actuator = config.actuator.build()
+        self._maps = angular_maps(config.horizon_steps, config.dt_s)
+        if solver == "am":
+            self._solver: AmSolver | JointSolver = AmSolver(config)
+        elif solver == "joint":
+            self._solver = JointSolver(config)
+        else:
+            raise ValueError(f"solver: must be 'am' or 'joint', got {solver!r}")
+        self.solver_name = solver
+        self._last: Plan | None = None
+        self._last_stamp_s = 0.0
+
+    def reset(self) -> None:
+        """Forget the previous plan: the next tick is a cold start."""
+        self._last = None
+
+    @property
+    def last_plan(self) -> Plan | None:
+        """The most recent plan (``None`` before the first tick or after :meth:`reset`)."""
+        return self._last
+
+    def scene(
+        self,
+        ego: EgoState,
+        goal: Goal,
+        obstacles: Sequence[AnyObstacle] = (),
+        v_cmd_prev_mps: float | None = None,
+    ) -> Scene:
+        """The arrays one solve works on (validates the obstacles' horizon)."""
+        return make_scene(
+            self.config,
+            self.actuator,
+            ego=ego,
+            goal=goal,
+            obstacles=obstacles,
+            v_cmd_prev_mps=v_cmd_prev_mps,
+            maps=self._maps,
+        )
+
+    def plan(
+        self,
+        ego: EgoState,
+        goal: Goal,
+        obstacles: Sequence[AnyObstacle] = (),
+        *,
+        stamp_s: float,
+        warm_start: bool = True,
+        v_cmd_prev_mps: float | None = None,
+    ) -> Plan:
+        """Plan from ``ego`` at time ``stamp_s`` (any monotonic clock, seconds).
+
+        Warm start: the previous plan shifted by ``stamp_s - previous stamp``, used when it is
+        finite and not older than its horizon; otherwise a straight line at the current speed.
+        The previous command (for the jerk cost) defaults to the previous plan's command now
+        in force, else the current speed. Bad inputs raise (``ValueError`` subclasses); a failed
+        solve is *returned* with ``ok == False`` and the reason in ``status``/``message``.
+        """
+        dt = self.config.dt_s
+        guess = None
+        prev = self._last
+        elapsed = stamp_s - self._last_stamp_s
+        horizon_s = self.config.horizon_steps * dt
+        usable = (
+            warm_start
+            and prev is not None
+            and math.isfinite(elapsed)
+            and 0.0 <= elapsed < horizon_s
+            and bool(np.all(np.isfinite(prev.v_cmd_mps)))
+            and bool(np.all(np.isfinite(prev.theta_ddot_radps2)))
+        )
+        if usable and prev is not None:
+            guess = shift_inputs(prev, elapsed, dt)
+            if v_cmd_prev_mps is None:
+                k = int(np.clip(round(elapsed / dt) - 1, 0, len(prev.v_cmd_mps) - 1))
+                v_cmd_prev_mps = float(prev.v_cmd_mps[k])
+        scene = self.scene(ego, goal, obstacles, v_cmd_prev_mps)
+        try:
+            plan = self._solver.solve(scene, guess)
+        except SolverError as e:
+            t0 = time.perf_counter()
+            fallback = guess if guess is not None else straight_guess(scene)
+            plan = make_plan(
+                scene,
+                roll(scene, *fallback),
+                status="error",
+                it_ang=0,
+                it_vel=0,
+                t_start=t0,
+                solver=self.solver_name,
+                message=str(e),
+            )
+        self._last = plan
+        self._last_stamp_s = stamp_s
+        return plan

@@ -1,0 +1,75 @@
+"""The planner's result object."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+FloatArray = NDArray[np.float64]
+
+#: statuses of a plan; only the first two are usable (``Plan.ok``)
+STATUSES = ("solved", "solved_inaccurate", "max_iterations", "infeasible", "error")
+
+
+@dataclass(frozen=True)
+class Plan:
+    """A planned trajectory with how it was obtained.
+
+    Attributes
+    ----------
+    t_s
+        ``(N+1,)`` time grid relative to the plan's stamp, ``t_s[0] == 0``.
+    x_m, y_m, theta_rad, theta_dot_radps, v_mps
+        ``(N+1,)`` states; ``[0]`` is the state the plan started from.
+    theta_ddot_radps2, v_cmd_mps
+        ``(N,)`` inputs; input ``k`` acts over ``(t_s[k], t_s[k+1]]``.
+    status
+        ``"solved" | "solved_inaccurate" | "max_iterations" | "infeasible" | "error"``.
+    iterations_angular, iterations_velocity
+        QP solves of each layer (the joint solver counts its QPs in both).
+    solve_time_s
+        Wall time of the solve (``time.perf_counter``).
+    max_violation_m
+        Largest penetration of the true (nonlinear) collision constraints, ``>= 0``.
+    max_bound_violation
+        Largest violation of the box, acceleration and curvature bounds (their own units).
+    cost_terms
+        The true cost split into ``yaw_accel``, ``jerk``, ``terminal`` (and ``total``).
+    message
+        Why a plan is not ``ok`` (OSQP status text, exception), empty otherwise.
+    """
+
+    t_s: FloatArray
+    x_m: FloatArray
+    y_m: FloatArray
+    theta_rad: FloatArray
+    theta_dot_radps: FloatArray
+    v_mps: FloatArray
+    theta_ddot_radps2: FloatArray
+    v_cmd_mps: FloatArray
+    status: str
+    iterations_angular: int
+    iterations_velocity: int
+    solve_time_s: float
+    max_violation_m: float
+    max_bound_violation: float
+    cost_terms: dict[str, float] = field(default_factory=dict)
+    solver: str = ""
+    message: str = ""
+
+    @property
+    def ok(self) -> bool:
+        """Whether the plan may be executed (``solved`` or ``solved_inaccurate``)."""
+        return self.status in ("solved", "solved_inaccurate")
+
+    @property
+    def iterations(self) -> int:
+        """Total SCP iterations (outer loop passes)."""
+        return max(self.iterations_angular, self.iterations_velocity)
+
+    @property
+    def cost(self) -> float:
+        """The true total cost."""
+        return self.cost_terms.get("total", float("nan"))

@@ -1,0 +1,463 @@
+"""Pieces shared by the AM and joint SCP solvers: geometry, cost, OSQP with a fixed pattern.
+
+Collision constraints. The ego is a union of circles on its axis, every obstacle a union of
+circles. For an ego circle centre ``p`` and an obstacle circle centre ``o`` with combined radius
+``R`` the true constraint is ``‖p - o‖² ≥ R²``. Around the guess ``p̄`` (``d̄ = ‖p̄ - o‖``,
+``n̄ = (p̄ - o)/d̄``) its linearization ``n̄ᵀ(p - p̄) + (d̄² - R²)/(2 d̄) ≥ -s`` is the paper's
+``2(p̄-o)ᵀ(p-p̄) + d̄² - R² ≥ 0`` scaled by ``1/(2 d̄)`` (so the slack ``s`` is in metres); since
+``‖·‖²`` is convex it is a conservative restriction whenever ``p`` is affine in the variables.
+For a guess inside the circle (``d̄ < R``) the tangent half-plane ``n̄ᵀ(p - o) ≥ R`` is used
+instead (the two agree at ``d̄ = R``; the paper's form is unbounded as ``d̄ → 0``).
+
+To keep the QP's sparsity fixed, each step has ``K`` collision *slots* (rows). Every iteration
+the slots are filled with the ``K`` (ego circle, obstacle) pairs of smallest true clearance at
+that step along the guess (per pair the obstacle's nearest circle); unused slots are disabled
+by infinite bounds. The true violation is always checked over *all* circles.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import osqp
+from numpy.typing import NDArray
+from scipy import sparse
+
+from planner.errors import SolverError
+from planner.models import ActuatorModel, Trajectory, angular_maps, rollout
+from planner.problem import (
+    AnyObstacle,
+    EgoState,
+    Goal,
+    PlannerConfig,
+    check_horizon,
+)
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.intp]
+
+_OK_STATUSES = (osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE)
+_INFEASIBLE_STATUSES = (
+    osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE,
+    osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE_INACCURATE,
+)
+
+
+@dataclass(frozen=True)
+class Scene:
+    """Everything one solve needs, as arrays (built once per tick)."""
+
+    config: PlannerConfig
+    actuator: ActuatorModel
+    state: tuple[float, float, float, float, float]
+    goal: tuple[float, float, float]
+    v_cmd_prev_mps: float
+    obstacle_centres: FloatArray  # (N+1, C, 2)
+    obstacle_radius_m: FloatArray  # (C,)
+    obstacle_group: IntArray  # (C,) index of the obstacle each circle belongs to
+    group_slices: tuple[slice, ...]
+    ego_offsets_m: FloatArray  # (E,)
+    t_theta: FloatArray
+    t_rate: FloatArray
+
+    @property
+    def n_steps(self) -> int:
+        return self.config.horizon_steps
+
+    @property
+    def dt_s(self) -> float:
+        return self.config.dt_s
+
+
+def make_scene(
+    config: PlannerConfig,
+    actuator: ActuatorModel,
+    *,
+    ego: EgoState,
+    goal: Goal,
+    obstacles: Sequence[AnyObstacle],
+    v_cmd_prev_mps: float | None = None,
+    maps: tuple[FloatArray, FloatArray] | None = None,
+) -> Scene:
+    """Validate the horizon of the obstacles and flatten them into circle arrays."""
+    n = config.horizon_steps
+    check_horizon(obstacles, n)
+    centres, radii, groups, slices = [], [], [], []
+    start = 0
+    for k, obs in enumerate(obstacles):
+        c = obs.centres(n + 1)
+        centres.append(c)
+        radii.append(np.full(c.shape[1], obs.radius_m))
+        groups.append(np.full(c.shape[1], k))
+        slices.append(slice(start, start + c.shape[1]))
+        start += c.shape[1]
+    if centres:
+        all_centres = np.concatenate(centres, axis=1)
+        all_radii = np.concatenate(radii)
+        all_groups = np.concatenate(groups)
+    else:
+        all_centres = np.zeros((n + 1, 0, 2))
+        all_radii = np.zeros(0)
+        all_groups = np.zeros(0, dtype=np.intp)
+    # the goal heading is taken as the representative nearest the current heading
+    dth = math.remainder(goal.theta_rad - ego.theta_rad, 2 * math.pi)
+    if maps is None:
+        maps = angular_maps(n, config.dt_s)
+    return Scene(
+        config=config,
+        actuator=actuator,
+        state=ego.as_tuple(),
+        goal=(goal.x_m, goal.y_m, ego.theta_rad + dth),
+        v_cmd_prev_mps=ego.v_mps if v_cmd_prev_mps is None else float(v_cmd_prev_mps),
+        obstacle_centres=all_centres,
+        obstacle_radius_m=all_radii + config.ego.circle_radius_m,
+        obstacle_group=all_groups.astype(np.intp),
+        group_slices=tuple(slices),
+        ego_offsets_m=np.asarray(config.ego.circle_offsets_m, dtype=float),
+        t_theta=maps[0],
+        t_rate=maps[1],
+    )
+
+
+def ego_centres(traj: Trajectory, offsets_m: FloatArray) -> FloatArray:
+    """Ego circle centres ``(N+1, E, 2)``."""
+    c, s = np.cos(traj.theta_rad), np.sin(traj.theta_rad)
+    cx = traj.x_m[:, None] + offsets_m[None, :] * c[:, None]
+    cy = traj.y_m[:, None] + offsets_m[None, :] * s[:, None]
+    return np.stack([cx, cy], axis=-1)
+
+
+def clearances(scene: Scene, traj: Trajectory) -> FloatArray:
+    """True clearance ``‖p - o‖ - R`` for steps ``1..N``: ``(N, E, C)``."""
+    ego = ego_centres(traj, scene.ego_offsets_m)[1:]
+    obs = scene.obstacle_centres[1:]
+    diff = ego[:, :, None, :] - obs[:, None, :, :]
+    return np.asarray(np.hypot(diff[..., 0], diff[..., 1]) - scene.obstacle_radius_m, dtype=float)
+
+
+def max_violation_m(scene: Scene, traj: Trajectory) -> float:
+    """Largest penetration of the true collision constraints (``0`` if none)."""
+    if scene.obstacle_centres.shape[1] == 0:
+        return 0.0
+    return float(max(0.0, -clearances(scene, traj).min()))
+
+
+@dataclass(frozen=True)
+class Slots:
+    """The filled collision slots, flattened to ``N*K`` rows (row ``r`` is step ``r // K``)."""
+
+    active: NDArray[np.bool_]
+    step: IntArray  # 0-based input index (state index step+1)
+    ego_offset_m: FloatArray
+    normal: FloatArray  # (N*K, 2)
+    margin_m: FloatArray  # (d̄² - R²)/(2 d̄)
+
+
+def select_slots(scene: Scene, traj: Trajectory, k_slots: int) -> Slots:
+    """Fill each step's ``k_slots`` rows with the closest (ego circle, obstacle) pairs."""
+    n = scene.n_steps
+    n_ego = len(scene.ego_offsets_m)
+    rows = n * k_slots
+    active = np.zeros(rows, dtype=bool)
+    step = np.repeat(np.arange(n), k_slots)
+    ego_off = np.zeros(rows)
+    normal = np.zeros((rows, 2))
+    margin = np.zeros(rows)
+    if not scene.group_slices:
+        return Slots(active, step, ego_off, normal, margin)
+    clear = clearances(scene, traj)  # (N, E, C)
+    # nearest circle of every obstacle for every (step, ego circle)
+    best_c = np.stack(
+        [sl.start + np.argmin(clear[:, :, sl], axis=2) for sl in scene.group_slices], axis=2
+    )  # (N, E, G)
+    best_clear = np.take_along_axis(clear, best_c, axis=2)
+    n_pairs = n_ego * len(scene.group_slices)
+    flat_clear = best_clear.reshape(n, n_pairs)
+    flat_c = best_c.reshape(n, n_pairs)
+    flat_e = np.broadcast_to(np.arange(n_ego)[:, None], (n_ego, len(scene.group_slices)))
+    flat_e = np.broadcast_to(flat_e.reshape(1, n_pairs), (n, n_pairs))
+    take = min(k_slots, n_pairs)
+    if n_pairs > k_slots:
+        order = np.argpartition(flat_clear, take - 1, axis=1)[:, :take]
+    else:
+        order = np.broadcast_to(np.arange(n_pairs), (n, n_pairs))
+    c_sel = np.take_along_axis(flat_c, order, axis=1)
+    e_sel = np.take_along_axis(flat_e, order, axis=1)
+    steps = np.broadcast_to(np.arange(n)[:, None], (n, take))
+    ego = ego_centres(traj, scene.ego_offsets_m)[1:]
+    p = ego[steps, e_sel]  # (N, take, 2)
+    o = scene.obstacle_centres[1:][steps, c_sel]
+    radius = scene.obstacle_radius_m[c_sel]
+    diff = p - o
+    dist = np.maximum(np.hypot(diff[..., 0], diff[..., 1]), 1e-6)
+    row_idx = (steps * k_slots + np.arange(take)[None, :]).ravel()
+    active[row_idx] = True
+    ego_off[row_idx] = scene.ego_offsets_m[e_sel].ravel()
+    normal[row_idx] = (diff / dist[..., None]).reshape(-1, 2)
+    # the paper's linearization of -(‖p - o‖²) + R² ≤ 0 scaled by 1/(2 d̄); for a guess inside
+    # the circle (d̄ < R) it would demand (R² - d̄²)/(2 d̄) → ∞ as d̄ → 0, so there the tangent
+    # half-plane n̄ᵀ(p - o) ≥ R is used (equal at d̄ = R, also a valid conservative restriction)
+    paper = (dist**2 - radius**2) / (2 * dist)
+    margin[row_idx] = np.where(dist >= radius, paper, dist - radius).ravel()
+    return Slots(active, step, ego_off, normal, margin)
+
+
+def jerk_matrix(n_steps: int) -> FloatArray:
+    """Second difference ``D`` (``N-1 x N``); term ``j`` is ``u_{j-1} - 2u_j + u_{j+1}``."""
+    d = np.zeros((max(n_steps - 1, 0), n_steps))
+    j = np.arange(n_steps - 1)
+    d[j, j] = -2.0
+    d[j, j + 1] = 1.0
+    d[j[1:], j[1:] - 1] = 1.0
+    return d
+
+
+def cost_terms(scene: Scene, traj: Trajectory) -> dict[str, float]:
+    """The true cost of a trajectory, split into its terms."""
+    w = scene.config.weights
+    dt = scene.dt_s
+    yaw = w.yaw_accel * float(np.sum(traj.theta_ddot_radps2**2))
+    u = np.concatenate(([scene.v_cmd_prev_mps], traj.v_cmd_mps))
+    jerk = w.jerk * float(np.sum(((u[:-2] - 2 * u[1:-1] + u[2:]) / dt**2) ** 2))
+    xf, yf, thf = scene.goal
+    terminal = (
+        w.terminal_x * (traj.x_m[-1] - xf) ** 2
+        + w.terminal_y * (traj.y_m[-1] - yf) ** 2
+        + w.terminal_theta * (traj.theta_rad[-1] - thf) ** 2
+    )
+    return {
+        "yaw_accel": yaw,
+        "jerk": jerk,
+        "terminal": float(terminal),
+        "total": yaw + jerk + float(terminal),
+    }
+
+
+def bound_violation(scene: Scene, traj: Trajectory) -> float:
+    """Largest violation of box, acceleration and curvature bounds (each in its unit)."""
+    lim = scene.config.limits
+    dt = scene.dt_s
+    v_prev = traj.v_mps[:-1]
+    accel = (traj.v_cmd_mps - v_prev) / dt
+    rate = traj.theta_dot_radps[1:]
+    # the bounds the solvers enforce, including the decay allowance for an initial yaw rate
+    # above the limits (see yaw_rate_limit)
+    rate_lim = yaw_rate_limit(scene, traj.v_mps[1:])
+    parts = [
+        np.abs(traj.theta_ddot_radps2) - lim.yaw_accel_max_radps2,
+        traj.v_cmd_mps - lim.speed_max_mps,
+        -traj.v_cmd_mps,
+        accel - lim.accel_max_mps2,
+        lim.accel_min_mps2 - accel,
+        np.abs(rate) - rate_lim,
+    ]
+    return float(max(0.0, *(float(np.max(p)) for p in parts)))
+
+
+def yaw_rate_limit(scene: Scene, v_mps: FloatArray) -> FloatArray:
+    """``min(θ̇_max, κ_max v)`` at steps ``1..N``, widened to what is reachable from ``θ̇_0``.
+
+    If the current yaw rate already exceeds the bound (a slow vehicle turning), the hardest
+    possible yaw deceleration defines the bound until it is met, so the QP stays feasible.
+    """
+    lim = scene.config.limits
+    base = np.minimum(lim.yaw_rate_max_radps, lim.curvature_max_1pm * np.maximum(v_mps, 0.0))
+    steps = np.arange(1, scene.n_steps + 1)
+    reach = abs(scene.state[3]) - steps * scene.dt_s * lim.yaw_accel_max_radps2
+    return np.asarray(np.maximum(base, reach + 1e-9), dtype=float)
+
+
+def straight_guess(scene: Scene) -> tuple[FloatArray, FloatArray]:
+    """Cold start: no angular acceleration, commanded velocity = current speed (clipped)."""
+    v = min(max(scene.state[4], 0.0), scene.config.limits.speed_max_mps)
+    return np.zeros(scene.n_steps), np.full(scene.n_steps, v)
+
+
+def roll(scene: Scene, theta_ddot: FloatArray, v_cmd: FloatArray) -> Trajectory:
+    """Rollout of the full model from the scene's state."""
+    return rollout(scene.state, theta_ddot, v_cmd, scene.actuator, scene.dt_s)
+
+
+@dataclass(frozen=True)
+class QpResult:
+    """One OSQP solve."""
+
+    x: FloatArray
+    status: str
+    status_val: int
+    iterations: int
+
+    @property
+    def ok(self) -> bool:
+        return self.status_val in _OK_STATUSES
+
+    @property
+    def infeasible(self) -> bool:
+        return self.status_val in _INFEASIBLE_STATUSES
+
+    @property
+    def inaccurate(self) -> bool:
+        return self.status_val == osqp.SolverStatus.OSQP_SOLVED_INACCURATE
+
+
+class QpPattern:
+    """Collects the fixed sparsity pattern of a QP block by block (COO order).
+
+    ``add(rows, cols)`` reserves entries and returns the slice of the value vector that holds
+    them; the solver fills the value vector each iteration and :class:`FixedQP` permutes it
+    into CSC order with one precomputed index array.
+    """
+
+    def __init__(self, n_vars: int) -> None:
+        self.n = n_vars
+        self.m = 0
+        self._rows: list[IntArray] = []
+        self._cols: list[IntArray] = []
+        self._vals: list[FloatArray] = []
+        self.size = 0
+
+    def new_rows(self, count: int) -> int:
+        """Reserve ``count`` constraint rows; returns the first."""
+        first = self.m
+        self.m += count
+        return first
+
+    def add(self, rows: Any, cols: Any, value: Any = 0.0) -> slice:
+        """Reserve entries at ``(rows, cols)`` with a default ``value``; returns their slice."""
+        r = np.asarray(rows, dtype=np.intp).ravel()
+        c = np.asarray(cols, dtype=np.intp).ravel()
+        r, c = np.broadcast_arrays(r, c)
+        self._rows.append(r.copy())
+        self._cols.append(c.copy())
+        self._vals.append(np.broadcast_to(np.asarray(value, dtype=float), r.shape).copy())
+        sl = slice(self.size, self.size + len(r))
+        self.size += len(r)
+        return sl
+
+    def defaults(self) -> FloatArray:
+        """The value vector with every entry at its default."""
+        return np.concatenate(self._vals) if self._vals else np.zeros(0)
+
+    def arrays(self) -> tuple[IntArray, IntArray]:
+        """All reserved ``(rows, cols)``."""
+        if not self._rows:
+            return np.zeros(0, dtype=np.intp), np.zeros(0, dtype=np.intp)
+        return np.concatenate(self._rows), np.concatenate(self._cols)
+
+
+class FixedQP:
+    """An OSQP problem with a fixed sparsity pattern, set up once and updated in place.
+
+    ``P`` (upper triangle) and ``A`` are given as value vectors in the order of their
+    :class:`QpPattern`; on the first solve OSQP is set up, afterwards every solve is
+    ``update(q=, l=, u=, Px=, Ax=)`` followed by a warm-started ``solve``.
+    """
+
+    def __init__(self, p_pattern: QpPattern, a_pattern: QpPattern, settings: dict[str, Any]):
+        n = p_pattern.n
+        self.n, self.m = n, a_pattern.m
+        pr, pc = p_pattern.arrays()
+        if np.any(pr > pc):
+            raise SolverError("P pattern must be upper triangular")
+        ar, ac = a_pattern.arrays()
+        self._p_order, self._p_indices, self._p_indptr = self._csc(pr, pc, n, n)
+        self._a_order, self._a_indices, self._a_indptr = self._csc(ar, ac, self.m, n)
+        self._settings = settings
+        self._solver: osqp.OSQP | None = None
+        self.setups = 0
+
+    @staticmethod
+    def _csc(rows: IntArray, cols: IntArray, m: int, n: int) -> tuple[IntArray, IntArray, IntArray]:
+        order = np.lexsort((rows, cols))
+        key = cols[order] * m + rows[order]
+        if np.any(np.diff(key) == 0):
+            raise SolverError("duplicate entries in a QP pattern")
+        indptr = np.concatenate(([0], np.cumsum(np.bincount(cols, minlength=n))))
+        return order, rows[order], indptr
+
+    @property
+    def nnz(self) -> tuple[int, int]:
+        """Stored entries of ``(P, A)``."""
+        return len(self._p_order), len(self._a_order)
+
+    def matrices(self, p_vals: FloatArray, a_vals: FloatArray) -> tuple[Any, Any]:
+        """``(P, A)`` as scipy CSC matrices (for tests and debugging)."""
+        p = sparse.csc_matrix(
+            (p_vals[self._p_order], self._p_indices, self._p_indptr), shape=(self.n, self.n)
+        )
+        a = sparse.csc_matrix(
+            (a_vals[self._a_order], self._a_indices, self._a_indptr), shape=(self.m, self.n)
+        )
+        return p, a
+
+    def solve(
+        self,
+        *,
+        p_vals: FloatArray,
+        q: FloatArray,
+        a_vals: FloatArray,
+        lower: FloatArray,
+        upper: FloatArray,
+        x0: FloatArray | None = None,
+    ) -> QpResult:
+        """Update the data in place (or set up on first use), warm start and solve."""
+        px = p_vals[self._p_order]
+        ax = a_vals[self._a_order]
+        try:
+            if self._solver is None:
+                p, a = self.matrices(p_vals, a_vals)
+                solver = osqp.OSQP()
+                solver.setup(p, q, a, lower, upper, **self._settings)
+                self._solver = solver
+                self.setups += 1
+            else:
+                self._solver.update(q=q, l=lower, u=upper, Px=px, Ax=ax)
+            if x0 is not None:
+                self._solver.warm_start(x=x0)
+            res = self._solver.solve(raise_error=False)
+        except (ValueError, RuntimeError, osqp.OSQPException) as e:
+            raise SolverError(f"OSQP failed: {e}") from e
+        status_val = int(res.info.status_val)
+        x = np.asarray(res.x, dtype=float)
+        if status_val in _OK_STATUSES and not np.all(np.isfinite(x)):
+            status_val = int(osqp.SolverStatus.OSQP_NON_CVX)
+        return QpResult(x, str(res.info.status), status_val, int(res.info.iter))
+
+
+def osqp_settings(scene_config: PlannerConfig) -> dict[str, Any]:
+    """OSQP settings shared by every layer and the joint QP."""
+    s = scene_config.solver
+    return {
+        "verbose": False,
+        "eps_abs": s.osqp_eps_abs,
+        "eps_rel": s.osqp_eps_rel,
+        "max_iter": s.osqp_max_iter,
+        "polishing": False,
+        "warm_starting": True,
+        "adaptive_rho": True,
+    }
+
+
+def slot_coefficients(
+    traj: Trajectory, slots: Slots, with_theta: bool
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    """Coefficients of the slot rows on ``(x_i, y_i, θ_i)`` and their lower bounds.
+
+    Row: ``n̄x x_i + n̄y y_i + c_θ θ_i + s_i ≥ n̄ᵀ p̄_lin - h̄`` with ``c_θ`` the derivative of
+    the ego circle's centre offset along the heading (zero when ``θ`` is fixed). Disabled slots
+    have zero coefficients and a ``-inf`` bound.
+    """
+    i = slots.step + 1
+    nx = slots.normal[:, 0] * slots.active
+    ny = slots.normal[:, 1] * slots.active
+    th = traj.theta_rad[i]
+    if with_theta:
+        ct = slots.ego_offset_m * (-nx * np.sin(th) + ny * np.cos(th))
+    else:
+        ct = np.zeros_like(nx)
+    rhs = nx * traj.x_m[i] + ny * traj.y_m[i] + ct * th - slots.margin_m
+    return nx, ny, ct, np.where(slots.active, rhs, -np.inf)
