@@ -332,6 +332,7 @@ class AmSolver:
         status, message = "max_iterations", ""
         inaccurate = False
         it_ang = it_vel = 0
+        slack = 0.0
         for _ in range(s.max_iterations):
             res = self.angular.solve(scene, traj, slack_weight)
             it_ang += 1
@@ -340,6 +341,7 @@ class AmSolver:
                 message = f"angular layer: OSQP {res.status}"
                 break
             inaccurate |= res.inaccurate
+            slack = float(res.x[self.angular.s :].max(initial=0.0))
             traj = roll(scene, res.x[:n], traj.v_cmd_mps)
             j_ang = cost_terms(scene, traj)["total"]
             res = self.velocity.solve(scene, traj, slack_weight)
@@ -349,6 +351,7 @@ class AmSolver:
                 message = f"velocity layer: OSQP {res.status}"
                 break
             inaccurate |= res.inaccurate
+            slack = max(slack, float(res.x[self.velocity.s :].max(initial=0.0)))
             traj = roll(scene, traj.theta_ddot_radps2, res.x[:n])
             j_vel = cost_terms(scene, traj)["total"]
             violated = max_violation_m(scene, traj) > s.violation_tolerance_m
@@ -370,6 +373,7 @@ class AmSolver:
             t_start=t_start,
             solver=self.name,
             message=message,
+            max_slack_m=slack,
         )
 
 
@@ -383,6 +387,7 @@ def make_plan(
     t_start: float,
     solver: str,
     message: str = "",
+    max_slack_m: float = 0.0,
 ) -> Plan:
     """Package a trajectory as a :class:`Plan` with its true cost and violations."""
     n = scene.n_steps
@@ -409,4 +414,5 @@ def make_plan(
         cost_terms=cost_terms(scene, traj),
         solver=solver,
         message=message,
+        max_slack_m=max_slack_m,
     )

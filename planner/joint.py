@@ -223,6 +223,7 @@ class JointSolver:
         status, message = "max_iterations", ""
         inaccurate = False
         iterations = 0
+        slack = 0.0
         for _ in range(s.max_iterations):
             res = self.qp.solve(scene, traj, slack_weight)
             iterations += 1
@@ -231,6 +232,7 @@ class JointSolver:
                 message = f"joint QP: OSQP {res.status}"
                 break
             inaccurate |= res.inaccurate
+            slack = float(res.x[self.qp.s :].max(initial=0.0))
             traj = roll(scene, res.x[:n], res.x[3 * n : 4 * n])
             j = cost_terms(scene, traj)["total"]
             violated = max_violation_m(scene, traj) > s.violation_tolerance_m
@@ -250,4 +252,5 @@ class JointSolver:
             t_start=t_start,
             solver=self.name,
             message=message,
+            max_slack_m=slack,
         )

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections.abc import Sequence
@@ -141,6 +142,7 @@ class MpcPlanner:
                 solver=self.solver_name,
                 message=str(e),
             )
+        plan = dataclasses.replace(plan, warm_started=guess is not None)
         self._last = plan
         self._last_stamp_s = stamp_s
         return plan

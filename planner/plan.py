@@ -39,6 +39,10 @@ class Plan:
         The true cost split into ``yaw_accel``, ``jerk``, ``terminal`` (and ``total``).
     message
         Why a plan is not ``ok`` (OSQP status text, exception), empty otherwise.
+    max_slack_m
+        Largest collision slack of the last QP(s) (0 for IPOPT, which has none).
+    warm_started
+        Whether the solve started from the previous plan (else from a straight line).
     """
 
     t_s: FloatArray
@@ -58,6 +62,8 @@ class Plan:
     cost_terms: dict[str, float] = field(default_factory=dict)
     solver: str = ""
     message: str = ""
+    max_slack_m: float = 0.0
+    warm_started: bool = False
 
     @property
     def ok(self) -> bool:

@@ -244,8 +244,8 @@ def constant_velocity_obstacle(
 
 
 def road_edge_obstacles(
-    edge_x_m: Sequence[float],
-    edge_y_m: Sequence[float],
+    edge_x_m: Sequence[float] | FloatArray,
+    edge_y_m: Sequence[float] | FloatArray,
     *,
     outward_normal_sign: float,
     radius_m: float = 2.0,

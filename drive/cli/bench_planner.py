@@ -3,7 +3,13 @@
 from __future__ import annotations
 
 import argparse
+import json
+import os
+import sys
 from pathlib import Path
+
+# single-threaded numerics (BLAS, MUMPS/OpenMP): set before numpy/casadi are imported
+_THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
 
 def add_subparser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -12,8 +18,28 @@ def add_subparser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser
         help="solve-time, iterations, cost gap and violations of AM, joint SCP and IPOPT",
     )
     parser.add_argument("--out", type=Path, default=Path("bench-out"), help="output folder")
+    parser.add_argument(
+        "--quick", action="store_true", help="a short run (2 scenarios, 8 ticks) to check the setup"
+    )
+    parser.add_argument("--ticks", type=int, default=None, help="ticks per scenario (default 50)")
     parser.set_defaults(func=_run)
 
 
 def _run(args: argparse.Namespace) -> int:
-    raise NotImplementedError("the planner benchmark is not built yet")
+    for var in _THREAD_VARS:
+        os.environ.setdefault(var, "1")
+    from drive.bench.planner_suite import format_table, run_suite
+
+    ticks = args.ticks if args.ticks is not None else (8 if args.quick else 50)
+    if ticks < 2:
+        raise ValueError(f"--ticks: must be >= 2, got {ticks}")
+    names = ("straight_1", "lane_change_slow") if args.quick else None
+    print(f"planner benchmark: {ticks} ticks per scenario, single thread", file=sys.stderr)
+    doc = run_suite(ticks=ticks, names=names, log=lambda m: print(m, file=sys.stderr))
+    doc["quick"] = bool(args.quick)
+    args.out.mkdir(parents=True, exist_ok=True)
+    path = args.out / "planner.json"
+    path.write_text(json.dumps(doc, indent=2, allow_nan=True) + "\n")
+    print(format_table(doc))
+    print(f"wrote {path}")
+    return 0

@@ -1,0 +1,1 @@
+"""Benchmarks behind ``amdrive bench ...`` (suites live here, the CLI modules stay thin)."""

@@ -1,0 +1,387 @@
+"""The planner benchmark suite: AM vs joint SCP vs IPOPT on a fixed, seeded set of scenes.
+
+For every scenario a closed-loop receding-horizon run of AM (warm-started) produces the
+sequence of problem instances (ego state, goal, predicted obstacles at every tick; the plant
+between ticks is the planner's own model driven by the first input). Every solver then solves
+*the same instances* twice: **cold** (each tick from a straight line at the current speed) and
+**warm** (each tick from its own previous plan shifted by one tick). Costs are compared on
+identical problems; IPOPT solves the exact NLP and is the reference for the cost gap.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from planner import (
+    EgoState,
+    Goal,
+    MpcPlanner,
+    Plan,
+    PlannerConfig,
+    constant_velocity_obstacle,
+    road_edge_obstacles,
+)
+from planner.models import rollout
+from planner.mpc import shift_inputs
+from planner.problem import AnyObstacle, StaticCircles
+from planner.reference import ReferenceSolver
+
+LANE_WIDTH_M = 3.5
+SEED = 20240611
+
+
+@dataclass(frozen=True)
+class Vehicle:
+    """Another vehicle moving at constant velocity along a straight line."""
+
+    x_m: float
+    y_m: float
+    theta_rad: float
+    speed_mps: float
+
+    def at(self, t_s: float) -> tuple[float, float]:
+        return (
+            self.x_m + self.speed_mps * t_s * math.cos(self.theta_rad),
+            self.y_m + self.speed_mps * t_s * math.sin(self.theta_rad),
+        )
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A scene: ego start, desired speed and lane, other vehicles, road edges."""
+
+    name: str
+    ego: EgoState
+    speed_des_mps: float
+    lane_y_m: float
+    vehicles: tuple[Vehicle, ...] = ()
+    edges: tuple[StaticCircles, ...] = ()
+    curve_radius_m: float | None = None  # lane centre is a left curve of this radius
+
+    def goal(self, ego: EgoState, horizon_s: float) -> Goal:
+        """Terminal goal: the lane centre one horizon ahead at the desired speed."""
+        ahead = self.speed_des_mps * horizon_s
+        if self.curve_radius_m is None:
+            return Goal(x_m=ego.x_m + ahead, y_m=self.lane_y_m, theta_rad=0.0)
+        r = self.curve_radius_m
+        # arc around (0, r): angle of the ego's projection, then advance by ahead / r
+        phi = math.atan2(ego.x_m, r - ego.y_m) + ahead / r
+        return Goal(x_m=r * math.sin(phi), y_m=r - r * math.cos(phi), theta_rad=phi)
+
+    def obstacles(self, t_s: float, config: PlannerConfig) -> list[AnyObstacle]:
+        out: list[AnyObstacle] = []
+        for veh in self.vehicles:
+            x, y = veh.at(t_s)
+            out.append(
+                constant_velocity_obstacle(
+                    x,
+                    y,
+                    veh.theta_rad,
+                    veh.speed_mps,
+                    n_steps=config.horizon_steps,
+                    dt_s=config.dt_s,
+                )
+            )
+        out.extend(self.edges)
+        return out
+
+
+def _straight_edges(length_m: float) -> tuple[StaticCircles, ...]:
+    xs = [-20.0, length_m]
+    right = road_edge_obstacles(xs, [-LANE_WIDTH_M / 2] * 2, outward_normal_sign=-1.0)
+    left = road_edge_obstacles(xs, [1.5 * LANE_WIDTH_M] * 2, outward_normal_sign=1.0)
+    return right, left
+
+
+def _curved_edges(radius_m: float, arc_m: float) -> tuple[StaticCircles, ...]:
+    phi = np.linspace(-20.0 / radius_m, arc_m / radius_m, 200)
+    out = []
+    for offset, sign in ((-LANE_WIDTH_M / 2, -1.0), (1.5 * LANE_WIDTH_M, 1.0)):
+        r = radius_m - offset
+        out.append(
+            road_edge_obstacles(
+                r * np.sin(phi), radius_m - r * np.cos(phi), outward_normal_sign=sign
+            )
+        )
+    return tuple(out)
+
+
+def scenarios() -> list[Scenario]:
+    """The fixed suite (positions jittered by a seeded generator so it is not hand-tuned)."""
+    rng = np.random.default_rng(SEED)
+
+    def j(scale: float = 1.0) -> float:
+        return float(rng.uniform(-scale, scale))
+
+    lane2 = LANE_WIDTH_M
+    return [
+        Scenario("straight_0", EgoState(x_m=0, y_m=0, theta_rad=0, v_mps=10), 15.0, 0.0),
+        Scenario(
+            "straight_1",
+            EgoState(x_m=0, y_m=0, theta_rad=0, v_mps=14),
+            15.0,
+            0.0,
+            vehicles=(Vehicle(30 + j(2), 0.0, 0.0, 9.0 + j()),),
+        ),
+        Scenario(
+            "straight_3",
+            EgoState(x_m=0, y_m=0, theta_rad=0, v_mps=13),
+            15.0,
+            0.0,
+            vehicles=(
+                Vehicle(35 + j(2), 0.0, 0.0, 11.0 + j()),
+                Vehicle(-8 + j(2), lane2, 0.0, 16.0 + j()),
+                Vehicle(45 + j(2), lane2, 0.0, 13.0 + j()),
+            ),
+            edges=_straight_edges(400),
+        ),
+        Scenario(
+            "lane_change_slow",
+            EgoState(x_m=0, y_m=0, theta_rad=0, v_mps=12),
+            14.0,
+            lane2,
+            vehicles=(Vehicle(25 + j(2), 0.0, 0.0, 6.0 + j()),),
+            edges=_straight_edges(400),
+        ),
+        Scenario(
+            "overtake_oncoming",
+            EgoState(x_m=0, y_m=0, theta_rad=0, v_mps=11),
+            14.0,
+            0.0,
+            vehicles=(
+                Vehicle(22 + j(2), 0.0, 0.0, 5.0 + j()),
+                Vehicle(140 + j(5), lane2, math.pi, 10.0 + j()),
+            ),
+            edges=_straight_edges(400),
+        ),
+        Scenario(
+            "curved_edges",
+            EgoState(x_m=0, y_m=0, theta_rad=0, v_mps=10),
+            12.0,
+            0.0,
+            edges=_curved_edges(80.0, 260.0),
+            curve_radius_m=80.0,
+        ),
+    ]
+
+
+@dataclass
+class Instance:
+    """One tick's problem."""
+
+    ego: EgoState
+    goal: Goal
+    obstacles: list[AnyObstacle]
+    stamp_s: float
+
+
+def closed_loop(scenario: Scenario, config: PlannerConfig, ticks: int) -> list[Instance]:
+    """Run AM warm in closed loop and record every tick's problem."""
+    planner = MpcPlanner(config, "am")
+    dt = config.dt_s
+    horizon_s = config.horizon_steps * dt
+    ego = scenario.ego
+    out = []
+    for tick in range(ticks):
+        t = tick * dt
+        goal = scenario.goal(ego, horizon_s)
+        obstacles = scenario.obstacles(t, config)
+        out.append(Instance(ego, goal, obstacles, t))
+        plan = planner.plan(ego, goal, obstacles, stamp_s=t)
+        traj = rollout(
+            ego.as_tuple(),
+            plan.theta_ddot_radps2[:1],
+            plan.v_cmd_mps[:1],
+            planner.actuator,
+            dt,
+        )
+        ego = EgoState(
+            x_m=float(traj.x_m[1]),
+            y_m=float(traj.y_m[1]),
+            theta_rad=float(traj.theta_rad[1]),
+            theta_dot_radps=float(traj.theta_dot_radps[1]),
+            v_mps=max(float(traj.v_mps[1]), 0.0),
+        )
+    return out
+
+
+@dataclass
+class Run:
+    """One solver on one scenario in one mode."""
+
+    plans: list[Plan] = field(default_factory=list)
+
+    def times_ms(self) -> list[float]:
+        return [p.solve_time_s * 1e3 for p in self.plans]
+
+
+def run_mpc(
+    solver: str, config: PlannerConfig, instances: Sequence[Instance], *, warm: bool
+) -> Run:
+    planner = MpcPlanner(config, "am" if solver == "am" else "joint")
+    run = Run()
+    for inst in instances:
+        run.plans.append(
+            planner.plan(inst.ego, inst.goal, inst.obstacles, stamp_s=inst.stamp_s, warm_start=warm)
+        )
+    return run
+
+
+def run_ipopt(
+    ref: ReferenceSolver, planner: MpcPlanner, instances: Sequence[Instance], *, warm: bool
+) -> Run:
+    run = Run()
+    prev: Plan | None = None
+    prev_stamp = 0.0
+    for inst in instances:
+        guess = None
+        v_prev = None
+        if warm and prev is not None:
+            elapsed = inst.stamp_s - prev_stamp
+            guess = shift_inputs(prev, elapsed, planner.config.dt_s)
+            k = int(np.clip(round(elapsed / planner.config.dt_s) - 1, 0, len(prev.v_cmd_mps) - 1))
+            v_prev = float(prev.v_cmd_mps[k])
+        scene = planner.scene(inst.ego, inst.goal, inst.obstacles, v_prev)
+        plan = ref.solve(scene, guess)
+        run.plans.append(plan)
+        prev, prev_stamp = plan, inst.stamp_s
+    return run
+
+
+def _pct(values: Sequence[float], q: float) -> float:
+    return float(np.percentile(values, q)) if len(values) else float("nan")
+
+
+def summarize(runs: dict[str, dict[str, list[Run]]]) -> dict[str, Any]:
+    """Per-solver statistics over all scenarios."""
+    out: dict[str, Any] = {}
+    ref_warm = [p for r in runs["ipopt"]["warm"] for p in r.plans]
+    ref_cold = [p for r in runs["ipopt"]["cold"] for p in r.plans]
+    for solver, modes in runs.items():
+        entry: dict[str, Any] = {}
+        all_plans: list[Plan] = []
+        for mode in ("cold", "warm"):
+            plans = [p for r in modes[mode] for p in r.plans]
+            all_plans += plans
+            times = [p.solve_time_s * 1e3 for p in plans]
+            iters = [p.iterations for p in plans]
+            entry[mode] = {
+                "p50_ms": _pct(times, 50),
+                "p99_ms": _pct(times, 99),
+                "mean_ms": float(np.mean(times)),
+                "max_ms": float(np.max(times)),
+                "iterations_mean": float(np.mean(iters)),
+                "solves": len(plans),
+                "ok": sum(p.ok for p in plans),
+                "statuses": _counts(p.status for p in plans),
+                "max_violation_m": max(p.max_violation_m for p in plans),
+            }
+            ref = ref_warm if mode == "warm" else ref_cold
+            entry[mode].update(_gap(plans, ref))
+        entry["iterations_mean"] = float(np.mean([p.iterations for p in all_plans]))
+        entry["iterations_mean_warm"] = entry["warm"]["iterations_mean"]
+        entry["iterations_mean_cold"] = entry["cold"]["iterations_mean"]
+        entry["cost_gap_pct"] = entry["warm"]["cost_gap_pct"]
+        entry["max_violation_m"] = max(p.max_violation_m for p in all_plans)
+        entry["max_bound_violation"] = max(p.max_bound_violation for p in all_plans)
+        out[solver] = entry
+    return out
+
+
+def _counts(items: Any) -> dict[str, int]:
+    counts: dict[str, int] = {}
+    for item in items:
+        counts[item] = counts.get(item, 0) + 1
+    return counts
+
+
+def _gap(plans: Sequence[Plan], ref: Sequence[Plan]) -> dict[str, float]:
+    """Cost gap vs IPOPT on the instances both solved: aggregate and per-instance median."""
+    pairs = [(p.cost, r.cost) for p, r in zip(plans, ref, strict=True) if p.ok and r.ok]
+    if not pairs:
+        return {"cost_gap_pct": float("nan"), "cost_gap_median_pct": float("nan"), "compared": 0}
+    cost = np.array(pairs)
+    aggregate = 100.0 * (cost[:, 0].sum() - cost[:, 1].sum()) / max(cost[:, 1].sum(), 1e-9)
+    per = 100.0 * (cost[:, 0] - cost[:, 1]) / np.maximum(np.abs(cost[:, 1]), 1e-6)
+    return {
+        "cost_gap_pct": float(aggregate),
+        "cost_gap_median_pct": float(np.median(per)),
+        "compared": len(pairs),
+    }
+
+
+def run_suite(
+    *, ticks: int = 50, names: Sequence[str] | None = None, log: Callable[[str], None] = print
+) -> dict[str, Any]:
+    """Run the whole suite; returns the JSON document."""
+    config = PlannerConfig()
+    suite = [s for s in scenarios() if names is None or s.name in names]
+    runs: dict[str, dict[str, list[Run]]] = {
+        s: {"cold": [], "warm": []} for s in ("am", "joint", "ipopt")
+    }
+    problems = []
+    ref = ReferenceSolver(config)
+    scene_maker = MpcPlanner(config, "am")
+    t0 = time.perf_counter()
+    for scenario in suite:
+        instances = closed_loop(scenario, config, ticks)
+        per_problem: dict[str, Any] = {"name": scenario.name, "ticks": ticks}
+        for solver in ("am", "joint", "ipopt"):
+            per_problem[solver] = {}
+            for mode in ("cold", "warm"):
+                warm = mode == "warm"
+                if solver == "ipopt":
+                    run = run_ipopt(ref, scene_maker, instances, warm=warm)
+                else:
+                    run = run_mpc(solver, config, instances, warm=warm)
+                runs[solver][mode].append(run)
+                times = run.times_ms()
+                per_problem[solver][mode] = {
+                    "p50_ms": _pct(times, 50),
+                    "p99_ms": _pct(times, 99),
+                    "iterations_mean": float(np.mean([p.iterations for p in run.plans])),
+                    "cost_total": float(sum(p.cost for p in run.plans)),
+                    "ok": sum(p.ok for p in run.plans),
+                    "max_violation_m": max(p.max_violation_m for p in run.plans),
+                }
+        problems.append(per_problem)
+        log(f"  {scenario.name}: done ({time.perf_counter() - t0:.0f} s)")
+    return {
+        "config": {
+            "horizon_steps": config.horizon_steps,
+            "dt_s": config.dt_s,
+            "ticks_per_problem": ticks,
+            "actuator": config.actuator.model_dump(),
+            "solver": config.solver.model_dump(),
+            "threads": 1,
+        },
+        "solvers": summarize(runs),
+        "problems": problems,
+        "wall_time_s": time.perf_counter() - t0,
+    }
+
+
+def format_table(doc: dict[str, Any]) -> str:
+    """A plain-text table of the per-solver summary."""
+    head = (
+        f"{'solver':<7}{'cold p50':>10}{'cold p99':>10}{'warm p50':>10}{'warm p99':>10}"
+        f"{'it cold':>9}{'it warm':>9}{'gap %':>8}{'viol m':>10}{'ok':>9}"
+    )
+    lines = [head, "-" * len(head)]
+    for name, s in doc["solvers"].items():
+        ok = s["cold"]["ok"] + s["warm"]["ok"]
+        total = s["cold"]["solves"] + s["warm"]["solves"]
+        lines.append(
+            f"{name:<7}{s['cold']['p50_ms']:>10.2f}{s['cold']['p99_ms']:>10.2f}"
+            f"{s['warm']['p50_ms']:>10.2f}{s['warm']['p99_ms']:>10.2f}"
+            f"{s['iterations_mean_cold']:>9.2f}{s['iterations_mean_warm']:>9.2f}"
+            f"{s['cost_gap_pct']:>8.2f}{s['max_violation_m']:>10.4f}{f'{ok}/{total}':>9}"
+        )
+    lines.append("times in ms; gap = warm cost vs IPOPT warm on the same instances")
+    return "\n".join(lines)

@@ -1,0 +1,304 @@
+"""Reference solver: the exact NLP in CasADi + IPOPT (bench and test extras only).
+
+The same problem as :mod:`planner.am` without any linearization: the full nonlinear dynamics
+(multiple shooting: states are variables tied by equality constraints), the collision
+constraints as true circles ``‖p - o‖² ≥ R²``, the exact Hessian from CasADi's automatic
+differentiation, warm-started from the same guess the SCP solvers get.
+
+To keep the NLP small the solver keeps, for every step, ego circle and obstacle, the
+``circles_per_pair`` obstacle circles nearest to the guess (road edges have hundreds of circles);
+after the solve the true violation is checked against *all* circles and, if any is violated, the
+selection is redone around the solution and the NLP solved again (``max_rounds``). The NLP is
+built once per obstacle count and reused with new parameters, as a user of CasADi would.
+
+``casadi`` is imported lazily: it is not a runtime dependency of the planner.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from planner.am import make_plan
+from planner.errors import PlannerInputError, SolverError
+from planner.models import FirstOrderActuator, LinearActuator, TauOfSpeedActuator
+from planner.plan import Plan
+from planner.problem import PlannerConfig
+from planner.scp import (
+    Scene,
+    clearances,
+    max_violation_m,
+    roll,
+    straight_guess,
+)
+
+FloatArray = NDArray[np.float64]
+
+_FAR_M = 1e4  # where unused obstacle parameters are parked
+
+_STATUS = {
+    "Solve_Succeeded": "solved",
+    "Solved_To_Acceptable_Level": "solved_inaccurate",
+    "Maximum_Iterations_Exceeded": "max_iterations",
+    "Infeasible_Problem_Detected": "infeasible",
+    "Restoration_Failed": "infeasible",
+}
+
+
+#: (nlpsol function, lbx, ubx, lbg, ubg)
+_Built = tuple[Any, FloatArray, FloatArray, FloatArray, FloatArray]
+
+
+def _import_casadi() -> Any:
+    try:
+        import casadi
+    except ImportError as e:  # pragma: no cover - casadi is in the test and bench extras
+        raise SolverError("the reference solver needs casadi (pip install 'amdrive[bench]')") from e
+    return casadi
+
+
+class ReferenceSolver:
+    """IPOPT on the exact NLP for one :class:`PlannerConfig`."""
+
+    name = "ipopt"
+
+    def __init__(
+        self,
+        config: PlannerConfig,
+        *,
+        circles_per_pair: int = 2,
+        max_rounds: int = 3,
+        tol: float = 1e-6,
+        max_iter: int = 500,
+    ) -> None:
+        self.config = config
+        self.circles_per_pair = circles_per_pair
+        self.max_rounds = max_rounds
+        self._options = {
+            "ipopt.print_level": 0,
+            "ipopt.sb": "yes",
+            "print_time": False,
+            "ipopt.tol": tol,
+            "ipopt.acceptable_tol": 1e-4,
+            "ipopt.max_iter": max_iter,
+            "ipopt.mu_strategy": "adaptive",
+            "ipopt.linear_solver": "mumps",
+            "ipopt.hessian_approximation": "exact",
+        }
+        self._cache: dict[tuple[int, str], _Built] = {}
+
+    # ------------------------------------------------------------------ NLP
+    def _build(self, scene: Scene, n_groups: int) -> _Built:
+        key = (n_groups, scene.actuator.name)
+        if key in self._cache:
+            return self._cache[key]
+        ca = _import_casadi()
+        cfg = self.config
+        n, dt = cfg.horizon_steps, cfg.dt_s
+        lim, w = cfg.limits, cfg.weights
+        offsets = np.asarray(cfg.ego.circle_offsets_m, dtype=float)
+        n_ego, per = len(offsets), self.circles_per_pair
+        n_obs = n_groups * per
+        u = ca.SX.sym("theta_ddot", n)
+        vc = ca.SX.sym("v_cmd", n)
+        rate = ca.SX.sym("theta_dot", n)
+        th = ca.SX.sym("theta", n)
+        v = ca.SX.sym("v", n)
+        x = ca.SX.sym("x", n)
+        y = ca.SX.sym("y", n)
+        z = ca.vertcat(u, vc, rate, th, v, x, y)
+        # parameters: state(5), goal(3), v_cmd_prev, reach allowance (n), obstacle circles
+        p_state = ca.SX.sym("state", 5)
+        p_goal = ca.SX.sym("goal", 3)
+        p_vprev = ca.SX.sym("v_cmd_prev")
+        p_reach = ca.SX.sym("reach", n)
+        p_ox = ca.SX.sym("ox", n * n_ego * n_obs)
+        p_oy = ca.SX.sym("oy", n * n_ego * n_obs)
+        p_or = ca.SX.sym("orad", n * n_ego * n_obs)
+        params = ca.vertcat(p_state, p_goal, p_vprev, p_reach, p_ox, p_oy, p_or)
+        actuator = scene.actuator
+
+        def decay(speed: Any) -> Any:
+            if isinstance(actuator, LinearActuator):
+                return 0.0
+            if isinstance(actuator, FirstOrderActuator):
+                return math.exp(-dt / actuator.tau_s)
+            if isinstance(actuator, TauOfSpeedActuator):
+                centres = np.asarray(actuator.speed_centres_mps, dtype=float)
+                weights = np.asarray(actuator.tau_weights_s, dtype=float)
+                tau = actuator.tau_offset_s
+                for c_k, w_k in zip(centres, weights, strict=True):
+                    tau = tau + w_k * ca.exp(-(((speed - c_k) / actuator.rbf_width_mps) ** 2))
+                tau = ca.fmax(tau, actuator.tau_min_s)
+                return ca.exp(-dt / tau)
+            raise PlannerInputError(f"actuator.model: no NLP form for {actuator.name!r}")
+
+        g, lbg, ubg = [], [], []
+        prev = [p_state[i] for i in range(5)]  # x, y, θ, θ̇, v
+        for i in range(n):
+            px, py, pth, prate, pv = prev
+            m_i = decay(pv)
+            g += [
+                rate[i] - (prate + dt * u[i]),
+                th[i] - (pth + dt * prate + 0.5 * dt**2 * u[i]),
+                v[i] - (m_i * pv + (1 - m_i) * vc[i]),
+                x[i] - (px + dt * v[i] * ca.cos(th[i])),
+                y[i] - (py + dt * v[i] * ca.sin(th[i])),
+            ]
+            lbg += [0.0] * 5
+            ubg += [0.0] * 5
+            g.append(vc[i] - pv)  # acceleration bound
+            lbg.append(lim.accel_min_mps2 * dt)
+            ubg.append(lim.accel_max_mps2 * dt)
+            kappa = lim.curvature_max_1pm
+            g += [rate[i] - kappa * v[i] - p_reach[i], -rate[i] - kappa * v[i] - p_reach[i]]
+            lbg += [-ca.inf, -ca.inf]
+            ubg += [0.0, 0.0]
+            for e in range(n_ego):
+                cx = x[i] + offsets[e] * ca.cos(th[i])
+                cy = y[i] + offsets[e] * ca.sin(th[i])
+                for j in range(n_obs):
+                    k = (i * n_ego + e) * n_obs + j
+                    g.append((cx - p_ox[k]) ** 2 + (cy - p_oy[k]) ** 2 - p_or[k] ** 2)
+                    lbg.append(0.0)
+                    ubg.append(ca.inf)
+            prev = [x[i], y[i], th[i], rate[i], v[i]]
+        d2 = ca.vertcat(p_vprev, vc)
+        jerk = ca.sumsqr((d2[:-2] - 2 * d2[1:-1] + d2[2:]) / dt**2)
+        cost = (
+            w.yaw_accel * ca.sumsqr(u)
+            + w.jerk * jerk
+            + w.terminal_x * (x[-1] - p_goal[0]) ** 2
+            + w.terminal_y * (y[-1] - p_goal[1]) ** 2
+            + w.terminal_theta * (th[-1] - p_goal[2]) ** 2
+        )
+        nlp = {"x": z, "p": params, "f": cost, "g": ca.vertcat(*g)}
+        try:
+            solver = ca.nlpsol("reference", "ipopt", nlp, self._options)
+        except RuntimeError as e:
+            raise SolverError(f"casadi could not build the NLP: {e}") from e
+        inf = np.inf
+        big = np.full(n, inf)
+        lbx = np.concatenate(
+            (
+                np.full(n, -lim.yaw_accel_max_radps2),
+                np.zeros(n),
+                -big,  # θ̇ box is applied through p_reach-widened bounds below
+                -big,
+                np.zeros(n),
+                -big,
+                -big,
+            )
+        )
+        ubx = np.concatenate(
+            (
+                np.full(n, lim.yaw_accel_max_radps2),
+                np.full(n, lim.speed_max_mps),
+                big,
+                big,
+                big,
+                big,
+                big,
+            )
+        )
+        built = (solver, lbx, ubx, np.asarray(lbg, dtype=float), np.asarray(ubg, dtype=float))
+        self._cache[key] = built
+        return built
+
+    def _select(self, scene: Scene, traj_x: Any) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """Per (step, ego circle, obstacle) the nearest ``circles_per_pair`` circles."""
+        n, per = scene.n_steps, self.circles_per_pair
+        n_ego = len(scene.ego_offsets_m)
+        n_groups = len(scene.group_slices)
+        ox = np.full((n, n_ego, n_groups * per), _FAR_M)
+        oy = np.full((n, n_ego, n_groups * per), _FAR_M)
+        orad = np.zeros((n, n_ego, n_groups * per))
+        if n_groups == 0:
+            return ox.ravel(), oy.ravel(), orad.ravel()
+        clear = clearances(scene, traj_x)  # (N, E, C)
+        centres = scene.obstacle_centres[1:]
+        for g_idx, sl in enumerate(scene.group_slices):
+            block = clear[:, :, sl]
+            take = min(per, block.shape[2])
+            nearest = np.argsort(block, axis=2)[:, :, :take] + sl.start  # (N, E, take)
+            steps = np.arange(n)[:, None, None]
+            cols = slice(g_idx * per, g_idx * per + take)
+            ox[:, :, cols] = centres[steps, nearest, 0]
+            oy[:, :, cols] = centres[steps, nearest, 1]
+            orad[:, :, cols] = scene.obstacle_radius_m[nearest]
+        return ox.ravel(), oy.ravel(), orad.ravel()
+
+    # ------------------------------------------------------------------ solve
+    def solve(self, scene: Scene, guess: tuple[FloatArray, FloatArray] | None = None) -> Plan:
+        """Solve the exact NLP from ``guess = (θ̈, v_c)`` (a straight line if ``None``)."""
+        if scene.config != self.config:
+            raise SolverError("the scene was made for another PlannerConfig than this solver")
+        t_start = time.perf_counter()
+        n, dt = scene.n_steps, scene.dt_s
+        lim = scene.config.limits
+        n_groups = len(scene.group_slices)
+        solver, lbx, ubx, lbg, ubg = self._build(scene, n_groups)
+        theta_ddot, v_cmd = straight_guess(scene) if guess is None else guess
+        traj = roll(scene, np.asarray(theta_ddot, float), np.asarray(v_cmd, float))
+        steps = np.arange(1, n + 1)
+        reach = np.maximum(abs(scene.state[3]) - steps * dt * lim.yaw_accel_max_radps2, 0.0)
+        rate_max = np.maximum(lim.yaw_rate_max_radps, reach + 1e-9)
+        lbx = lbx.copy()
+        ubx = ubx.copy()
+        lbx[2 * n : 3 * n] = -rate_max
+        ubx[2 * n : 3 * n] = rate_max
+        status, message, iterations = "error", "", 0
+        for _ in range(self.max_rounds):
+            ox, oy, orad = self._select(scene, traj)
+            params = np.concatenate(
+                (
+                    np.asarray(scene.state),
+                    np.asarray(scene.goal),
+                    [scene.v_cmd_prev_mps],
+                    reach + 1e-9,
+                    ox,
+                    oy,
+                    orad,
+                )
+            )
+            x0 = np.concatenate(
+                (
+                    traj.theta_ddot_radps2,
+                    traj.v_cmd_mps,
+                    traj.theta_dot_radps[1:],
+                    traj.theta_rad[1:],
+                    traj.v_mps[1:],
+                    traj.x_m[1:],
+                    traj.y_m[1:],
+                )
+            )
+            try:
+                sol = solver(x0=x0, p=params, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
+            except RuntimeError as e:
+                raise SolverError(f"IPOPT failed: {e}") from e
+            stats = solver.stats()
+            iterations += int(stats.get("iter_count", 0))
+            ret = str(stats.get("return_status", "unknown"))
+            status = _STATUS.get(ret, "error")
+            message = "" if status == "solved" else f"IPOPT {ret}"
+            z = np.asarray(sol["x"], dtype=float).ravel()
+            if not np.all(np.isfinite(z)):
+                status, message = "error", "IPOPT returned non-finite values"
+                break
+            traj = roll(scene, z[:n], z[n : 2 * n])
+            if max_violation_m(scene, traj) <= scene.config.solver.violation_tolerance_m:
+                break
+        return make_plan(
+            scene,
+            traj,
+            status=status,
+            it_ang=iterations,
+            it_vel=iterations,
+            t_start=t_start,
+            solver=self.name,
+            message=message,
+        )

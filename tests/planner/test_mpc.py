@@ -1,0 +1,104 @@
+"""Receding horizon: the Plan contract, warm start by elapsed time, cold fallback."""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.testing import assert_allclose
+from planner_cases import EGO, GOAL_BEHIND_OBSTACLE, GOAL_CONFIG, REACHABLE_GOAL, static_obstacle
+
+from planner import EgoState, MpcPlanner, Plan
+from planner.models import rollout
+from planner.mpc import shift_inputs
+
+
+def test_plan_has_the_contract_fields() -> None:
+    plan = MpcPlanner(GOAL_CONFIG).plan(EGO, REACHABLE_GOAL, stamp_s=0.0)
+    n = GOAL_CONFIG.horizon_steps
+    for name in ("t_s", "x_m", "y_m", "theta_rad", "theta_dot_radps", "v_mps"):
+        assert getattr(plan, name).shape == (n + 1,)
+    for name in ("theta_ddot_radps2", "v_cmd_mps"):
+        assert getattr(plan, name).shape == (n,)
+    assert plan.t_s[0] == 0.0
+    assert_allclose(np.diff(plan.t_s), GOAL_CONFIG.dt_s)
+    assert plan.status == "solved" and plan.ok
+    assert plan.iterations_angular >= 1 and plan.iterations_velocity >= 1
+    assert plan.solve_time_s > 0.0
+    assert plan.max_violation_m == 0.0
+    assert set(plan.cost_terms) == {"yaw_accel", "jerk", "terminal", "total"}
+    assert_allclose(
+        plan.cost_terms["total"],
+        plan.cost_terms["yaw_accel"] + plan.cost_terms["jerk"] + plan.cost_terms["terminal"],
+    )
+
+
+def _fake_plan(theta_ddot: np.ndarray, v_cmd: np.ndarray) -> Plan:
+    n = len(v_cmd)
+    z = np.zeros(n + 1)
+    return Plan(z, z, z, z, z, z, theta_ddot, v_cmd, "solved", 1, 1, 0.0, 0.0, 0.0)
+
+
+def test_shift_by_elapsed_time() -> None:
+    plan = _fake_plan(np.arange(5.0), 10.0 + np.arange(5.0))
+    th, vc = shift_inputs(plan, 0.2, 0.1)
+    assert_allclose(th, [2.0, 3.0, 4.0, 0.0, 0.0])  # no turning beyond the old horizon
+    assert_allclose(vc, [12.0, 13.0, 14.0, 14.0, 14.0])  # the command holds
+    th0, vc0 = shift_inputs(plan, 0.0, 0.1)
+    assert_allclose(th0, plan.theta_ddot_radps2)
+    assert_allclose(vc0, plan.v_cmd_mps)
+
+
+def _advance(planner: MpcPlanner, ego: EgoState, plan: Plan) -> EgoState:
+    traj = rollout(
+        ego.as_tuple(), plan.theta_ddot_radps2[:1], plan.v_cmd_mps[:1], planner.actuator, 0.1
+    )
+    return EgoState(
+        x_m=traj.x_m[1],
+        y_m=traj.y_m[1],
+        theta_rad=traj.theta_rad[1],
+        theta_dot_radps=traj.theta_dot_radps[1],
+        v_mps=traj.v_mps[1],
+    )
+
+
+def test_warm_start_matches_cold_start_in_fewer_iterations() -> None:
+    warm = MpcPlanner(GOAL_CONFIG)
+    cold = MpcPlanner(GOAL_CONFIG)
+    obstacles = [static_obstacle()]
+    ego = EGO
+    first = warm.plan(ego, GOAL_BEHIND_OBSTACLE, obstacles, stamp_s=0.0)
+    assert first.ok
+    ego = _advance(warm, ego, first)
+    w = warm.plan(ego, GOAL_BEHIND_OBSTACLE, obstacles, stamp_s=0.1)
+    c = cold.plan(ego, GOAL_BEHIND_OBSTACLE, obstacles, stamp_s=0.1, warm_start=False)
+    assert w.ok and c.ok
+    assert w.warm_started and not c.warm_started
+    assert w.iterations < c.iterations
+    # stated tolerance (the SCP stops at a relative cost change of 1e-3): 0.15 m, 0.15 m/s, 2 %
+    assert_allclose(w.x_m, c.x_m, atol=0.15)
+    assert_allclose(w.y_m, c.y_m, atol=0.15)
+    assert_allclose(w.v_mps, c.v_mps, atol=0.15)
+    assert_allclose(w.cost, c.cost, rtol=0.02)
+
+
+def test_stale_previous_plan_means_cold_start() -> None:
+    planner = MpcPlanner(GOAL_CONFIG)
+    planner.plan(EGO, REACHABLE_GOAL, stamp_s=0.0)
+    late = planner.plan(EGO, REACHABLE_GOAL, stamp_s=100.0)  # older than the horizon
+    fresh = MpcPlanner(GOAL_CONFIG).plan(EGO, REACHABLE_GOAL, stamp_s=0.0)
+    assert not late.warm_started and not fresh.warm_started
+    assert_allclose(late.x_m, fresh.x_m, atol=0.05)
+    again = planner.plan(EGO, REACHABLE_GOAL, stamp_s=100.1)
+    assert again.warm_started
+
+
+def test_receding_horizon_drives_past_the_obstacle() -> None:
+    planner = MpcPlanner(GOAL_CONFIG)
+    obstacles = [static_obstacle()]
+    ego = EGO
+    for tick in range(40):
+        goal = GOAL_BEHIND_OBSTACLE.model_copy(update={"x_m": ego.x_m + 50.0})
+        plan = planner.plan(ego, goal, obstacles, stamp_s=0.1 * tick)
+        assert plan.ok, (tick, plan.status, plan.message)
+        assert plan.max_violation_m <= 1e-3
+        ego = _advance(planner, ego, plan)
+    assert ego.x_m > 30.0  # past the obstacle at x = 25

@@ -1,0 +1,134 @@
+"""AM and joint SCP against known answers, each other, and their own invariants."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from numpy.testing import assert_allclose
+from planner_cases import EGO, GOAL_BEHIND_OBSTACLE, GOAL_CONFIG, REACHABLE_GOAL, static_obstacle
+
+from planner import EgoState, Goal, Plan, PlannerConfig
+from planner.am import AmSolver
+from planner.joint import JointSolver
+from planner.models import TauOfSpeedActuator
+from planner.scp import Scene, ego_centres, make_scene, roll
+
+SOLVERS = [AmSolver, JointSolver]
+OSQP_TOL = 2e-3  # bounds hold to OSQP's tolerance (eps 1e-4 on scaled data)
+
+
+def _scene(config: PlannerConfig, goal: Goal, obstacles: list, ego: EgoState = EGO) -> Scene:
+    return make_scene(config, config.actuator.build(), ego=ego, goal=goal, obstacles=obstacles)
+
+
+def _assert_bounds(plan: Plan, config: PlannerConfig) -> None:
+    lim, dt = config.limits, config.dt_s
+    assert np.all(np.abs(plan.theta_ddot_radps2) <= lim.yaw_accel_max_radps2 + OSQP_TOL)
+    assert np.all(np.abs(plan.theta_dot_radps) <= lim.yaw_rate_max_radps + OSQP_TOL)
+    assert np.all(plan.v_cmd_mps <= lim.speed_max_mps + OSQP_TOL)
+    assert np.all(plan.v_cmd_mps >= -OSQP_TOL)
+    accel = (plan.v_cmd_mps - plan.v_mps[:-1]) / dt
+    assert np.all(accel <= lim.accel_max_mps2 + OSQP_TOL / dt)
+    assert np.all(accel >= lim.accel_min_mps2 - OSQP_TOL / dt)
+    curvature = np.abs(plan.theta_dot_radps[1:]) - lim.curvature_max_1pm * plan.v_mps[1:]
+    assert np.all(curvature <= OSQP_TOL)
+    assert plan.max_bound_violation <= OSQP_TOL / dt
+
+
+@pytest.mark.parametrize("solver_cls", SOLVERS)
+def test_free_problem_reaches_the_goal_within_bounds(solver_cls: type) -> None:
+    plan = solver_cls(GOAL_CONFIG).solve(_scene(GOAL_CONFIG, REACHABLE_GOAL, []))
+    assert plan.status == "solved", plan.message
+    assert plan.ok
+    assert_allclose([plan.x_m[-1], plan.y_m[-1]], [52.0, 1.5], atol=0.01)
+    assert abs(plan.theta_rad[-1]) < 0.03
+    _assert_bounds(plan, GOAL_CONFIG)
+    assert plan.max_violation_m == 0.0
+
+
+@pytest.mark.parametrize("solver_cls", SOLVERS)
+def test_static_obstacle_is_passed_with_true_clearance(solver_cls: type) -> None:
+    scene = _scene(GOAL_CONFIG, GOAL_BEHIND_OBSTACLE, [static_obstacle()])
+    plan = solver_cls(GOAL_CONFIG).solve(scene)
+    assert plan.ok, plan.message
+    # true distance of every ego circle to the obstacle, recomputed here from the plan
+    traj = roll(scene, plan.theta_ddot_radps2, plan.v_cmd_mps)
+    centres = ego_centres(traj, scene.ego_offsets_m)
+    dist = np.hypot(centres[..., 0] - 25.0, centres[..., 1] - 0.3)
+    radius = GOAL_CONFIG.ego.circle_radius_m + 1.0
+    assert dist.min() >= radius - GOAL_CONFIG.solver.violation_tolerance_m
+    assert plan.max_slack_m <= 1e-3
+    # it did have to swerve: the straight line would hit the obstacle
+    assert np.max(np.abs(plan.y_m)) > 1.0
+    _assert_bounds(plan, GOAL_CONFIG)
+
+
+@pytest.mark.parametrize(
+    ("goal", "obstacles"),
+    [(REACHABLE_GOAL, []), (GOAL_BEHIND_OBSTACLE, [static_obstacle()])],
+    ids=["free", "static-obstacle"],
+)
+def test_am_and_joint_agree(goal: Goal, obstacles: list) -> None:
+    """Stated tolerance: cost within 3 %, trajectory within 0.1 m, speed within 0.2 m/s."""
+    scene = _scene(GOAL_CONFIG, goal, obstacles)
+    am = AmSolver(GOAL_CONFIG).solve(scene)
+    joint = JointSolver(GOAL_CONFIG).solve(scene)
+    assert am.ok and joint.ok
+    assert_allclose(am.cost, joint.cost, rtol=0.03)
+    assert_allclose(am.x_m, joint.x_m, atol=0.1)
+    assert_allclose(am.y_m, joint.y_m, atol=0.1)
+    assert_allclose(am.v_mps, joint.v_mps, atol=0.2)
+
+
+@pytest.mark.parametrize("solver_cls", SOLVERS)
+def test_warm_start_gives_the_same_plan_in_fewer_iterations(solver_cls: type) -> None:
+    scene = _scene(GOAL_CONFIG, GOAL_BEHIND_OBSTACLE, [static_obstacle()])
+    solver = solver_cls(GOAL_CONFIG)
+    cold = solver.solve(scene)
+    warm = solver.solve(scene, (cold.theta_ddot_radps2, cold.v_cmd_mps))
+    assert cold.ok and warm.ok
+    assert warm.iterations < cold.iterations
+    assert_allclose(warm.x_m, cold.x_m, atol=0.05)
+    assert_allclose(warm.y_m, cold.y_m, atol=0.05)
+    assert_allclose(warm.cost, cold.cost, rtol=0.01)
+
+
+@pytest.mark.parametrize("solver_cls", SOLVERS)
+def test_qp_is_set_up_once_and_updated_in_place(solver_cls: type) -> None:
+    solver = solver_cls(GOAL_CONFIG)
+    for goal, obstacles in [(REACHABLE_GOAL, []), (GOAL_BEHIND_OBSTACLE, [static_obstacle()])]:
+        assert solver.solve(_scene(GOAL_CONFIG, goal, obstacles)).ok
+    qps = [solver.angular.qp, solver.velocity.qp] if solver_cls is AmSolver else [solver.qp.qp]
+    assert [qp.setups for qp in qps] == [1] * len(qps)
+
+
+@pytest.mark.parametrize("solver_cls", SOLVERS)
+def test_infeasible_problem_is_reported_not_raised(solver_cls: type) -> None:
+    # 30 m/s with v_max 25 and a_min -6: no command is both <= 25 and >= 30 - 0.6
+    too_fast = EgoState(x_m=0.0, y_m=0.0, theta_rad=0.0, v_mps=30.0)
+    plan = solver_cls(GOAL_CONFIG).solve(_scene(GOAL_CONFIG, REACHABLE_GOAL, [], too_fast))
+    assert plan.status == "infeasible"
+    assert not plan.ok
+    assert "OSQP" in plan.message
+
+
+def test_tau_v_model_is_solved_along_the_guess() -> None:
+    config = GOAL_CONFIG.model_copy(
+        update={
+            "actuator": GOAL_CONFIG.actuator.model_copy(
+                update={
+                    "model": "tau-v",
+                    "speed_centres_mps": (0.0, 15.0),
+                    "tau_weights_s": (0.3, 0.9),
+                    "rbf_width_mps": 8.0,
+                }
+            )
+        }
+    )
+    scene = _scene(config, REACHABLE_GOAL, [])
+    assert isinstance(scene.actuator, TauOfSpeedActuator)
+    plan = AmSolver(config).solve(scene)
+    assert plan.ok, plan.message
+    # the plan's speeds are those of the true tau(v) recursion, not of a frozen tau
+    assert_allclose(plan.v_mps, scene.actuator.rollout(10.0, plan.v_cmd_mps, 0.1), atol=1e-9)
+    assert_allclose([plan.x_m[-1], plan.y_m[-1]], [52.0, 1.5], atol=0.02)

@@ -1,0 +1,40 @@
+"""``amdrive bench planner --quick``: runs and writes planner.json in the documented shape."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import pytest
+
+from drive import cli
+
+pytest.importorskip("casadi")
+
+
+def test_quick_benchmark_writes_the_json_shape(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    status = cli.main(["bench", "planner", "--quick", "--ticks", "3", "--out", str(tmp_path)])
+    assert status == 0
+    doc = json.loads((tmp_path / "planner.json").read_text())
+    assert set(doc["solvers"]) == {"am", "joint", "ipopt"}
+    for entry in doc["solvers"].values():
+        for mode in ("cold", "warm"):
+            assert entry[mode]["p50_ms"] > 0 and entry[mode]["p99_ms"] >= entry[mode]["p50_ms"]
+        for key in ("iterations_mean", "cost_gap_pct", "max_violation_m"):
+            assert isinstance(entry[key], float)
+            assert not math.isnan(entry["iterations_mean"])
+    assert doc["solvers"]["ipopt"]["cost_gap_pct"] == 0.0
+    assert [p["name"] for p in doc["problems"]] == ["straight_1", "lane_change_slow"]
+    assert doc["problems"][0]["ticks"] == 3
+    out = capsys.readouterr().out
+    assert "warm p50" in out and "planner.json" in out
+
+
+def test_bad_tick_count_is_a_usage_error(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert cli.main(["bench", "planner", "--ticks", "1", "--out", str(tmp_path)]) == 2
+    assert "--ticks" in capsys.readouterr().err
