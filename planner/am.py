@@ -44,6 +44,7 @@ from planner.scp import (
     bound_violation,
     cost_terms,
     max_violation_m,
+    merit,
     osqp_settings,
     roll,
     select_slots,
@@ -152,8 +153,8 @@ class AngularLayer:
         self.m = a.m
         self.qp = FixedQP(p, a, osqp_settings(config))
 
-    def solve(self, scene: Scene, traj: Trajectory, slack_weight: float) -> QpResult:
-        """Solve the layer around ``traj``; ``x[:N]`` of the result is the new ``θ̈``."""
+    def solve(self, scene: Scene, traj: Trajectory, slack_weight: float, rho: float) -> QpResult:
+        """Solve the layer around ``traj`` (trust region ``rho``); ``x[:N]`` is the new ``θ̈``."""
         n, k, dt = self.n, self.k, scene.dt_s
         cfg = scene.config
         lim, w = cfg.limits, cfg.weights
@@ -176,7 +177,6 @@ class AngularLayer:
         eq_y[0] += y0
         inf = np.inf
         rate_lim = yaw_rate_limit(scene, v_bar)
-        rho = cfg.solver.trust_region_theta_rad
         free = np.full(n, inf)
         box_lo = np.concatenate(
             (
@@ -243,7 +243,7 @@ class VelocityLayer:
         w = config.weights
         self.jerk_scale = 2.0 * w.jerk / dt**4
         p = QpPattern(nv)
-        jerk_pattern(p, self.c, n, self.jerk_scale)
+        jerk_pattern(p, self.c, n, self.jerk_scale)  # its first n entries are the diagonal
         rest = np.arange(self.v, nv)
         diag = np.full(len(rest), STATE_REGULARIZATION)
         diag[rest == self.x + n - 1] += 2.0 * w.terminal_x
@@ -252,6 +252,8 @@ class VelocityLayer:
         sl = p.add(rest, rest, diag)
         self.sl_p_slack = slice(sl.start + self.s - self.v, sl.stop)
         self.p_vals = p.defaults()
+        self.p_prox = np.zeros_like(self.p_vals)
+        self.p_prox[:n] = config.solver.velocity_proximal_weight
         self.a_vals = a.defaults()
         self.m = a.m
         self.qp = FixedQP(p, a, osqp_settings(config))
@@ -304,7 +306,13 @@ class VelocityLayer:
             (traj.v_cmd_mps, traj.v_mps[1:], traj.x_m[1:], traj.y_m[1:], np.zeros(n))
         )
         return self.qp.solve(
-            p_vals=self.p_vals, q=q, a_vals=vals, lower=lower, upper=upper, x0=guess
+            p_vals=self.p_vals,
+            q=q,
+            a_vals=vals,
+            lower=lower,
+            upper=upper,
+            x0=guess,
+            p_prox=self.p_prox,
         )
 
 
@@ -327,42 +335,69 @@ class AmSolver:
         s = scene.config.solver
         theta_ddot, v_cmd = straight_guess(scene) if guess is None else guess
         traj = roll(scene, np.asarray(theta_ddot, float), np.asarray(v_cmd, float))
-        j_ang_prev = j_vel_prev = cost_terms(scene, traj)["total"]
+        j_vel_prev = cost_terms(scene, traj)["total"]
         slack_weight = s.slack_weight
+        rho_max = s.trust_region_theta_rad
+        rho_min = rho_max * s.trust_region_min_fraction
+        rho = rho_max
         status, message = "max_iterations", ""
         inaccurate = False
         it_ang = it_vel = 0
         slack = 0.0
+        failures = 0
         for _ in range(s.max_iterations):
-            res = self.angular.solve(scene, traj, slack_weight)
+            res = self.angular.solve(scene, traj, slack_weight, rho)
             it_ang += 1
-            if not res.ok:
-                status = "infeasible" if res.infeasible else "error"
-                message = f"angular layer: OSQP {res.status}"
+            if res.infeasible:
+                status, message = "infeasible", f"angular layer: OSQP {res.status}"
                 break
-            inaccurate |= res.inaccurate
-            slack = float(res.x[self.angular.s :].max(initial=0.0))
-            traj = roll(scene, res.x[:n], traj.v_cmd_mps)
+            j_before = cost_terms(scene, traj)["total"]
+            if res.ok:
+                inaccurate |= res.inaccurate
+                slack = float(res.x[self.angular.s :].max(initial=0.0))
+                # positions are only linearized in θ: keep the step if the true merit did not
+                # grow, else halve the trust region (the velocity layer is exact)
+                candidate = roll(scene, res.x[:n], traj.v_cmd_mps)
+                before = merit(scene, traj, slack_weight)
+                accepted = merit(scene, candidate, slack_weight) <= before + 1e-9 * max(1.0, before)
+            else:
+                # an unsolved QP (iteration cap) is a rejected step: counted and reported
+                failures += 1
+                message = f"angular layer: OSQP {res.status} ({failures} unsolved QPs)"
+                accepted = False
+            if accepted:
+                traj = candidate
+                rho = min(rho / s.trust_region_shrink, rho_max)
+            else:
+                rho *= s.trust_region_shrink
             j_ang = cost_terms(scene, traj)["total"]
+            angular_done = (
+                accepted and abs(j_ang - j_before) <= s.cost_tolerance * max(1.0, abs(j_before))
+            ) or rho < rho_min
             res = self.velocity.solve(scene, traj, slack_weight)
             it_vel += 1
-            if not res.ok:
-                status = "infeasible" if res.infeasible else "error"
-                message = f"velocity layer: OSQP {res.status}"
+            if res.infeasible:
+                status, message = "infeasible", f"velocity layer: OSQP {res.status}"
                 break
-            inaccurate |= res.inaccurate
-            slack = max(slack, float(res.x[self.velocity.s :].max(initial=0.0)))
-            traj = roll(scene, traj.theta_ddot_radps2, res.x[:n])
+            if res.ok:
+                inaccurate |= res.inaccurate
+                slack = max(slack, float(res.x[self.velocity.s :].max(initial=0.0)))
+                traj = roll(scene, traj.theta_ddot_radps2, res.x[:n])
+            else:
+                failures += 1
+                message = f"velocity layer: OSQP {res.status} ({failures} unsolved QPs)"
             j_vel = cost_terms(scene, traj)["total"]
             violated = max_violation_m(scene, traj) > s.violation_tolerance_m
             if violated:
                 slack_weight = min(slack_weight * s.slack_growth, s.slack_weight_max)
-            converged = abs(j_ang - j_ang_prev) <= s.cost_tolerance * max(
-                1.0, abs(j_ang_prev)
-            ) and abs(j_vel - j_vel_prev) <= s.cost_tolerance * max(1.0, abs(j_vel_prev))
-            j_ang_prev, j_vel_prev = j_ang, j_vel
+            converged = (
+                res.ok
+                and angular_done
+                and abs(j_vel - j_vel_prev) <= s.cost_tolerance * max(1.0, abs(j_vel_prev))
+            )
+            j_vel_prev = j_vel
             if converged and not violated:
-                status = "solved_inaccurate" if inaccurate else "solved"
+                status = "solved_inaccurate" if inaccurate or failures else "solved"
                 break
         return make_plan(
             scene,
@@ -398,8 +433,8 @@ def make_plan(
         status, message = "infeasible", f"collision constraint violated by {violation:.3f} m"
     return Plan(
         t_s=np.arange(n + 1, dtype=float) * scene.dt_s,
-        x_m=traj.x_m,
-        y_m=traj.y_m,
+        x_m=traj.x_m + scene.origin[0],
+        y_m=traj.y_m + scene.origin[1],
         theta_rad=traj.theta_rad,
         theta_dot_radps=traj.theta_dot_radps,
         v_mps=traj.v_mps,

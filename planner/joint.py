@@ -36,6 +36,7 @@ from planner.scp import (
     Scene,
     cost_terms,
     max_violation_m,
+    merit,
     osqp_settings,
     roll,
     select_slots,
@@ -112,7 +113,9 @@ class JointQP:
         self.m = a.m
         self.qp = FixedQP(p, a, osqp_settings(config))
 
-    def solve(self, scene: Scene, traj: Trajectory, slack_weight: float) -> QpResult:
+    def solve(
+        self, scene: Scene, traj: Trajectory, slack_weight: float, scale: float = 1.0
+    ) -> QpResult:
         """Solve around ``traj``; ``x[:N]`` is the new ``θ̈``, ``x[3N:4N]`` the new ``v_c``."""
         n, k, dt = self.n, self.k, scene.dt_s
         cfg = scene.config
@@ -145,7 +148,7 @@ class JointQP:
         inf = np.inf
         free = np.full(n, inf)
         rate_max = np.maximum(lim.yaw_rate_max_radps, reach)
-        rho_t, rho_v = sv.trust_region_theta_rad, sv.trust_region_v_mps
+        rho_t, rho_v = sv.trust_region_theta_rad * scale, sv.trust_region_v_mps * scale
         box_lo = np.concatenate(
             (
                 np.full(n, -lim.yaw_accel_max_radps2),
@@ -220,28 +223,45 @@ class JointSolver:
         traj = roll(scene, np.asarray(theta_ddot, float), np.asarray(v_cmd, float))
         j_prev = cost_terms(scene, traj)["total"]
         slack_weight = s.slack_weight
+        scale = 1.0
         status, message = "max_iterations", ""
         inaccurate = False
         iterations = 0
         slack = 0.0
+        failures = 0
         for _ in range(s.max_iterations):
-            res = self.qp.solve(scene, traj, slack_weight)
+            res = self.qp.solve(scene, traj, slack_weight, scale)
             iterations += 1
-            if not res.ok:
-                status = "infeasible" if res.infeasible else "error"
-                message = f"joint QP: OSQP {res.status}"
+            if res.infeasible:
+                status, message = "infeasible", f"joint QP: OSQP {res.status}"
                 break
-            inaccurate |= res.inaccurate
-            slack = float(res.x[self.qp.s :].max(initial=0.0))
-            traj = roll(scene, res.x[:n], res.x[3 * n : 4 * n])
+            if res.ok:
+                inaccurate |= res.inaccurate
+                slack = float(res.x[self.qp.s :].max(initial=0.0))
+                # the same step acceptance as AM's angular layer, on both trust regions
+                candidate = roll(scene, res.x[:n], res.x[3 * n : 4 * n])
+                before = merit(scene, traj, slack_weight)
+                accepted = merit(scene, candidate, slack_weight) <= before + 1e-9 * max(1.0, before)
+            else:
+                # an unsolved QP (iteration cap) is a rejected step: counted and reported
+                failures += 1
+                message = f"joint QP: OSQP {res.status} ({failures} unsolved QPs)"
+                accepted = False
+            if accepted:
+                traj = candidate
+                scale = min(scale / s.trust_region_shrink, 1.0)
+            else:
+                scale *= s.trust_region_shrink
             j = cost_terms(scene, traj)["total"]
             violated = max_violation_m(scene, traj) > s.violation_tolerance_m
             if violated:
                 slack_weight = min(slack_weight * s.slack_growth, s.slack_weight_max)
-            converged = abs(j - j_prev) <= s.cost_tolerance * max(1.0, abs(j_prev))
+            converged = (
+                accepted and abs(j - j_prev) <= s.cost_tolerance * max(1.0, abs(j_prev))
+            ) or scale < s.trust_region_min_fraction
             j_prev = j
             if converged and not violated:
-                status = "solved_inaccurate" if inaccurate else "solved"
+                status = "solved_inaccurate" if inaccurate or failures else "solved"
                 break
         return make_plan(
             scene,

@@ -138,14 +138,23 @@ class SolverSettings(_Frozen):
     cost_tolerance: float = Field(1e-3, gt=0.0, allow_inf_nan=False)
     trust_region_theta_rad: float = Field(0.2, gt=0.0, allow_inf_nan=False)
     trust_region_v_mps: float = Field(3.0, gt=0.0, allow_inf_nan=False)
+    velocity_proximal_weight: float = Field(0.0, ge=0.0, allow_inf_nan=False)
+    trust_region_shrink: float = Field(0.5, gt=0.0, lt=1.0, allow_inf_nan=False)
+    trust_region_min_fraction: float = Field(1.0 / 64.0, gt=0.0, le=1.0, allow_inf_nan=False)
     slack_weight: float = Field(100.0, gt=0.0, allow_inf_nan=False)
     slack_growth: float = Field(10.0, gt=1.0, allow_inf_nan=False)
-    slack_weight_max: float = Field(1e6, gt=0.0, allow_inf_nan=False)
+    slack_weight_max: float = Field(1e4, gt=0.0, allow_inf_nan=False)
     collision_slots_per_step: int = Field(6, gt=0)
     violation_tolerance_m: float = Field(1e-3, gt=0.0, allow_inf_nan=False)
+    collision_backoff_m: float = Field(0.02, ge=0.0, allow_inf_nan=False)
+    # ADMM tolerances: looser ones (1e-3, with polishing) were measured faster but stop the SCP
+    # early at visibly worse plans (the steps crawl), so accuracy comes first
     osqp_eps_abs: float = Field(1e-4, gt=0.0, allow_inf_nan=False)
     osqp_eps_rel: float = Field(1e-4, gt=0.0, allow_inf_nan=False)
     osqp_max_iter: int = Field(4000, gt=0)
+    osqp_polishing: bool = False
+    osqp_step_form: bool = False
+    osqp_scaled_termination: bool = False
 
 
 class PlannerConfig(_Frozen):

@@ -30,8 +30,8 @@ from planner.plan import Plan
 from planner.problem import PlannerConfig
 from planner.scp import (
     Scene,
-    clearances,
     max_violation_m,
+    nearest_per_group,
     roll,
     straight_guess,
 )
@@ -219,17 +219,14 @@ class ReferenceSolver:
         orad = np.zeros((n, n_ego, n_groups * per))
         if n_groups == 0:
             return ox.ravel(), oy.ravel(), orad.ravel()
-        clear = clearances(scene, traj_x)  # (N, E, C)
+        clear, index = nearest_per_group(scene, traj_x, per)  # (N, E, G, per)
         centres = scene.obstacle_centres[1:]
-        for g_idx, sl in enumerate(scene.group_slices):
-            block = clear[:, :, sl]
-            take = min(per, block.shape[2])
-            nearest = np.argsort(block, axis=2)[:, :, :take] + sl.start  # (N, E, take)
-            steps = np.arange(n)[:, None, None]
-            cols = slice(g_idx * per, g_idx * per + take)
-            ox[:, :, cols] = centres[steps, nearest, 0]
-            oy[:, :, cols] = centres[steps, nearest, 1]
-            orad[:, :, cols] = scene.obstacle_radius_m[nearest]
+        steps = np.arange(n)[:, None, None, None]
+        valid = np.isfinite(clear)
+        shape = (n, n_ego, n_groups * per)
+        ox = np.where(valid, centres[steps, index, 0], _FAR_M).reshape(shape)
+        oy = np.where(valid, centres[steps, index, 1], _FAR_M).reshape(shape)
+        orad = np.where(valid, scene.obstacle_radius_m[index], 0.0).reshape(shape)
         return ox.ravel(), oy.ravel(), orad.ravel()
 
     # ------------------------------------------------------------------ solve

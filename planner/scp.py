@@ -6,8 +6,12 @@ circles. For an ego circle centre ``p`` and an obstacle circle centre ``o`` with
 ``n̄ = (p̄ - o)/d̄``) its linearization ``n̄ᵀ(p - p̄) + (d̄² - R²)/(2 d̄) ≥ -s`` is the paper's
 ``2(p̄-o)ᵀ(p-p̄) + d̄² - R² ≥ 0`` scaled by ``1/(2 d̄)`` (so the slack ``s`` is in metres); since
 ``‖·‖²`` is convex it is a conservative restriction whenever ``p`` is affine in the variables.
-For a guess inside the circle (``d̄ < R``) the tangent half-plane ``n̄ᵀ(p - o) ≥ R`` is used
-instead (the two agree at ``d̄ = R``; the paper's form is unbounded as ``d̄ → 0``).
+For a guess inside the circle (``d̄ < R``) the tangent half-plane ``nᵀ(p - o) ≥ R`` is used
+instead (the two agree at ``d̄ = R``; the paper's form is unbounded as ``d̄ → 0``); when the
+guess is deep inside (``d̄ < R/2``) and on the other side of the obstacle than the ego is now,
+the normal ``n`` of the current relative position (step 0) is used: a cold guess driving
+through a lead vehicle would otherwise get a normal pointing through it. The QP radius carries
+a small back-off (``solver.collision_backoff_m``) for inexact solves.
 
 To keep the QP's sparsity fixed, each step has ``K`` collision *slots* (rows). Every iteration
 the slots are filled with the ``K`` (ego circle, obstacle) pairs of smallest true clearance at
@@ -26,6 +30,7 @@ import numpy as np
 import osqp
 from numpy.typing import NDArray
 from scipy import sparse
+from scipy.spatial import cKDTree
 
 from planner.errors import SolverError
 from planner.models import ActuatorModel, Trajectory, angular_maps, rollout
@@ -34,6 +39,7 @@ from planner.problem import (
     EgoState,
     Goal,
     PlannerConfig,
+    StaticCircles,
     check_horizon,
 )
 
@@ -49,17 +55,23 @@ _INFEASIBLE_STATUSES = (
 
 @dataclass(frozen=True)
 class Scene:
-    """Everything one solve needs, as arrays (built once per tick)."""
+    """Everything one solve needs, as arrays (built once per tick).
+
+    Positions are relative to ``origin`` (the ego's position at the stamp), so the QP data
+    stay of the size of the horizon however far the car has driven; plans add it back.
+    """
 
     config: PlannerConfig
     actuator: ActuatorModel
     state: tuple[float, float, float, float, float]
     goal: tuple[float, float, float]
     v_cmd_prev_mps: float
+    origin: tuple[float, float]
     obstacle_centres: FloatArray  # (N+1, C, 2)
-    obstacle_radius_m: FloatArray  # (C,)
+    obstacle_radius_m: FloatArray  # (C,) obstacle radius + ego circle radius
     obstacle_group: IntArray  # (C,) index of the obstacle each circle belongs to
     group_slices: tuple[slice, ...]
+    group_trees: tuple[Any, ...]  # a scipy cKDTree for static obstacles, else None
     ego_offsets_m: FloatArray  # (E,)
     t_theta: FloatArray
     t_rate: FloatArray
@@ -86,10 +98,11 @@ def make_scene(
     """Validate the horizon of the obstacles and flatten them into circle arrays."""
     n = config.horizon_steps
     check_horizon(obstacles, n)
-    centres, radii, groups, slices = [], [], [], []
+    centres, radii, groups, slices, trees = [], [], [], [], []
     start = 0
     for k, obs in enumerate(obstacles):
-        c = obs.centres(n + 1)
+        c = obs.centres(n + 1) - np.array([ego.x_m, ego.y_m])
+        trees.append(cKDTree(c[0]) if isinstance(obs, StaticCircles) else None)
         centres.append(c)
         radii.append(np.full(c.shape[1], obs.radius_m))
         groups.append(np.full(c.shape[1], k))
@@ -110,13 +123,15 @@ def make_scene(
     return Scene(
         config=config,
         actuator=actuator,
-        state=ego.as_tuple(),
-        goal=(goal.x_m, goal.y_m, ego.theta_rad + dth),
+        state=(0.0, 0.0, ego.theta_rad, ego.theta_dot_radps, ego.v_mps),
+        goal=(goal.x_m - ego.x_m, goal.y_m - ego.y_m, ego.theta_rad + dth),
+        origin=(ego.x_m, ego.y_m),
         v_cmd_prev_mps=ego.v_mps if v_cmd_prev_mps is None else float(v_cmd_prev_mps),
         obstacle_centres=all_centres,
         obstacle_radius_m=all_radii + config.ego.circle_radius_m,
         obstacle_group=all_groups.astype(np.intp),
         group_slices=tuple(slices),
+        group_trees=tuple(trees),
         ego_offsets_m=np.asarray(config.ego.circle_offsets_m, dtype=float),
         t_theta=maps[0],
         t_rate=maps[1],
@@ -131,19 +146,54 @@ def ego_centres(traj: Trajectory, offsets_m: FloatArray) -> FloatArray:
     return np.stack([cx, cy], axis=-1)
 
 
-def clearances(scene: Scene, traj: Trajectory) -> FloatArray:
-    """True clearance ``‖p - o‖ - R`` for steps ``1..N``: ``(N, E, C)``."""
+def nearest_per_group(scene: Scene, traj: Trajectory, k: int = 1) -> tuple[FloatArray, IntArray]:
+    """The ``k`` nearest circles of every obstacle for every step ``1..N`` and ego circle.
+
+    Returns ``(clearance, index)`` of shape ``(N, E, G, k)``: true clearance ``‖p - o‖ - R``
+    and the circle's column in ``obstacle_centres`` (``+inf``/``0`` where a group has fewer
+    than ``k`` circles). Static obstacles (road edges, hundreds of circles) are searched with a
+    k-d tree built once per scene; moving ones (a few circles each) densely.
+    """
     ego = ego_centres(traj, scene.ego_offsets_m)[1:]
-    obs = scene.obstacle_centres[1:]
-    diff = ego[:, :, None, :] - obs[:, None, :, :]
-    return np.asarray(np.hypot(diff[..., 0], diff[..., 1]) - scene.obstacle_radius_m, dtype=float)
+    n, n_ego = ego.shape[:2]
+    n_groups = len(scene.group_slices)
+    clear = np.full((n, n_ego, n_groups, k), np.inf)
+    index = np.zeros((n, n_ego, n_groups, k), dtype=np.intp)
+    for g, (sl, tree) in enumerate(zip(scene.group_slices, scene.group_trees, strict=True)):
+        size = sl.stop - sl.start
+        kk = min(k, size)
+        radius = scene.obstacle_radius_m[sl.start]
+        if tree is not None:
+            dist, idx = tree.query(ego.reshape(-1, 2), k=kk)
+            dist = np.asarray(dist, dtype=float).reshape(n, n_ego, kk)
+            idx = np.asarray(idx, dtype=np.intp).reshape(n, n_ego, kk)
+        else:
+            obs = scene.obstacle_centres[1:, sl]  # (N, size, 2)
+            diff = ego[:, :, None, :] - obs[:, None, :, :]
+            all_dist = np.hypot(diff[..., 0], diff[..., 1])
+            idx = np.argsort(all_dist, axis=2)[:, :, :kk]
+            dist = np.take_along_axis(all_dist, idx, axis=2)
+        clear[:, :, g, :kk] = dist - radius
+        index[:, :, g, :kk] = idx + sl.start
+    return clear, index
 
 
 def max_violation_m(scene: Scene, traj: Trajectory) -> float:
     """Largest penetration of the true collision constraints (``0`` if none)."""
-    if scene.obstacle_centres.shape[1] == 0:
+    if not scene.group_slices:
         return 0.0
-    return float(max(0.0, -clearances(scene, traj).min()))
+    clear, _ = nearest_per_group(scene, traj)
+    return float(max(0.0, -np.min(clear)))
+
+
+def merit(scene: Scene, traj: Trajectory, slack_weight: float) -> float:
+    """True cost plus the slack penalty the QPs use, on the true per-step penetration."""
+    total = cost_terms(scene, traj)["total"]
+    if not scene.group_slices:
+        return total
+    clear, _ = nearest_per_group(scene, traj)
+    penetration = np.maximum(-clear.min(axis=(1, 2, 3)), 0.0)
+    return total + slack_weight * float(penetration @ penetration)
 
 
 @dataclass(frozen=True)
@@ -169,12 +219,8 @@ def select_slots(scene: Scene, traj: Trajectory, k_slots: int) -> Slots:
     margin = np.zeros(rows)
     if not scene.group_slices:
         return Slots(active, step, ego_off, normal, margin)
-    clear = clearances(scene, traj)  # (N, E, C)
-    # nearest circle of every obstacle for every (step, ego circle)
-    best_c = np.stack(
-        [sl.start + np.argmin(clear[:, :, sl], axis=2) for sl in scene.group_slices], axis=2
-    )  # (N, E, G)
-    best_clear = np.take_along_axis(clear, best_c, axis=2)
+    # nearest circle of every obstacle for every (step, ego circle): (N, E, G)
+    best_clear, best_c = (a[..., 0] for a in nearest_per_group(scene, traj))
     n_pairs = n_ego * len(scene.group_slices)
     flat_clear = best_clear.reshape(n, n_pairs)
     flat_c = best_c.reshape(n, n_pairs)
@@ -188,21 +234,34 @@ def select_slots(scene: Scene, traj: Trajectory, k_slots: int) -> Slots:
     c_sel = np.take_along_axis(flat_c, order, axis=1)
     e_sel = np.take_along_axis(flat_e, order, axis=1)
     steps = np.broadcast_to(np.arange(n)[:, None], (n, take))
-    ego = ego_centres(traj, scene.ego_offsets_m)[1:]
-    p = ego[steps, e_sel]  # (N, take, 2)
+    all_ego = ego_centres(traj, scene.ego_offsets_m)
+    p = all_ego[1:][steps, e_sel]  # (N, take, 2)
     o = scene.obstacle_centres[1:][steps, c_sel]
-    radius = scene.obstacle_radius_m[c_sel]
+    # the QPs keep a small back-off so that the residual of an inexact (ADMM) solve and of the
+    # quadratic slack penalty stays inside it; the true check uses the real radius
+    radius = scene.obstacle_radius_m[c_sel] + scene.config.solver.collision_backoff_m
     diff = p - o
     dist = np.maximum(np.hypot(diff[..., 0], diff[..., 1]), 1e-6)
+    unit = diff / dist[..., None]
+    # A guess deep inside a circle (d̄ < R/2) past the obstacle's centre gives a normal pointing
+    # *through* it (opposite to the side the ego is on now, step 0). There the current side is
+    # kept instead, with the tangent half-plane n₀ᵀ(p - o) ≥ R (a valid restriction too).
+    diff0 = all_ego[0][e_sel] - scene.obstacle_centres[0][c_sel]
+    dist0 = np.hypot(diff0[..., 0], diff0[..., 1])
+    unit0 = diff0 / np.maximum(dist0, 1e-6)[..., None]
+    inside = dist < radius
+    use0 = (dist < 0.5 * radius) & (dist0 >= radius) & (np.sum(unit * unit0, axis=-1) < 0.0)
+    unit = np.where(use0[..., None], unit0, unit)
     row_idx = (steps * k_slots + np.arange(take)[None, :]).ravel()
     active[row_idx] = True
     ego_off[row_idx] = scene.ego_offsets_m[e_sel].ravel()
-    normal[row_idx] = (diff / dist[..., None]).reshape(-1, 2)
-    # the paper's linearization of -(‖p - o‖²) + R² ≤ 0 scaled by 1/(2 d̄); for a guess inside
-    # the circle (d̄ < R) it would demand (R² - d̄²)/(2 d̄) → ∞ as d̄ → 0, so there the tangent
-    # half-plane n̄ᵀ(p - o) ≥ R is used (equal at d̄ = R, also a valid conservative restriction)
+    normal[row_idx] = unit.reshape(-1, 2)
+    # outside: the paper's linearization of -‖p - o‖² + R² ≤ 0 scaled by 1/(2 d̄); inside it
+    # would demand (R² - d̄²)/(2 d̄) → ∞ as d̄ → 0, so the tangent half-plane is used (the two
+    # agree at d̄ = R)
     paper = (dist**2 - radius**2) / (2 * dist)
-    margin[row_idx] = np.where(dist >= radius, paper, dist - radius).ravel()
+    tangent = np.sum(unit * diff, axis=-1) - radius
+    margin[row_idx] = np.where(inside, tangent, paper).ravel()
     return Slots(active, step, ego_off, normal, margin)
 
 
@@ -366,6 +425,9 @@ class FixedQP:
         ar, ac = a_pattern.arrays()
         self._p_order, self._p_indices, self._p_indptr = self._csc(pr, pc, n, n)
         self._a_order, self._a_indices, self._a_indptr = self._csc(ar, ac, self.m, n)
+        self._p_rows, self._p_cols, self._a_rows, self._a_cols = pr, pc, ar, ac
+        self._p_off = pr != pc
+        self._step_form = bool(settings.pop("step_form", False))
         self._settings = settings
         self._solver: osqp.OSQP | None = None
         self.setups = 0
@@ -403,26 +465,50 @@ class FixedQP:
         lower: FloatArray,
         upper: FloatArray,
         x0: FloatArray | None = None,
+        p_prox: FloatArray | None = None,
     ) -> QpResult:
-        """Update the data in place (or set up on first use), warm start and solve."""
-        px = p_vals[self._p_order]
+        """Update the data in place (or set up on first use), warm start and solve.
+
+        With a guess ``x0`` and ``step_form`` set, the QP is solved for the step ``d = x - x0``:
+        ``min ½dᵀPd + (P x0 + q)ᵀd`` s.t. ``l - A x0 ≤ A d ≤ u - A x0``. OSQP's relative
+        tolerances then scale with the step instead of with the positions (tens of metres) and
+        the terminal cost's linear term, which would otherwise make them metres wide.
+        ``p_prox`` (same layout as ``p_vals``) adds a proximal term ``½dᵀ P_prox d`` on the
+        step only: it conditions the QP without moving its fixed point.
+        """
+        p_step = p_vals if p_prox is None else p_vals + p_prox
+        px = p_step[self._p_order]
         ax = a_vals[self._a_order]
+        step_form = x0 is not None and self._step_form
+        base = np.asarray(x0, dtype=float) if step_form else np.zeros(self.n)
+        a_base = np.bincount(self._a_rows, weights=a_vals * base[self._a_cols], minlength=self.m)
+        pv = p_vals * base[self._p_cols]
+        p_base = np.bincount(self._p_rows, weights=pv, minlength=self.n) + np.bincount(
+            self._p_cols[self._p_off],
+            weights=(p_vals * base[self._p_rows])[self._p_off],
+            minlength=self.n,
+        )
+        q_step = q + p_base
+        lower_step = lower - a_base
+        upper_step = upper - a_base
         try:
             if self._solver is None:
-                p, a = self.matrices(p_vals, a_vals)
+                p, a = self.matrices(p_step, a_vals)
                 solver = osqp.OSQP()
-                solver.setup(p, q, a, lower, upper, **self._settings)
+                solver.setup(p, q_step, a, lower_step, upper_step, **self._settings)
                 self._solver = solver
                 self.setups += 1
             else:
-                self._solver.update(q=q, l=lower, u=upper, Px=px, Ax=ax)
-            if x0 is not None:
+                self._solver.update(q=q_step, l=lower_step, u=upper_step, Px=px, Ax=ax)
+            if step_form:
+                self._solver.warm_start(x=np.zeros(self.n))
+            elif x0 is not None:
                 self._solver.warm_start(x=x0)
             res = self._solver.solve(raise_error=False)
         except (ValueError, RuntimeError, osqp.OSQPException) as e:
             raise SolverError(f"OSQP failed: {e}") from e
         status_val = int(res.info.status_val)
-        x = np.asarray(res.x, dtype=float)
+        x = base + np.asarray(res.x, dtype=float)
         if status_val in _OK_STATUSES and not np.all(np.isfinite(x)):
             status_val = int(osqp.SolverStatus.OSQP_NON_CVX)
         return QpResult(x, str(res.info.status), status_val, int(res.info.iter))
@@ -436,7 +522,9 @@ def osqp_settings(scene_config: PlannerConfig) -> dict[str, Any]:
         "eps_abs": s.osqp_eps_abs,
         "eps_rel": s.osqp_eps_rel,
         "max_iter": s.osqp_max_iter,
-        "polishing": False,
+        "polishing": s.osqp_polishing,
+        "step_form": s.osqp_step_form,
+        "scaled_termination": s.osqp_scaled_termination,
         "warm_starting": True,
         "adaptive_rho": True,
     }

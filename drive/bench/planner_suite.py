@@ -317,10 +317,14 @@ def _gap(plans: Sequence[Plan], ref: Sequence[Plan]) -> dict[str, float]:
 
 
 def run_suite(
-    *, ticks: int = 50, names: Sequence[str] | None = None, log: Callable[[str], None] = print
+    *,
+    ticks: int = 50,
+    names: Sequence[str] | None = None,
+    log: Callable[[str], None] = print,
+    config: PlannerConfig | None = None,
 ) -> dict[str, Any]:
     """Run the whole suite; returns the JSON document."""
-    config = PlannerConfig()
+    config = PlannerConfig() if config is None else config
     suite = [s for s in scenarios() if names is None or s.name in names]
     runs: dict[str, dict[str, list[Run]]] = {
         s: {"cold": [], "warm": []} for s in ("am", "joint", "ipopt")
