@@ -10,6 +10,15 @@ Which signals hold the counter and the checksum is a :class:`IntegrityConfig`; a
 them is encoded and decoded without these checks (a real car's DBC has many such messages). The
 checksum must be one byte-aligned 8-bit signal; it is CRC-8 SAE J1850 over the 11-bit ID (two
 bytes little-endian) and every other data byte, see :mod:`can_dbc.checksum`.
+
+**Signal not available.** A signal whose value table names a raw value with one of
+:attr:`IntegrityConfig.not_available_labels` (``SNA`` by default, as in the amdrive DBC's wheel
+speeds, raw 0xFFFF) carries that value when the sender has no reading. cantools would decode it
+as a number (655.35 km/h) and, because it is in the value table, would even encode that number
+without a range error. So the codec decodes it as NaN and lists the signal in
+:attr:`Decoded.unavailable` (NaN cannot pass for a speed: it poisons every mean and sum), and
+encodes it only when asked by name (``"SNA"``) or as NaN; a number that lands on the SNA code is
+an :class:`~can_dbc.errors.EncodeError` like any other out-of-range value.
 """
 
 from __future__ import annotations
@@ -64,11 +73,24 @@ class Frame(NamedTuple):
 
 
 class Decoded(NamedTuple):
-    """A decoded frame: message name, physical signal values, and its counter if it has one."""
+    """A decoded frame: message name, physical signal values, and its counter if it has one.
+
+    ``unavailable`` names the signals that carried their "signal not available" code; their
+    value in ``signals`` is NaN.
+    """
 
     message: str
     signals: dict[str, float]
     counter: int | None
+    unavailable: tuple[str, ...] = ()
+
+
+class NotAvailable(NamedTuple):
+    """A signal's "signal not available" code: raw value, what cantools decodes it to, label."""
+
+    raw: int
+    value: float
+    label: str
 
 
 class IntegrityConfig(BaseModel):
@@ -79,6 +101,8 @@ class IntegrityConfig(BaseModel):
     counter_signal: str = "COUNTER"
     checksum_signal: str = "CHECKSUM"
     checksum_algorithm: Literal["crc8_j1850"] = "crc8_j1850"
+    #: Value-table labels that mean "signal not available" (decoded as NaN, see the module).
+    not_available_labels: tuple[str, ...] = ("SNA",)
 
 
 @dataclass(frozen=True, slots=True)
@@ -95,6 +119,8 @@ class MessageSpec:
     counter_modulo: int
     checksum_byte: int | None
     payload_signals: tuple[str, ...]
+    #: Signal -> its "signal not available" code.
+    not_available: dict[str, NotAvailable]
 
 
 def _checksum_byte(message: Message, signal_name: str) -> int:
@@ -125,6 +151,23 @@ def _spec(message: Message, integrity: IntegrityConfig) -> MessageSpec:
             raise DatabaseError(f"{message.name}.{counter}: a counter must be unsigned and raw")
         modulo = 1 << counter_sig.length
     payload = tuple(s.name for s in message.signals if s.name not in (counter, checksum))
+    labels = set(integrity.not_available_labels)
+    not_available: dict[str, NotAvailable] = {}
+    for signal in message.signals:
+        if signal.name not in payload or not signal.choices:
+            continue
+        codes = [(raw, str(lab)) for raw, lab in signal.choices.items() if str(lab) in labels]
+        if len(codes) > 1:
+            raise DatabaseError(
+                f"{message.name}.{signal.name}: {len(codes)} 'signal not available' codes"
+            )
+        if codes:
+            raw, label = int(codes[0][0]), codes[0][1]
+            # The very conversion cantools decodes with, so the comparison is exact.
+            physical = signal.conversion.raw_to_scaled(raw, decode_choices=False)
+            if not isinstance(physical, int | float):
+                raise DatabaseError(f"{message.name}.{signal.name}: {label} code is not numeric")
+            not_available[signal.name] = NotAvailable(raw, float(physical), label)
     return MessageSpec(
         message=message,
         name=message.name,
@@ -136,6 +179,7 @@ def _spec(message: Message, integrity: IntegrityConfig) -> MessageSpec:
         counter_modulo=modulo,
         checksum_byte=None if checksum is None else _checksum_byte(message, checksum),
         payload_signals=payload,
+        not_available=not_available,
     )
 
 
@@ -229,7 +273,8 @@ class Codec:
             Message name.
         values
             Physical value of every signal except the counter and the checksum. A signal with a
-            value table also takes the value's name.
+            value table also takes the value's name; a signal with a "not available" code takes
+            that name (``"SNA"``) or NaN.
 
         Returns
         -------
@@ -240,7 +285,8 @@ class Codec:
         Raises
         ------
         EncodeError
-            A value is missing, unknown, not finite or outside the signal's DBC range.
+            A value is missing, unknown, not finite or outside the signal's DBC range (a number
+            on the "not available" code included).
         """
         spec = self.spec(name)
         counter = self._next_counter[name]
@@ -267,10 +313,23 @@ class Codec:
                     continue
                 raise EncodeError(f"{name}.{signal_name}: missing value")
             value = values[signal_name]
+            sna = spec.not_available.get(signal_name)
             if isinstance(value, bool):
                 value = int(value)
+            elif isinstance(value, float) and math.isnan(value) and sna is not None:
+                signals[signal_name] = sna.label  # NaN is how decode reports it: send the code
+                continue
             elif isinstance(value, float) and not math.isfinite(value):
                 raise EncodeError(f"{name}.{signal_name}: value {value} is not finite")
+            if sna is not None and isinstance(value, int | float):
+                signal = spec.message.get_signal_by_name(signal_name)
+                if signal.conversion.numeric_scaled_to_raw(value) == sna.raw:
+                    # cantools skips the range check for value-table codes: we do not.
+                    raise EncodeError(
+                        f"{name}.{signal_name}: {value} is the 'signal not available' code, "
+                        f"outside [{signal.minimum}, {signal.maximum}]; pass "
+                        f"{sna.label!r} to send it"
+                    )
             signals[signal_name] = value
         if spec.counter_signal is not None:
             if not 0 <= counter < spec.counter_modulo:
@@ -299,7 +358,8 @@ class Codec:
         Returns
         -------
         Decoded
-            Message name, physical values (value tables not applied: enums are numbers), counter.
+            Message name, physical values (value tables not applied: enums are numbers; a
+            "not available" code is NaN and its signal is listed in ``unavailable``), counter.
 
         Raises
         ------
@@ -338,4 +398,11 @@ class Codec:
             counter = int(values.pop(spec.counter_signal))
         if index is not None:
             values.pop(self.integrity.checksum_signal, None)
-        return Decoded(spec.name, values, counter)
+        unavailable: tuple[str, ...] = ()
+        if spec.not_available:
+            missing = [n for n, sna in spec.not_available.items() if values[n] == sna.value]
+            if missing:
+                for signal_name in missing:
+                    values[signal_name] = math.nan
+                unavailable = tuple(missing)
+        return Decoded(spec.name, values, counter, unavailable)

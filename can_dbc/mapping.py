@@ -9,7 +9,7 @@ which ``message.signal`` of the car's DBC carries it, in which unit, with which 
 (an opendbc one, say) is used by writing a mapping, not code::
 
     [can.mapping.inputs.wheel_speed_fl_mps]
-    message = "WHEEL_SPEEDS"
+    message = "WHEEL_SPEEDS_FRONT"
     signal = "WHEEL_SPEED_FL"
     unit = "mph"
 
@@ -228,6 +228,9 @@ class _Resolved:
         )
 
     def to_si(self, value: float) -> float | int | bool:
+        if math.isnan(value):
+            # "signal not available" (the codec's NaN): neither a number nor True/False
+            return math.nan
         if self.kind == "flag":
             return value != 0
         if self.kind == "enum":
@@ -320,11 +323,23 @@ class BoundMapping:
         return tuple(self.codec.spec(name) for name in self._inputs)
 
     def inputs_from(self, decoded: Decoded) -> dict[str, float | int | bool]:
-        """The SI input quantities carried by one decoded frame (empty for other messages)."""
+        """The SI input quantities carried by one decoded frame (empty for other messages).
+
+        A quantity whose signal carried its "signal not available" code (see
+        :mod:`can_dbc.codec`) is NaN, whatever its kind: never a number, never a flag's
+        True/False; :meth:`unavailable_inputs` names them.
+        """
         signals = decoded.signals
         return {
             r.quantity: r.to_si(signals[r.signal]) for r in self._inputs.get(decoded.message, ())
         }
+
+    def unavailable_inputs(self, decoded: Decoded) -> tuple[str, ...]:
+        """The input quantities of ``decoded`` that carried "signal not available"."""
+        if not decoded.unavailable:
+            return ()
+        gone = set(decoded.unavailable)
+        return tuple(r.quantity for r in self._inputs.get(decoded.message, ()) if r.signal in gone)
 
     def messages_for(self, quantities: Mapping[str, float | int | bool]) -> list[str]:
         """Command messages that carry the given command quantities."""
@@ -368,10 +383,10 @@ def _ref(message: str, signal: str, **extra: object) -> SignalRef:
 def default_mapping() -> VehicleMapping:
     """The mapping of the packaged ``amdrive_vehicle.dbc`` (units taken from the DBC)."""
     inputs = {
-        "wheel_speed_fl_mps": _ref("WHEEL_SPEEDS", "WHEEL_SPEED_FL"),
-        "wheel_speed_fr_mps": _ref("WHEEL_SPEEDS", "WHEEL_SPEED_FR"),
-        "wheel_speed_rl_mps": _ref("WHEEL_SPEEDS", "WHEEL_SPEED_RL"),
-        "wheel_speed_rr_mps": _ref("WHEEL_SPEEDS", "WHEEL_SPEED_RR"),
+        "wheel_speed_fl_mps": _ref("WHEEL_SPEEDS_FRONT", "WHEEL_SPEED_FL"),
+        "wheel_speed_fr_mps": _ref("WHEEL_SPEEDS_FRONT", "WHEEL_SPEED_FR"),
+        "wheel_speed_rl_mps": _ref("WHEEL_SPEEDS_REAR", "WHEEL_SPEED_RL"),
+        "wheel_speed_rr_mps": _ref("WHEEL_SPEEDS_REAR", "WHEEL_SPEED_RR"),
         "yaw_rate_radps": _ref("IMU", "YAW_RATE"),
         "accel_lon_mps2": _ref("IMU", "ACCEL_LON"),
         "accel_lat_mps2": _ref("IMU", "ACCEL_LAT"),

@@ -13,6 +13,11 @@ streak; so does a frame with a bad checksum or length. After a timeout the count
 re-synchronised on the next good frame. :meth:`ReceptionMonitor.update` never raises: every
 frame is either good or lands in exactly one error count.
 
+Validity is about the transport. A good frame may still say that a signal is not available (its
+value table's SNA code, see :mod:`can_dbc.codec`): its value is NaN,
+:meth:`~ReceptionMonitor.unavailable` names it, and the frames that carried such a code are
+counted per message (``unavailable_frames`` in the summary).
+
 Call :meth:`ReceptionMonitor.update` from one thread (the bus's receive thread); the control
 loop may read :meth:`~ReceptionMonitor.valid` and :meth:`~ReceptionMonitor.values` from another:
 a message's values are replaced by a new dict per good frame, never changed in place.
@@ -79,6 +84,8 @@ class MessageState:
     last_counter: int | None = None
     good_streak: int = 0
     values: dict[str, float] = field(default_factory=dict)
+    unavailable: tuple[str, ...] = ()
+    unavailable_frames: int = 0
     errors: ErrorCounts = field(default_factory=ErrorCounts)
 
 
@@ -231,6 +238,9 @@ class ReceptionMonitor:
         errors.good += 1
         state.last_good_ns = now_ns
         state.values = decoded.signals
+        state.unavailable = decoded.unavailable
+        if decoded.unavailable:
+            state.unavailable_frames += 1
         return decoded
 
     def _state(self, name: str) -> MessageState:
@@ -263,8 +273,15 @@ class ReceptionMonitor:
         return [name for name in self._states if not self.valid(name, now_ns)]
 
     def values(self, name: str) -> Mapping[str, float]:
-        """The latest good values of ``name`` (empty before the first good frame)."""
+        """The latest good values of ``name`` (empty before the first good frame).
+
+        A signal that the frame said is not available is NaN (see :meth:`unavailable`).
+        """
         return self._state(name).values
+
+    def unavailable(self, name: str) -> tuple[str, ...]:
+        """Signals of ``name``'s latest good frame that carried "signal not available"."""
+        return self._state(name).unavailable
 
     def summary(self, now_ns: int) -> dict[str, object]:
         """JSON-ready state for telemetry and logs: totals, and per message age/validity/errors."""
@@ -275,6 +292,8 @@ class ReceptionMonitor:
                 "valid": self.valid(name, now_ns),
                 "age_ms": None if age is None else age / _NS_PER_MS,
                 "timeout_ms": state.timeout_ns / _NS_PER_MS,
+                "unavailable": list(state.unavailable),
+                "unavailable_frames": state.unavailable_frames,
                 "errors": state.errors.as_dict(),
             }
         return {"errors": self.errors.as_dict(), "messages": messages}

@@ -10,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from can_dbc.checksum import frame_checksum
-from can_dbc.codec import Codec
+from can_dbc.codec import Codec, IntegrityConfig
 from can_dbc.errors import (
     ChecksumError,
     DatabaseError,
@@ -106,12 +106,65 @@ def test_bad_values_raise_never_clip(
         codec.encode(name, values)
 
 
-def test_wheel_speed_at_the_top_of_its_range(codec: Codec) -> None:
-    speeds = {f"WHEEL_SPEED_{w}": 81.91 for w in ("FL", "FR", "RL", "RR")}
-    frame = codec.encode("WHEEL_SPEEDS", speeds)
-    assert codec.decode(frame.frame_id, frame.data).signals == pytest.approx(speeds)
-    with pytest.raises(EncodeError):
-        codec.encode("WHEEL_SPEEDS", {**speeds, "WHEEL_SPEED_RR": 81.92})
+WHEEL_MESSAGES = {"WHEEL_SPEEDS_FRONT": ("FL", "FR"), "WHEEL_SPEEDS_REAR": ("RL", "RR")}
+
+
+@pytest.mark.parametrize(("name", "wheels"), WHEEL_MESSAGES.items())
+def test_wheel_speed_at_the_top_of_its_range(codec: Codec, name: str, wheels: tuple[str]) -> None:
+    speeds = {f"WHEEL_SPEED_{w}": 655.34 for w in wheels}
+    frame = codec.encode(name, speeds)
+    decoded = codec.decode(frame.frame_id, frame.data)
+    assert decoded.signals == pytest.approx(speeds) and decoded.unavailable == ()
+    last = f"WHEEL_SPEED_{wheels[-1]}"
+    # 655.35 is the raw 0xFFFF "not available" code: cantools would encode it (it is in the
+    # value table) and a receiver would see SNA. Our packer refuses it like any other
+    # out-of-range number, and anything above too.
+    for too_high in (655.35, 655.349, 655.36, 700.0):
+        with pytest.raises(EncodeError, match=last):
+            codec.encode(name, {**speeds, last: too_high})
+    # 0.01 km/h steps all the way (25 m/s = 90 km/h is mid-range).
+    frame = codec.encode(name, dict.fromkeys(speeds, 90.01))
+    assert codec.decode(frame.frame_id, frame.data).signals == pytest.approx(
+        dict.fromkeys(speeds, 90.01), abs=1e-9
+    )
+
+
+@pytest.mark.parametrize(("name", "wheels"), WHEEL_MESSAGES.items())
+def test_wheel_speed_not_available_decodes_as_nan(
+    codec: Codec, name: str, wheels: tuple[str]
+) -> None:
+    first, second = (f"WHEEL_SPEED_{w}" for w in wheels)
+    for sna in ("SNA", math.nan):
+        frame = codec.encode(name, {first: sna, second: 12.34})
+        assert frame.data[0:2] == b"\xff\xff"
+        decoded = codec.decode(frame.frame_id, frame.data)
+        assert decoded.unavailable == (first,)
+        assert math.isnan(decoded.signals[first]) and decoded.signals[second] == 12.34
+    # Raw bytes of a foreign sender: 0xFFFF in both speeds, valid checksum.
+    spec = codec.spec(name)
+    data = bytearray(b"\xff\xff\xff\xff\x00\x00\x03\x00")
+    data[7] = frame_checksum(spec.frame_id, data, 7)
+    decoded = codec.decode(spec.frame_id, data)
+    assert decoded.unavailable == (first, second) and decoded.counter == 3
+    assert all(math.isnan(v) for v in decoded.signals.values())
+    # 0xFFFE is the top of the range, a speed.
+    data[0:2] = b"\xfe\xff"
+    data[7] = frame_checksum(spec.frame_id, data, 7)
+    decoded = codec.decode(spec.frame_id, data)
+    assert decoded.unavailable == (second,) and decoded.signals[first] == 655.34
+
+
+def test_not_available_labels_are_configurable() -> None:
+    plain = Codec(CODEC.db, IntegrityConfig(not_available_labels=()))
+    spec = plain.spec("WHEEL_SPEEDS_FRONT")
+    assert spec.not_available == {}
+    assert CODEC.spec("WHEEL_SPEEDS_FRONT").not_available == {
+        "WHEEL_SPEED_FL": (0xFFFF, 655.35, "SNA"),
+        "WHEEL_SPEED_FR": (0xFFFF, 655.35, "SNA"),
+    }
+    data = bytearray(b"\xff\xff\x00\x00\x00\x00\x00\x00")
+    data[7] = frame_checksum(spec.frame_id, data, 7)
+    assert plain.decode(spec.frame_id, data).signals["WHEEL_SPEED_FL"] == 655.35
 
 
 def test_enum_by_name(codec: Codec) -> None:

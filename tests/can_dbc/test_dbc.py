@@ -11,13 +11,9 @@ from can_dbc.codec import default_dbc_path, load_database
 
 # The contract table: ID -> (name, sender, cycle ms, payload signals).
 CONTRACT = {
-    0x0B0: (
-        "WHEEL_SPEEDS",
-        "VEHICLE",
-        10,
-        {"WHEEL_SPEED_FL", "WHEEL_SPEED_FR", "WHEEL_SPEED_RL", "WHEEL_SPEED_RR"},
-    ),
+    0x0B0: ("WHEEL_SPEEDS_FRONT", "VEHICLE", 10, {"WHEEL_SPEED_FL", "WHEEL_SPEED_FR"}),
     0x0B1: ("IMU", "VEHICLE", 10, {"YAW_RATE", "ACCEL_LON", "ACCEL_LAT"}),
+    0x0B2: ("WHEEL_SPEEDS_REAR", "VEHICLE", 10, {"WHEEL_SPEED_RL", "WHEEL_SPEED_RR"}),
     0x0C0: ("STEERING_FEEDBACK", "VEHICLE", 10, {"STEER_ANGLE", "STEER_RATE"}),
     0x0D0: (
         "DRIVER_INPUT",
@@ -64,6 +60,9 @@ CONTRACT = {
 
 UNITS = {
     "WHEEL_SPEED_FL": "km/h",
+    "WHEEL_SPEED_FR": "km/h",
+    "WHEEL_SPEED_RL": "km/h",
+    "WHEEL_SPEED_RR": "km/h",
     "YAW_RATE": "deg/s",
     "ACCEL_LON": "m/s^2",
     "STEER_ANGLE": "deg",
@@ -113,10 +112,34 @@ def test_counter_and_checksum_layout() -> None:
             assert all(v == 0 for k, v in decoded.items() if k != name)
 
 
+WHEEL_SPEEDS = {
+    "WHEEL_SPEEDS_FRONT": ("WHEEL_SPEED_FL", "WHEEL_SPEED_FR"),
+    "WHEEL_SPEEDS_REAR": ("WHEEL_SPEED_RL", "WHEEL_SPEED_RR"),
+}
+
+
 def test_wheel_speed_resolution() -> None:
     db = load_database(default_dbc_path())
-    for signal in db.get_message_by_name("WHEEL_SPEEDS").signals[:4]:
-        assert signal.scale <= 0.01
+    for message, names in WHEEL_SPEEDS.items():
+        for name in names:
+            signal = db.get_message_by_name(message).get_signal_by_name(name)
+            assert signal.scale <= 0.01
+            # The planner's v_max (25 m/s = 90 km/h) and any road car's top speed fit.
+            assert signal.maximum >= 400.0 and signal.minimum == 0
+
+
+def test_wheel_speed_layout_and_not_available_code() -> None:
+    # 16-bit unsigned little-endian at 0.01 km/h; raw 0xFFFF is SNA and outside the range.
+    db = load_database(default_dbc_path())
+    for message, names in WHEEL_SPEEDS.items():
+        for name, start in zip(names, (0, 16), strict=True):
+            signal = db.get_message_by_name(message).get_signal_by_name(name)
+            assert (signal.start, signal.length, signal.byte_order) == (start, 16, "little_endian")
+            assert not signal.is_signed and (signal.scale, signal.offset) == (0.01, 0)
+            assert signal.maximum == 655.34
+            assert signal.choices is not None
+            assert {k: str(v) for k, v in signal.choices.items()} == {0xFFFF: "SNA"}
+            assert "SNA" in (signal.comment or "")
 
 
 def test_enums_have_value_tables() -> None:

@@ -53,7 +53,8 @@ def test_default_mapping_covers_every_quantity() -> None:
     assert set(mapping.commands) == set(COMMANDS)
     bound = mapping.bind(Codec.default())
     assert set(bound.input_messages) == {
-        "WHEEL_SPEEDS",
+        "WHEEL_SPEEDS_FRONT",
+        "WHEEL_SPEEDS_REAR",
         "IMU",
         "STEERING_FEEDBACK",
         "DRIVER_INPUT",
@@ -79,13 +80,13 @@ def test_input_message_of_a_quantity() -> None:
 def test_default_inputs_in_si() -> None:
     codec = Codec.default()
     bound = default_mapping().bind(codec)
-    frame = codec.encode(
-        "WHEEL_SPEEDS",
-        {"WHEEL_SPEED_FL": 36.0, "WHEEL_SPEED_FR": 72.0, "WHEEL_SPEED_RL": 0, "WHEEL_SPEED_RR": 1},
-    )
+    frame = codec.encode("WHEEL_SPEEDS_FRONT", {"WHEEL_SPEED_FL": 36.0, "WHEEL_SPEED_FR": 72.0})
     si = bound.inputs_from(codec.decode(frame.frame_id, frame.data))
-    assert si["wheel_speed_fl_mps"] == pytest.approx(10.0)
-    assert si["wheel_speed_fr_mps"] == pytest.approx(20.0)
+    assert si == pytest.approx({"wheel_speed_fl_mps": 10.0, "wheel_speed_fr_mps": 20.0})
+    frame = codec.encode("WHEEL_SPEEDS_REAR", {"WHEEL_SPEED_RL": 0, "WHEEL_SPEED_RR": 90.0})
+    si = bound.inputs_from(codec.decode(frame.frame_id, frame.data))
+    assert si == pytest.approx({"wheel_speed_rl_mps": 0.0, "wheel_speed_rr_mps": 25.0})
+    assert bound.input_message("wheel_speed_rr_mps") == "WHEEL_SPEEDS_REAR"
     frame = codec.encode("STEERING_FEEDBACK", {"STEER_ANGLE": 90.0, "STEER_RATE": -180.0})
     si = bound.inputs_from(codec.decode(frame.frame_id, frame.data))
     assert si == pytest.approx(
@@ -105,6 +106,18 @@ def test_default_inputs_in_si() -> None:
     si = bound.inputs_from(codec.decode(frame.frame_id, frame.data))
     assert si["dbw_enabled"] is True and si["override_steer"] is True
     assert si["override_brake"] is False and si["dbw_fault_code"] == 3
+
+
+def test_not_available_wheel_speed_is_nan_never_a_speed() -> None:
+    codec = Codec.default()
+    bound = default_mapping().bind(codec)
+    frame = codec.encode("WHEEL_SPEEDS_REAR", {"WHEEL_SPEED_RL": "SNA", "WHEEL_SPEED_RR": 36.0})
+    decoded = codec.decode(frame.frame_id, frame.data)
+    si = bound.inputs_from(decoded)
+    assert math.isnan(si["wheel_speed_rl_mps"]) and si["wheel_speed_rr_mps"] == pytest.approx(10.0)
+    assert bound.unavailable_inputs(decoded) == ("wheel_speed_rl_mps",)
+    frame = codec.encode("WHEEL_SPEEDS_FRONT", {"WHEEL_SPEED_FL": 1.0, "WHEEL_SPEED_FR": 2.0})
+    assert bound.unavailable_inputs(codec.decode(frame.frame_id, frame.data)) == ()
 
 
 def test_default_commands_from_si() -> None:

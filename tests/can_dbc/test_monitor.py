@@ -29,13 +29,34 @@ def _imu(codec: Codec, counter: int | None = None, yaw: float = 1.0) -> Frame:
 def test_default_monitors_what_the_vehicle_sends(codec: Codec) -> None:
     monitor = ReceptionMonitor(codec)
     assert set(monitor.messages) == {
-        "WHEEL_SPEEDS",
+        "WHEEL_SPEEDS_FRONT",
+        "WHEEL_SPEEDS_REAR",
         "IMU",
         "STEERING_FEEDBACK",
         "DRIVER_INPUT",
         "DBW_STATUS",
     }
     assert (0x0B1, False) in monitor.frame_ids
+    assert {(0x0B0, False), (0x0B2, False)} <= set(monitor.frame_ids)
+
+
+def test_not_available_signal_is_valid_transport_but_nan(codec: Codec) -> None:
+    import math
+
+    monitor = ReceptionMonitor(codec, ["WHEEL_SPEEDS_FRONT"])
+    for k in range(3):
+        fl = "SNA" if k == 1 else 10.0
+        frame = codec.encode("WHEEL_SPEEDS_FRONT", {"WHEEL_SPEED_FL": fl, "WHEEL_SPEED_FR": 20.0})
+        decoded = monitor.update_raw(*frame[:2], now_ns=k * 10 * MS)
+        assert decoded is not None
+        if k == 1:
+            assert monitor.valid("WHEEL_SPEEDS_FRONT", k * 10 * MS)  # the frame itself is good
+            assert monitor.unavailable("WHEEL_SPEEDS_FRONT") == ("WHEEL_SPEED_FL",)
+            assert math.isnan(monitor.values("WHEEL_SPEEDS_FRONT")["WHEEL_SPEED_FL"])
+    assert monitor.unavailable("WHEEL_SPEEDS_FRONT") == ()
+    assert monitor.values("WHEEL_SPEEDS_FRONT")["WHEEL_SPEED_FL"] == pytest.approx(10.0)
+    summary = monitor.summary(20 * MS)["messages"]["WHEEL_SPEEDS_FRONT"]
+    assert summary["unavailable_frames"] == 1 and summary["errors"]["good"] == 3
 
 
 def test_valid_after_streak_then_stale_after_timeout(codec: Codec) -> None:
@@ -65,6 +86,8 @@ def test_summary_is_json_ready(codec: Codec) -> None:
         "valid": True,
         "age_ms": 10.0,
         "timeout_ms": 50.0,
+        "unavailable": [],
+        "unavailable_frames": 0,
         "errors": {
             "frames": 2,
             "good": 2,

@@ -26,7 +26,8 @@ def test_bench_can_writes_json(tmp_path: Path, capsys: pytest.CaptureFixture[str
         amdrive["share"]["nominal"] < amdrive["share"]["typical"] <= amdrive["share"]["worst_case"]
     )
     vehicle = result["bus_load"]["vehicle"]
-    assert vehicle["frames_per_s"] == 3 * 100 + 2 * 50
+    # Four 10 ms frames (two of them the wheel speeds) and two 20 ms frames.
+    assert vehicle["frames_per_s"] == 4 * 100 + 2 * 50
     assert "frames/s" in capsys.readouterr().out
 
 
