@@ -6,7 +6,8 @@ the DBC mapping layer encodes. Noise is white Gaussian per sample; biases are dr
 car from the seed (a wheel's bias is a scale error, as a worn or under-inflated tyre gives);
 wheel speeds are quantized to the DBC's 0.01 km/h. Each sensor has its own random stream
 (spawned from the seed), so the values of one frame do not depend on how often another was
-sampled.
+sampled; the front and the rear wheel speeds, which go out in two frames
+(``WHEEL_SPEEDS_FRONT``, ``WHEEL_SPEEDS_REAR``), have a stream each.
 
 :class:`EmissionScheduler` says which vehicle frames are due at a time, on an absolute
 schedule at each frame's DBC cycle time (:data:`VEHICLE_FRAME_CYCLES_MS`).
@@ -26,7 +27,8 @@ KPH_PER_MPS = 3.6
 
 #: Cycle times of the frames the vehicle sends (CONTRACT.md, ``can_dbc/amdrive_vehicle.dbc``).
 VEHICLE_FRAME_CYCLES_MS: dict[str, int] = {
-    "WHEEL_SPEEDS": 10,
+    "WHEEL_SPEEDS_FRONT": 10,
+    "WHEEL_SPEEDS_REAR": 10,
     "IMU": 10,
     "STEERING_FEEDBACK": 10,
     "DRIVER_INPUT": 20,
@@ -35,12 +37,8 @@ VEHICLE_FRAME_CYCLES_MS: dict[str, int] = {
 
 #: SI quantities carried by each vehicle frame (the DBC mapping layer's names).
 VEHICLE_FRAME_QUANTITIES: dict[str, tuple[str, ...]] = {
-    "WHEEL_SPEEDS": (
-        "wheel_speed_fl_mps",
-        "wheel_speed_fr_mps",
-        "wheel_speed_rl_mps",
-        "wheel_speed_rr_mps",
-    ),
+    "WHEEL_SPEEDS_FRONT": ("wheel_speed_fl_mps", "wheel_speed_fr_mps"),
+    "WHEEL_SPEEDS_REAR": ("wheel_speed_rl_mps", "wheel_speed_rr_mps"),
     "IMU": ("yaw_rate_radps", "accel_lon_mps2", "accel_lat_mps2"),
     "STEERING_FEEDBACK": ("steer_wheel_angle_rad", "steer_wheel_rate_radps"),
     "DRIVER_INPUT": (
@@ -103,8 +101,13 @@ class SensorSuite:
         self.params = params or SensorParams()
         p = self.params
         root = np.random.SeedSequence(seed)
-        bias_rng, wheel_ss, imu_ss, steer_ss = (np.random.default_rng(s) for s in root.spawn(4))
-        self._rng_wheel, self._rng_imu, self._rng_steer = wheel_ss, imu_ss, steer_ss
+        # Children 0..3 as before the rear wheels got their own frame (child 4), so a seed
+        # keeps its biases and its front-wheel, IMU and steering noise.
+        bias_rng, front_ss, imu_ss, steer_ss, rear_ss = (
+            np.random.default_rng(s) for s in root.spawn(5)
+        )
+        self._rng_front, self._rng_rear = front_ss, rear_ss
+        self._rng_imu, self._rng_steer = imu_ss, steer_ss
         self.wheel_scale = tuple(
             float(x) for x in 1.0 + p.wheel_speed_scale_bias_std * bias_rng.standard_normal(4)
         )
@@ -114,15 +117,29 @@ class SensorSuite:
         )
 
     def wheel_speeds(self, state: VehicleState) -> dict[str, float]:
-        """``WHEEL_SPEEDS`` quantities: scaled, noisy, quantized to 0.01 km/h, never < 0."""
+        """All four wheel speeds (front then rear, one sample of each stream)."""
+        return {**self.front_wheel_speeds(state), **self.rear_wheel_speeds(state)}
+
+    def front_wheel_speeds(self, state: VehicleState) -> dict[str, float]:
+        """``WHEEL_SPEEDS_FRONT`` quantities: scaled, noisy, quantized, never < 0."""
+        return self._wheels(state, "WHEEL_SPEEDS_FRONT", 0, self._rng_front)
+
+    def rear_wheel_speeds(self, state: VehicleState) -> dict[str, float]:
+        """``WHEEL_SPEEDS_REAR`` quantities: scaled, noisy, quantized, never < 0."""
+        return self._wheels(state, "WHEEL_SPEEDS_REAR", 2, self._rng_rear)
+
+    def _wheels(
+        self, state: VehicleState, frame: str, first: int, rng: np.random.Generator
+    ) -> dict[str, float]:
         p = self.params
-        noise = p.wheel_speed_noise_std_mps * self._rng_wheel.standard_normal(4)
-        names = VEHICLE_FRAME_QUANTITIES["WHEEL_SPEEDS"]
+        names = VEHICLE_FRAME_QUANTITIES[frame]
+        noise = p.wheel_speed_noise_std_mps * rng.standard_normal(len(names))
         out: dict[str, float] = {}
-        for i, name in enumerate(names):
+        for k, name in enumerate(names):
+            i = first + k
             true = state.wheel_speeds_mps[i]
             # A wheel at rest reads exactly zero (the sensor sees no teeth pass).
-            raw = 0.0 if true <= 0.0 else max(true * self.wheel_scale[i] + float(noise[i]), 0.0)
+            raw = 0.0 if true <= 0.0 else max(true * self.wheel_scale[i] + float(noise[k]), 0.0)
             out[name] = _quantize(raw * KPH_PER_MPS, p.wheel_speed_quantum_kph) / KPH_PER_MPS
         return out
 

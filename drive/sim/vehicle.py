@@ -202,8 +202,10 @@ class SimulatedVehicle:
     def signals(self, frame: str) -> dict[str, float | bool | int]:
         """The SI quantities of vehicle frame ``frame`` now (sensor noise drawn afresh)."""
         state = self.plant.state
-        if frame == "WHEEL_SPEEDS":
-            return dict(self.sensors.wheel_speeds(state))
+        if frame == "WHEEL_SPEEDS_FRONT":
+            return dict(self.sensors.front_wheel_speeds(state))
+        if frame == "WHEEL_SPEEDS_REAR":
+            return dict(self.sensors.rear_wheel_speeds(state))
         if frame == "IMU":
             return dict(self.sensors.imu(state))
         if frame == "STEERING_FEEDBACK":

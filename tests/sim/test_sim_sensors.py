@@ -37,7 +37,16 @@ def test_wheel_speeds_quantized_biased_and_noisy() -> None:
     assert samples.mean(axis=0) == pytest.approx(20.0 * np.array(suite.wheel_scale), abs=0.002)
     assert samples.std(axis=0) == pytest.approx([0.02] * 4, rel=0.1)
     assert len(set(suite.wheel_scale)) == 4 and all(abs(b - 1) < 0.02 for b in suite.wheel_scale)
-    assert list(suite.wheel_speeds(state)) == list(VEHICLE_FRAME_QUANTITIES["WHEEL_SPEEDS"])
+    assert list(suite.front_wheel_speeds(state)) == list(
+        VEHICLE_FRAME_QUANTITIES["WHEEL_SPEEDS_FRONT"]
+    )
+    assert list(suite.rear_wheel_speeds(state)) == list(
+        VEHICLE_FRAME_QUANTITIES["WHEEL_SPEEDS_REAR"]
+    )
+    assert list(suite.wheel_speeds(state)) == [
+        *VEHICLE_FRAME_QUANTITIES["WHEEL_SPEEDS_FRONT"],
+        *VEHICLE_FRAME_QUANTITIES["WHEEL_SPEEDS_REAR"],
+    ]
 
 
 def test_wheel_speeds_zero_at_rest_and_exact_without_noise() -> None:
@@ -70,6 +79,9 @@ def test_seeded_and_streams_independent() -> None:
         b.imu(state)  # sampling the IMU more often does not change the wheel-speed stream
         b.steering(state)
     assert [a.wheel_speeds(state) for _ in range(3)] == [b.wheel_speeds(state) for _ in range(3)]
+    for _ in range(5):
+        b.rear_wheel_speeds(state)  # nor does sampling the rear wheels change the front ones
+    assert a.front_wheel_speeds(state) == b.front_wheel_speeds(state)
     assert SensorSuite(seed=8).wheel_scale != a.wheel_scale
 
 
@@ -99,7 +111,7 @@ def test_scheduler_rates_over_a_second() -> None:
         assert len(stamps[name]) == 1000 // cycle_ms
         assert set(gaps.tolist()) == {cycle_ms * 1_000_000}
     # Staggered 1 ms apart within the cycle, as separate ECUs would be.
-    assert [stamps[n][0] for n in VEHICLE_FRAME_CYCLES_MS] == [0, 1e6, 2e6, 3e6, 4e6]
+    assert [stamps[n][0] for n in VEHICLE_FRAME_CYCLES_MS] == [0, 1e6, 2e6, 3e6, 4e6, 5e6]
     assert set(sched.skipped.values()) == {0}
 
 
@@ -113,3 +125,19 @@ def test_scheduler_skips_missed_slots_without_drift() -> None:
     assert sched.next_due_ns() == 40_000_005  # still on the original grid
     with pytest.raises(SimConfigError):
         EmissionScheduler({"A": 0})
+
+
+def test_frames_match_the_vehicle_dbc_and_its_mapping() -> None:
+    """The sim sends exactly the DBC's VEHICLE messages, at their cycle times, with the
+    quantities the default mapping reads from each."""
+    from can_dbc.codec import Codec
+    from can_dbc.mapping import default_mapping
+
+    codec = Codec.default()
+    bound = default_mapping().bind(codec)
+    vehicle = {s.name: s.cycle_time_ms for s in codec.specs if "VEHICLE" in s.message.senders}
+    assert vehicle == VEHICLE_FRAME_CYCLES_MS
+    for name, quantities in VEHICLE_FRAME_QUANTITIES.items():
+        assert all(bound.input_message(q) == name for q in quantities), name
+    mapped = {q for qs in VEHICLE_FRAME_QUANTITIES.values() for q in qs}
+    assert mapped == set(default_mapping().inputs)

@@ -117,8 +117,9 @@ def test_dbw_timeout_brakes_the_car_when_the_commands_stop() -> None:
     assert speed[t > stop_t].max() == 0.0
     assert speed[(t > 2.0) & (t < 2.2)].min() > 13.0  # no braking before the timeout
     # Wheel speeds say so too.
-    ws = [f for f in daemon.out.frames if f.name == "WHEEL_SPEEDS"][-1]
-    assert set(ws.signals.values()) == {0.0}
+    for name in ("WHEEL_SPEEDS_FRONT", "WHEEL_SPEEDS_REAR"):
+        ws = [f for f in daemon.out.frames if f.name == name][-1]
+        assert set(ws.signals.values()) == {0.0}
 
 
 def test_curve_is_driven_inside_the_road_edges() -> None:
