@@ -94,12 +94,16 @@ class NotAvailable(NamedTuple):
 
 
 class IntegrityConfig(BaseModel):
-    """Names of the counter and checksum signals in the DBC, and the checksum algorithm."""
+    """Names of the counter and checksum signals in the DBC, and the checksum algorithm.
+
+    ``None`` turns a check off: for a DBC whose counter or checksum signals follow another
+    scheme (they are then plain payload signals, decoded and encoded like any other).
+    """
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
-    counter_signal: str = "COUNTER"
-    checksum_signal: str = "CHECKSUM"
+    counter_signal: str | None = "COUNTER"
+    checksum_signal: str | None = "CHECKSUM"
     checksum_algorithm: Literal["crc8_j1850"] = "crc8_j1850"
     #: Value-table labels that mean "signal not available" (decoded as NaN, see the module).
     not_available_labels: tuple[str, ...] = ("SNA",)
@@ -117,6 +121,7 @@ class MessageSpec:
     cycle_time_ms: int | None
     counter_signal: str | None
     counter_modulo: int
+    checksum_signal: str | None
     checksum_byte: int | None
     payload_signals: tuple[str, ...]
     #: Signal -> its "signal not available" code.
@@ -177,6 +182,7 @@ def _spec(message: Message, integrity: IntegrityConfig) -> MessageSpec:
         cycle_time_ms=message.cycle_time,
         counter_signal=counter,
         counter_modulo=modulo,
+        checksum_signal=checksum,
         checksum_byte=None if checksum is None else _checksum_byte(message, checksum),
         payload_signals=payload,
         not_available=not_available,
@@ -335,8 +341,8 @@ class Codec:
             if not 0 <= counter < spec.counter_modulo:
                 raise EncodeError(f"{name}: counter {counter} outside 0..{spec.counter_modulo - 1}")
             signals[spec.counter_signal] = counter
-        if spec.checksum_byte is not None:
-            signals[self.integrity.checksum_signal] = 0
+        if spec.checksum_signal is not None:
+            signals[spec.checksum_signal] = 0
         try:
             data = bytearray(spec.message.encode(signals, scaling=True, strict=True))
         except (cantools.database.EncodeError, KeyError, ValueError, TypeError) as e:
@@ -396,8 +402,8 @@ class Codec:
         counter = None
         if spec.counter_signal is not None:
             counter = int(values.pop(spec.counter_signal))
-        if index is not None:
-            values.pop(self.integrity.checksum_signal, None)
+        if spec.checksum_signal is not None:
+            values.pop(spec.checksum_signal, None)
         unavailable: tuple[str, ...] = ()
         if spec.not_available:
             missing = [n for n, sna in spec.not_available.items() if values[n] == sna.value]

@@ -2,7 +2,8 @@
 
 Modules, in pipeline order:
 
-- :mod:`sysid.readers`  CAN logs (python-can readers + a DBC), common types and checks
+- :mod:`sysid.readers`  common types and checks, input format detection
+- :mod:`sysid.canlog`   CAN logs (python-can readers + a DBC, counters and checksums checked)
 - :mod:`sysid.tables`   CSV/TSV tables and shared-data folders
 - :mod:`sysid.steps`    segmentation into step windows, rejections with their reason
 - :mod:`sysid.models`   first-order, FOPDT and SOPDT step responses and Jacobians

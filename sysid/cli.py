@@ -55,8 +55,17 @@ def _add_fit(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         "--response",
         action="append",
         metavar="MSG.SIGNAL",
-        help="measured speed signal; repeat (or comma-separate) to average several, "
-        "default the mean of WHEEL_SPEEDS.WHEEL_SPEED_FL/FR/RL/RR",
+        help="measured speed signal; repeat (or comma-separate) to average several, also of "
+        "different messages; default the mean of WHEEL_SPEEDS_FRONT.WHEEL_SPEED_FL/FR and "
+        "WHEEL_SPEEDS_REAR.WHEEL_SPEED_RL/RR",
+    )
+    can.add_argument(
+        "--no-integrity-check",
+        dest="check_integrity",
+        action="store_false",
+        help="do not check COUNTER/CHECKSUM signals (for a DBC whose counters or checksums "
+        "are not the amdrive contract's CRC-8 SAE J1850 scheme); by default frames with a bad "
+        "checksum are dropped and counted, counter jumps counted",
     )
     tab = p.add_argument_group("CSV/TSV tables (columns by name or 0-based index)")
     tab.add_argument("--time-col", default="0", help="time column (default 0)")
@@ -133,6 +142,7 @@ def _run_fit(args: argparse.Namespace) -> int:
         dbc=args.dbc,
         command=args.command or DEFAULT_COMMAND,
         response=_split(args.response) or DEFAULT_RESPONSE,
+        check_integrity=args.check_integrity,
     )
     logs = read_inputs(
         args.logs,

@@ -8,16 +8,10 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
+from sysid.canlog import read_can_log
 from sysid.errors import NoUsableStepsError
 from sysid.fit import FitConfig, StepFit, fit_steps, quality_problem
-from sysid.readers import (
-    DEFAULT_COMMAND,
-    DEFAULT_RESPONSE,
-    Format,
-    StepLog,
-    detect_format,
-    read_can_log,
-)
+from sysid.readers import DEFAULT_COMMAND, DEFAULT_RESPONSE, Format, StepLog, detect_format
 from sysid.steps import SegmentConfig, StepWindow, find_steps
 from sysid.summary import summarise
 from sysid.tables import TableSpec, read_shared_layout, read_table
@@ -26,11 +20,13 @@ from sysid.tau_v import TauVFit, fit_tau_v
 
 @dataclass(frozen=True)
 class CanSpec:
-    """How to decode CAN logs: the DBC (``None``: the vehicle DBC) and the signals."""
+    """How to decode CAN logs: the DBC (``None``: the vehicle DBC), the signals, and whether
+    counters and checksums are checked (see :mod:`sysid.canlog`)."""
 
     dbc: Path | None = None
     command: str = DEFAULT_COMMAND
     response: tuple[str, ...] = DEFAULT_RESPONSE
+    check_integrity: bool = True
 
 
 def read_inputs(
@@ -56,6 +52,7 @@ def read_inputs(
                     command=can_spec.command,
                     response=can_spec.response,
                     skip_bad_lines=skip_bad_lines,
+                    check_integrity=can_spec.check_integrity,
                     progress=progress,
                 )
             )

@@ -13,16 +13,16 @@ import os
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
 from sysid.models import unit_step_first_order, unit_step_second_order
 from sysid.readers import FloatArray, Signal, StepLog
 
-#: A DBC with the two messages sysid reads by default, laid out per the amdrive CAN contract
-#: (CONTRACT.md: COUNTER byte 6 low nibble, CHECKSUM byte 7); the benchmark's logs use it so
-#: they do not depend on the vehicle DBC. The same layout is ``tests/data/sysid_vehicle.dbc``.
+#: A DBC with the three messages sysid reads by default, laid out per the amdrive CAN contract
+#: (CONTRACT.md: the wheel speeds in a front and a rear frame, COUNTER byte 6 low nibble,
+#: CHECKSUM byte 7); the benchmark's logs use it so they do not depend on the vehicle DBC. The
+#: same layout is ``tests/data/sysid_vehicle.dbc``.
 SYNTH_DBC = """VERSION ""
 
 NS_ :
@@ -31,11 +31,15 @@ BS_:
 
 BU_: VEHICLE AMDRIVE
 
-BO_ 176 WHEEL_SPEEDS: 8 VEHICLE
- SG_ WHEEL_SPEED_FL : 0|12@1+ (0.01,0) [0|40.95] "km/h" AMDRIVE
- SG_ WHEEL_SPEED_FR : 12|12@1+ (0.01,0) [0|40.95] "km/h" AMDRIVE
- SG_ WHEEL_SPEED_RL : 24|12@1+ (0.01,0) [0|40.95] "km/h" AMDRIVE
- SG_ WHEEL_SPEED_RR : 36|12@1+ (0.01,0) [0|40.95] "km/h" AMDRIVE
+BO_ 176 WHEEL_SPEEDS_FRONT: 8 VEHICLE
+ SG_ WHEEL_SPEED_FL : 0|16@1+ (0.01,0) [0|655.34] "km/h" AMDRIVE
+ SG_ WHEEL_SPEED_FR : 16|16@1+ (0.01,0) [0|655.34] "km/h" AMDRIVE
+ SG_ COUNTER : 48|4@1+ (1,0) [0|15] "" AMDRIVE
+ SG_ CHECKSUM : 56|8@1+ (1,0) [0|255] "" AMDRIVE
+
+BO_ 178 WHEEL_SPEEDS_REAR: 8 VEHICLE
+ SG_ WHEEL_SPEED_RL : 0|16@1+ (0.01,0) [0|655.34] "km/h" AMDRIVE
+ SG_ WHEEL_SPEED_RR : 16|16@1+ (0.01,0) [0|655.34] "km/h" AMDRIVE
  SG_ COUNTER : 48|4@1+ (1,0) [0|15] "" AMDRIVE
  SG_ CHECKSUM : 56|8@1+ (1,0) [0|255] "" AMDRIVE
 
@@ -45,6 +49,16 @@ BO_ 273 AMD_CONTROL_STATUS: 8 AMDRIVE
  SG_ YAW_RATE_SETPOINT : 32|16@1- (0.01,0) [-327.68|327.67] "deg/s" VEHICLE
  SG_ COUNTER : 48|4@1+ (1,0) [0|15] "" VEHICLE
  SG_ CHECKSUM : 56|8@1+ (1,0) [0|255] "" VEHICLE
+
+BA_DEF_ BO_  "GenMsgCycleTime" INT 0 10000;
+BA_DEF_DEF_  "GenMsgCycleTime" 0;
+BA_ "GenMsgCycleTime" BO_ 176 10;
+BA_ "GenMsgCycleTime" BO_ 178 10;
+BA_ "GenMsgCycleTime" BO_ 273 20;
+VAL_ 176 WHEEL_SPEED_FL 65535 "SNA" ;
+VAL_ 176 WHEEL_SPEED_FR 65535 "SNA" ;
+VAL_ 178 WHEEL_SPEED_RL 65535 "SNA" ;
+VAL_ 178 WHEEL_SPEED_RR 65535 "SNA" ;
 """
 
 
@@ -192,51 +206,67 @@ def simulate(
     )
 
 
+#: The wheel speed signals, FL, FR, RL, RR, in whichever messages a DBC has them.
+WHEEL_SIGNALS = ("WHEEL_SPEED_FL", "WHEEL_SPEED_FR", "WHEEL_SPEED_RL", "WHEEL_SPEED_RR")
+
+
 def write_can_log(
     path: str | os.PathLike[str], log: SynthLog, dbc_path: str | os.PathLike[str]
 ) -> int:
-    """Write ``log`` as CAN frames (format by suffix, python-can's writers); frame count."""
+    """Write ``log`` as CAN frames (format by suffix, python-can's writers); frame count.
+
+    The frames are packed by :class:`can_dbc.codec.Codec`: messages with the contract's
+    ``COUNTER`` and ``CHECKSUM`` get a rolling counter (consecutive over the frames written: a
+    dropped sample is lost before the sender, not on the bus) and a valid checksum. The wheel
+    speeds go into whichever messages carry ``WHEEL_SPEED_FL`` .. ``_RR`` (one frame each per
+    sample, all with the sample's timestamp), so any DBC with the contract's signals works.
+    """
     import can
-    import cantools
 
-    db: Any = cantools.database.load_file(str(dbc_path))
-    wheels = db.get_message_by_name("WHEEL_SPEEDS")
-    status = db.get_message_by_name("AMD_CONTROL_STATUS")
+    from can_dbc.codec import Codec
 
-    def template(message: Any) -> dict[str, float]:
-        # every signal of the message gets a value in its range (0 where allowed), so this
-        # works with any DBC that has the contract's messages, not only the fixture
+    codec = Codec.from_file(Path(dbc_path))
+    status = codec.spec("AMD_CONTROL_STATUS")
+    wheel_specs = {}
+    for spec in codec.specs:
+        carried = [i for i, n in enumerate(WHEEL_SIGNALS) if n in spec.payload_signals]
+        if carried:
+            wheel_specs[spec.name] = carried
+    if sorted(i for c in wheel_specs.values() for i in c) != [0, 1, 2, 3]:
+        raise ValueError(f"{dbc_path}: not every one of {WHEEL_SIGNALS} is in exactly one message")
+
+    def template(name: str) -> dict[str, float]:
+        # every payload signal gets a value in its range (0 where allowed), so this works
+        # with any DBC that has the contract's messages, not only the fixture
+        spec = codec.spec(name)
         out = {}
-        for sig in message.signals:
+        for signal_name in spec.payload_signals:
+            sig = spec.message.get_signal_by_name(signal_name)
             lo = sig.minimum if sig.minimum is not None else 0.0
             hi = sig.maximum if sig.maximum is not None else 0.0
-            out[sig.name] = min(max(0.0, lo), hi) if hi >= lo else 0.0
+            out[signal_name] = min(max(0.0, lo), hi) if hi >= lo else 0.0
         return out
 
-    def limit(message: Any, name: str) -> float:
-        top = message.get_signal_by_name(name).maximum
+    def limit(name: str, signal: str) -> float:
+        top = codec.spec(name).message.get_signal_by_name(signal).maximum
         return float(top) if top is not None else np.inf
 
-    wheel_names = ("WHEEL_SPEED_FL", "WHEEL_SPEED_FR", "WHEEL_SPEED_RL", "WHEEL_SPEED_RR")
-    wheel_max = [limit(wheels, n) for n in wheel_names]
-    base_w, base_s = template(wheels), template(status)
-    has_counter_w = "COUNTER" in base_w
-    has_counter_s = "COUNTER" in base_s
     frames: list[tuple[float, int, bytes]] = []
-    for i, (t, row) in enumerate(zip(log.wheel_t_s, log.wheels_kmh, strict=True)):
-        values = dict(base_w)
-        for name, v, top in zip(wheel_names, row, wheel_max, strict=True):
-            values[name] = min(float(v), top)
-        if has_counter_w:
-            values["COUNTER"] = i % 16
-        frames.append((float(t), wheels.frame_id, wheels.encode(values)))
-    for i, (t, v) in enumerate(zip(log.cmd_t_s, log.cmd_mps, strict=True)):
+    for name, carried in wheel_specs.items():
+        spec = codec.spec(name)
+        base = template(name)
+        tops = [limit(name, WHEEL_SIGNALS[i]) for i in carried]
+        for t, row in zip(log.wheel_t_s, log.wheels_kmh, strict=True):
+            values = dict(base)
+            for i, top in zip(carried, tops, strict=True):
+                values[WHEEL_SIGNALS[i]] = min(float(row[i]), top)
+            frames.append((float(t), spec.frame_id, codec.encode(name, values).data))
+    base_s = template(status.name)
+    for t, v in zip(log.cmd_t_s, log.cmd_mps, strict=True):
         values = dict(base_s)
         values["SPEED_SETPOINT"] = float(v)
-        if has_counter_s:
-            values["COUNTER"] = i % 16
-        frames.append((float(t), status.frame_id, status.encode(values)))
-    frames.sort(key=lambda f: f[0])
+        frames.append((float(t), status.frame_id, codec.encode(status.name, values).data))
+    frames.sort(key=lambda f: f[0])  # stable: the messages of one sample keep their order
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     with can.Logger(str(path)) as writer:
         for t, frame_id, data in frames:

@@ -250,3 +250,17 @@ def test_multiplexed_message_needs_only_the_selected_signals(tmp_path: object) -
     assert decoded.counter == 0
     with pytest.raises(EncodeError):
         codec.encode("MUXED", {"PAGE": 0, "VOLT": 12.5})  # VOLT is not on page 0
+
+
+def test_checks_can_be_turned_off_for_a_foreign_scheme() -> None:
+    # A DBC whose CHECKSUM is another algorithm: with the check off, it is a payload signal.
+    off = Codec(CODEC.db, IntegrityConfig(counter_signal=None, checksum_signal=None))
+    spec = off.spec("IMU")
+    assert spec.counter_signal is None and spec.checksum_byte is None
+    assert {"COUNTER", "CHECKSUM"} <= set(spec.payload_signals)
+    frame = off.encode("IMU", {**_imu(), "COUNTER": 5, "CHECKSUM": 0x42})
+    assert frame.data[6] & 0x0F == 5 and frame.data[7] == 0x42
+    decoded = off.decode(frame.frame_id, frame.data)  # no ChecksumError for 0x42
+    assert decoded.counter is None and decoded.signals["CHECKSUM"] == 0x42
+    with pytest.raises(ChecksumError):
+        CODEC.decode(frame.frame_id, frame.data)

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import pytest
 
+from can_dbc.checksum import frame_checksum
 from sysid import cli
 from sysid.synth import Plant, simulate, write_can_log
 
@@ -22,6 +23,14 @@ def drive_log(tmp_path_factory: pytest.TempPathFactory) -> Path:
     path = tmp_path_factory.mktemp("logs") / "drive.log"
     write_can_log(path, log, DBC)
     return path
+
+
+def _frame(frame_id: int, payload: str, counter: int = 0) -> str:
+    """candump ``ID#DATA`` of a contract frame with its counter and CRC-8 checksum."""
+    data = bytearray(bytes.fromhex(payload.ljust(12, "0")) + bytes(2))
+    data[6] = counter
+    data[7] = frame_checksum(frame_id, data, 7)
+    return f"{frame_id:03X}#{data.hex().upper()}"
 
 
 def _run(argv: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, str, str]:
@@ -129,15 +138,16 @@ def test_error_unknown_signal(
 ) -> None:
     out = tmp_path / "out"
     argv = ["fit", str(drive_log), "--dbc", str(DBC), "--out", str(out)]
-    status, _, err = _run([*argv, "--response", "WHEEL_SPEEDS.WHEEL_SPEED_XX"], capsys)
+    status, _, err = _run([*argv, "--response", "WHEEL_SPEEDS_FRONT.WHEEL_SPEED_XX"], capsys)
     _assert_clean_failure(status, err, 2, "unknown signal 'WHEEL_SPEED_XX'", out)
 
 
 def test_error_unsorted_timestamps(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     path = tmp_path / "u.log"
+    cmd0, cmd1 = _frame(0x111, "F401", 0), _frame(0x111, "F401", 1)
     path.write_text(
-        "(0.02) can0 111#F401000000000000\n(0.01) can0 111#F401000000000000\n"
-        "(0.03) can0 0B0#E803000000000000\n"
+        f"(0.02) can0 {cmd0}\n(0.01) can0 {cmd1}\n"
+        f"(0.03) can0 {_frame(0x0B0, 'E803')}\n(0.03) can0 {_frame(0x0B2, 'E803')}\n"
     )
     out = tmp_path / "out"
     status, _, err = _run(["fit", str(path), "--dbc", str(DBC), "--out", str(out)], capsys)
@@ -182,7 +192,8 @@ def test_error_output_not_writable_keeps_earlier_outputs(
     out = tmp_path / "out"
     assert _run([*argv, "--out", str(out)], capsys)[0] == 0
     before = (out / "fit.json").read_bytes()
-    status, _, err = _run([*argv, "--out", str(out), "--response", "WHEEL_SPEEDS.NOPE"], capsys)
+    bad = ["--out", str(out), "--response", "WHEEL_SPEEDS_FRONT.NOPE"]
+    status, _, err = _run([*argv, *bad], capsys)
     assert status == 2
     assert (out / "fit.json").read_bytes() == before
 
@@ -206,3 +217,22 @@ def test_error_corrupt_binary_log(tmp_path: Path, capsys: pytest.CaptureFixture[
     path.write_bytes(bytes(range(256)) * 8)
     status, _, err = _run(["fit", str(path), "--dbc", str(DBC)], capsys)
     _assert_clean_failure(status, err, 2, "junk.blf: cannot open as a CAN log")
+
+
+def test_no_integrity_check_reads_a_log_of_another_checksum_scheme(
+    tmp_path: Path, drive_log: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # Every checksum byte replaced (as a DBC of another checksum scheme would have them).
+    lines = []
+    for line in drive_log.read_text().splitlines():
+        stamp, channel, frame, *rest = line.split()
+        lines.append(" ".join([stamp, channel, frame[:-2] + "00", *rest]))
+    path = tmp_path / "foreign.log"
+    path.write_text("\n".join(lines) + "\n")
+    out = tmp_path / "out"
+    argv = ["fit", str(path), "--dbc", str(DBC), "--out", str(out), "-q", "--max-plots", "0"]
+    status, _, err = _run(argv, capsys)
+    _assert_clean_failure(status, err, 2, "--no-integrity-check reads the log", out)
+    status, _, err = _run([*argv, "--no-integrity-check"], capsys)
+    assert status == 0, err
+    assert len(json.loads((out / "fit.json").read_text())["steps"]) == 7
