@@ -406,7 +406,7 @@ class Codec:
             values.pop(spec.checksum_signal, None)
         unavailable: tuple[str, ...] = ()
         if spec.not_available:
-            missing = [n for n, sna in spec.not_available.items() if values[n] == sna.value]
+            missing = [n for n, sna in spec.not_available.items() if values.get(n) == sna.value]
             if missing:
                 for signal_name in missing:
                     values[signal_name] = math.nan

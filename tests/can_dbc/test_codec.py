@@ -264,3 +264,23 @@ def test_checks_can_be_turned_off_for_a_foreign_scheme() -> None:
     assert decoded.counter is None and decoded.signals["CHECKSUM"] == 0x42
     with pytest.raises(ChecksumError):
         CODEC.decode(frame.frame_id, frame.data)
+
+
+@settings(max_examples=300, derandomize=True)
+@given(raw=st.integers(0, 0xFFFF), name=st.sampled_from(sorted(WHEEL_MESSAGES)))
+def test_every_raw_wheel_speed_is_a_speed_or_not_available(raw: int, name: str) -> None:
+    # Whatever a sender puts on the bus: 0x0000..0xFFFE is raw x 0.01 km/h, 0xFFFF is SNA.
+    spec = CODEC.spec(name)
+    data = bytearray(raw.to_bytes(2, "little") + bytes(6))
+    data[7] = frame_checksum(spec.frame_id, data, 7)
+    decoded = CODEC.decode(spec.frame_id, data)
+    first = f"WHEEL_SPEED_{WHEEL_MESSAGES[name][0]}"
+    value = decoded.signals[first]
+    if raw == 0xFFFF:
+        assert decoded.unavailable == (first,) and math.isnan(value)
+    else:
+        assert decoded.unavailable == () and value == pytest.approx(raw * 0.01, abs=1e-9)
+        assert 0.0 <= value <= 655.34
+        # and it encodes back to the same bytes
+        again = CODEC.encode_with_counter(name, decoded.signals, 0)
+        assert again.data[:2] == data[:2]
