@@ -151,7 +151,7 @@ class SolverSettings(_Frozen):
     # early at visibly worse plans (the steps crawl), so accuracy comes first
     osqp_eps_abs: float = Field(1e-4, gt=0.0, allow_inf_nan=False)
     osqp_eps_rel: float = Field(1e-4, gt=0.0, allow_inf_nan=False)
-    osqp_max_iter: int = Field(4000, gt=0)
+    osqp_max_iter: int = Field(1000, gt=0)
     osqp_polishing: bool = False
     osqp_step_form: bool = False
     osqp_scaled_termination: bool = False
@@ -278,15 +278,24 @@ def road_edge_obstacles(
     norm = np.hypot(tx, ty)
     nx, ny = -ty / norm * outward_normal_sign, tx / norm * outward_normal_sign
     cx, cy = px + radius_m * nx, py + radius_m * ny
-    return StaticCircles(centre_x_m=cx, centre_y_m=cy, radius_m=radius_m)
+    return StaticCircles(
+        centre_x_m=cx, centre_y_m=cy, radius_m=radius_m, free_side_x=-nx, free_side_y=-ny
+    )
 
 
 class StaticCircles(_Frozen):
-    """A static obstacle made of circles of one radius at given centres (e.g. a road edge)."""
+    """A static obstacle made of circles of one radius at given centres (e.g. a road edge).
+
+    ``free_side_x/_y`` (optional, one unit vector per circle) point from each circle towards
+    the drivable side: a road edge is a wall, and a guess that left the road through it must be
+    pulled back, not pushed further out (see :func:`planner.scp.select_slots`).
+    """
 
     centre_x_m: Vector
     centre_y_m: Vector
     radius_m: float = Field(gt=0.0, allow_inf_nan=False)
+    free_side_x: Vector | None = None
+    free_side_y: Vector | None = None
 
     @model_validator(mode="after")
     def _consistent(self) -> StaticCircles:
@@ -295,6 +304,12 @@ class StaticCircles(_Frozen):
                 f"centre_y_m: has {len(self.centre_y_m)} entries, centre_x_m has "
                 f"{len(self.centre_x_m)} (the arrays must have the same length)"
             )
+        if (self.free_side_x is None) != (self.free_side_y is None):
+            raise ValueError("free_side_y: give both free_side_x and free_side_y, or neither")
+        if self.free_side_x is not None and self.free_side_y is not None:
+            for name in ("free_side_x", "free_side_y"):
+                if len(getattr(self, name)) != len(self.centre_x_m):
+                    raise ValueError(f"{name}: needs one entry per circle")
         return self
 
     def centres(self, n_samples: int) -> FloatArray:

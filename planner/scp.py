@@ -72,6 +72,7 @@ class Scene:
     obstacle_group: IntArray  # (C,) index of the obstacle each circle belongs to
     group_slices: tuple[slice, ...]
     group_trees: tuple[Any, ...]  # a scipy cKDTree for static obstacles, else None
+    free_side: FloatArray  # (C, 2) unit vector towards the drivable side, 0 if none
     ego_offsets_m: FloatArray  # (E,)
     t_theta: FloatArray
     t_rate: FloatArray
@@ -98,11 +99,15 @@ def make_scene(
     """Validate the horizon of the obstacles and flatten them into circle arrays."""
     n = config.horizon_steps
     check_horizon(obstacles, n)
-    centres, radii, groups, slices, trees = [], [], [], [], []
+    centres, radii, groups, slices, trees, sides = [], [], [], [], [], []
     start = 0
     for k, obs in enumerate(obstacles):
         c = obs.centres(n + 1) - np.array([ego.x_m, ego.y_m])
         trees.append(cKDTree(c[0]) if isinstance(obs, StaticCircles) else None)
+        if isinstance(obs, StaticCircles) and obs.free_side_x is not None:
+            sides.append(np.stack([obs.free_side_x, np.asarray(obs.free_side_y)], axis=-1))
+        else:
+            sides.append(np.zeros((c.shape[1], 2)))
         centres.append(c)
         radii.append(np.full(c.shape[1], obs.radius_m))
         groups.append(np.full(c.shape[1], k))
@@ -132,6 +137,7 @@ def make_scene(
         obstacle_group=all_groups.astype(np.intp),
         group_slices=tuple(slices),
         group_trees=tuple(trees),
+        free_side=np.concatenate(sides) if sides else np.zeros((0, 2)),
         ego_offsets_m=np.asarray(config.ego.circle_offsets_m, dtype=float),
         t_theta=maps[0],
         t_rate=maps[1],
@@ -252,6 +258,11 @@ def select_slots(scene: Scene, traj: Trajectory, k_slots: int) -> Slots:
     inside = dist < radius
     use0 = (dist < 0.5 * radius) & (dist0 >= radius) & (np.sum(unit * unit0, axis=-1) < 0.0)
     unit = np.where(use0[..., None], unit0, unit)
+    # a guess beyond a road edge (on the far side of the wall of circles) keeps the normal
+    # towards the road, so the restriction pulls it back instead of pushing it further out
+    side = scene.free_side[c_sel]
+    wrong_side = np.sum(unit * side, axis=-1) < 0.0
+    unit = np.where(wrong_side[..., None], side, unit)
     row_idx = (steps * k_slots + np.arange(take)[None, :]).ravel()
     active[row_idx] = True
     ego_off[row_idx] = scene.ego_offsets_m[e_sel].ravel()
@@ -261,7 +272,7 @@ def select_slots(scene: Scene, traj: Trajectory, k_slots: int) -> Slots:
     # agree at d̄ = R)
     paper = (dist**2 - radius**2) / (2 * dist)
     tangent = np.sum(unit * diff, axis=-1) - radius
-    margin[row_idx] = np.where(inside, tangent, paper).ravel()
+    margin[row_idx] = np.where(inside | wrong_side, tangent, paper).ravel()
     return Slots(active, step, ego_off, normal, margin)
 
 

@@ -113,7 +113,13 @@ def _curved_edges(radius_m: float, arc_m: float) -> tuple[StaticCircles, ...]:
 
 
 def scenarios() -> list[Scenario]:
-    """The fixed suite (positions jittered by a seeded generator so it is not hand-tuned)."""
+    """The fixed suite (positions jittered by a seeded generator so it is not hand-tuned).
+
+    Gaps to slower lead vehicles leave room to brake: with the paper's acceleration bound on
+    ``(v_c,i - v_{i-1})/Δt`` and a first-order actuator (τ = 0.45 s) the body decelerates by at
+    most about 1.3 m/s² over a step, so closer leads make the problem infeasible for every
+    solver unless it changes lanes.
+    """
     rng = np.random.default_rng(SEED)
 
     def j(scale: float = 1.0) -> float:
@@ -124,10 +130,10 @@ def scenarios() -> list[Scenario]:
         Scenario("straight_0", EgoState(x_m=0, y_m=0, theta_rad=0, v_mps=10), 15.0, 0.0),
         Scenario(
             "straight_1",
-            EgoState(x_m=0, y_m=0, theta_rad=0, v_mps=14),
+            EgoState(x_m=0, y_m=0, theta_rad=0, v_mps=13),
             15.0,
             0.0,
-            vehicles=(Vehicle(30 + j(2), 0.0, 0.0, 9.0 + j()),),
+            vehicles=(Vehicle(40 + j(2), 0.0, 0.0, 10.0 + j()),),
         ),
         Scenario(
             "straight_3",
@@ -146,7 +152,7 @@ def scenarios() -> list[Scenario]:
             EgoState(x_m=0, y_m=0, theta_rad=0, v_mps=12),
             14.0,
             lane2,
-            vehicles=(Vehicle(25 + j(2), 0.0, 0.0, 6.0 + j()),),
+            vehicles=(Vehicle(35 + j(2), 0.0, 0.0, 7.0 + j()),),
             edges=_straight_edges(400),
         ),
         Scenario(
@@ -155,8 +161,8 @@ def scenarios() -> list[Scenario]:
             14.0,
             0.0,
             vehicles=(
-                Vehicle(22 + j(2), 0.0, 0.0, 5.0 + j()),
-                Vehicle(140 + j(5), lane2, math.pi, 10.0 + j()),
+                Vehicle(35 + j(2), 0.0, 0.0, 6.0 + j()),
+                Vehicle(150 + j(5), lane2, math.pi, 10.0 + j()),
             ),
             edges=_straight_edges(400),
         ),
