@@ -147,13 +147,13 @@ def test_guess_beyond_a_road_edge_is_pulled_back_towards_the_road() -> None:
     from planner import road_edge_obstacles
     from planner.scp import select_slots
 
-    config = PlannerConfig(horizon_steps=10)
+    config = PlannerConfig(horizon_steps=20)
     edge = road_edge_obstacles([-10.0, 60.0], [-1.75, -1.75], outward_normal_sign=-1.0)
     ego = EgoState(x_m=0.0, y_m=0.0, theta_rad=-0.6, v_mps=10.0)  # heading off the road
     scene = _scene(config, Goal(x_m=50.0, y_m=0.0), [edge], ego)
-    traj = roll(scene, np.zeros(10), np.full(10, 10.0))
+    traj = roll(scene, np.zeros(20), np.full(20, 10.0))
     assert traj.y_m[-1] < -10.0  # the guess has left the road through the edge
     slots = select_slots(scene, traj, config.solver.collision_slots_per_step)
-    last = slots.active & (slots.step == 9)
+    last = slots.active & (slots.step == 19)
     # every constraint at the last step points back to the road (+y), none further out
     assert np.all(slots.normal[last, 1] > 0.99)
