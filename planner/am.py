@@ -36,16 +36,13 @@ from planner.errors import SolverError
 from planner.models import Trajectory
 from planner.plan import Plan
 from planner.problem import PlannerConfig
+from planner.qp import FixedQP, QpPattern, QpResult, osqp_settings
 from planner.scp import (
-    FixedQP,
-    QpPattern,
-    QpResult,
     Scene,
     bound_violation,
     cost_terms,
     max_violation_m,
     merit,
-    osqp_settings,
     roll,
     select_slots,
     slot_coefficients,
