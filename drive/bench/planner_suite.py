@@ -287,6 +287,7 @@ def summarize(runs: dict[str, dict[str, list[Run]]]) -> dict[str, Any]:
                 "ok": sum(p.ok for p in plans),
                 "statuses": _counts(p.status for p in plans),
                 "max_violation_m": max(p.max_violation_m for p in plans),
+                "max_violation_ok_m": max((p.max_violation_m for p in plans if p.ok), default=0.0),
             }
             ref = ref_warm if mode == "warm" else ref_cold
             entry[mode].update(_gap(plans, ref))
@@ -294,7 +295,11 @@ def summarize(runs: dict[str, dict[str, list[Run]]]) -> dict[str, Any]:
         entry["iterations_mean_warm"] = entry["warm"]["iterations_mean"]
         entry["iterations_mean_cold"] = entry["cold"]["iterations_mean"]
         entry["cost_gap_pct"] = entry["warm"]["cost_gap_pct"]
+        # over every returned plan, failed ones included (a daemon would not execute those)
         entry["max_violation_m"] = max(p.max_violation_m for p in all_plans)
+        entry["max_violation_ok_m"] = max(
+            (p.max_violation_m for p in all_plans if p.ok), default=0.0
+        )
         entry["max_bound_violation"] = max(p.max_bound_violation for p in all_plans)
         out[solver] = entry
     return out
