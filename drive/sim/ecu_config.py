@@ -1,0 +1,102 @@
+"""Configuration of ``amdrive sim``: one frozen pydantic tree, read from TOML, validated once.
+
+Example (every field optional; the defaults run on any machine, on a ``virtual`` bus)::
+
+    scenario = "sudden-braking"   # occluded-overtake | lane-change | sudden-braking | curve
+    seed = 0
+    randomize = false             # draw speeds, gaps and timing around the nominal values
+    duration_s = 30.0             # stop (exit 0) after this long; absent: until SIGTERM
+
+    [bus]                         # drive.bus.BusConfig
+    interface = "udp_multicast"   # socketcan (vcan0, can0) | udp_multicast | virtual
+    channel = "239.74.163.2"
+    udp_port = 43113
+
+    [zenoh]                       # drive.config.ZenohConfig: where the daemon listens
+    listen = ["tcp/127.0.0.1:7448"]
+    connect = ["tcp/127.0.0.1:7447"]
+
+    [overrides]                   # scenario parameters
+    lead_gap_m = 30.0
+
+    [[driver]]                    # the safety driver: inputs from t_s on (DriverEvent)
+    t_s = 0.05
+    engage_button = true
+    [[driver]]
+    t_s = 0.25
+    [[driver]]
+    t_s = 8.0
+    brake_pedal_pct = 30.0        # brake override at 8 s
+
+An invalid value raises :class:`drive.errors.ConfigError` (a ``ValueError``: exit status 2)
+naming its field, e.g. ``sim.toml: seed: Input should be a valid integer``.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+from typing import Annotated, Any
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+from can_dbc.monitor import MonitorConfig
+from drive.bus import BusConfig
+from drive.config import ZenohConfig, validate_section
+from drive.errors import ConfigError
+from drive.sim.ecu_perception import PerceptionOutputParams
+from drive.sim.scenarios import SCENARIO_NAMES
+from drive.sim.vehicle import DriverEvent
+from drive.sim.world import WorldParams
+
+
+class SimConfig(BaseModel):
+    """The whole ``amdrive sim`` configuration."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    scenario: str = "sudden-braking"
+    seed: Annotated[int, Field(ge=0)] = 0
+    randomize: bool = False
+    overrides: dict[str, float] = Field(default_factory=dict)
+    duration_s: Annotated[float, Field(gt=0.0)] | None = None
+    tick_hz: Annotated[float, Field(gt=0.0, le=10_000.0)] = 1000.0
+    vehicle_id: Annotated[str, Field(pattern=r"^[A-Za-z0-9_-]{1,64}$")] = "bench"
+    bus: BusConfig = BusConfig(interface="virtual", channel="amdrive-sim")
+    zenoh: ZenohConfig = ZenohConfig(
+        listen=("tcp/127.0.0.1:7448",), connect=("tcp/127.0.0.1:7447",)
+    )
+    world: WorldParams = WorldParams()
+    perception: PerceptionOutputParams = PerceptionOutputParams()
+    monitor: MonitorConfig = MonitorConfig()
+    driver: list[DriverEvent] | None = None  # None: press ENGAGE at world.engage_at_s
+    # The driver also presses ENGAGE once when amdrive first asks to engage (the daemon may
+    # start after the simulator, later than engage_at_s plus the kit's engage window).
+    engage_on_request: bool = True
+
+    @field_validator("scenario")
+    @classmethod
+    def _known_scenario(cls, value: str) -> str:
+        if value not in SCENARIO_NAMES:
+            raise ValueError(f"unknown scenario {value!r}; known: {', '.join(SCENARIO_NAMES)}")
+        return value
+
+
+def load_sim_config(path: str | Path | None) -> SimConfig:
+    """Read and validate the TOML file at ``path`` (None: the defaults).
+
+    Raises
+    ------
+    ConfigError
+        The file is missing or not TOML, or a value is invalid (the message names the field).
+    """
+    if path is None:
+        return SimConfig()
+    file_path = Path(path)
+    try:
+        data: Any = tomllib.loads(file_path.read_text())
+    except OSError as e:
+        raise ConfigError(f"{file_path}: {e.strerror or e}") from e
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
+        raise ConfigError(f"{file_path}: not TOML: {e}") from e
+    return validate_section(SimConfig, data, path="", source=str(file_path))
