@@ -53,18 +53,6 @@ def _run(args: argparse.Namespace) -> int:
     previous = {s: signal.signal(s, _stop) for s in (signal.SIGTERM, signal.SIGINT)}
     bus = open_bus(cfg.bus)
     try:
-        start_ns = time.monotonic_ns()
-        world = SimWorld(scenario, cfg.world, start_ns=start_ns)
-        ecu = EcuEmulator(
-            bus,
-            world,
-            monitor=cfg.monitor,
-            perception=cfg.perception,
-            driver=DriverScript(cfg.driver) if cfg.driver is not None else None,
-            engage_on_request=cfg.engage_on_request,
-        )
-        bus.set_filters(ecu.filters())
-        until = None if cfg.duration_s is None else start_ns + round(cfg.duration_s * 1e9)
         with contextlib.ExitStack() as stack:
             publish = None
             publisher = None
@@ -78,6 +66,19 @@ def _run(args: argparse.Namespace) -> int:
                 def publish(message: InputMessage) -> None:
                     publisher.publish(message)
 
+            # The world's clock starts now, when everything is open (no catch-up burst).
+            start_ns = time.monotonic_ns()
+            world = SimWorld(scenario, cfg.world, start_ns=start_ns)
+            ecu = EcuEmulator(
+                bus,
+                world,
+                monitor=cfg.monitor,
+                perception=cfg.perception,
+                driver=DriverScript(cfg.driver) if cfg.driver is not None else None,
+                engage_on_request=cfg.engage_on_request,
+            )
+            bus.set_filters(ecu.filters())
+            until = None if cfg.duration_s is None else start_ns + round(cfg.duration_s * 1e9)
             print(
                 f"amdrive sim: {scenario.name} (seed {scenario.seed}) on "
                 f"{cfg.bus.interface}:{cfg.bus.channel}",

@@ -147,13 +147,19 @@ class EcuEmulator:
         return dict(self._schedule.skipped)
 
     # -- lock-step ------------------------------------------------------------------------
-    def step(self, now_ns: int) -> None:
-        """Drain the received frames, advance the world to ``now_ns``, send the frames due."""
+    def step(self, now_ns: int, *, catch_up: bool = True) -> None:
+        """Drain the received frames, advance the world to ``now_ns``, send the frames due.
+
+        With ``catch_up`` (lock-step) every frame slot up to ``now_ns`` is sent, each sampled
+        at its own slot time, however far one step reaches. Without it (real time) the frames
+        due go out once, sampled now, and slots missed by more than a cycle are skipped and
+        counted (:attr:`skipped_slots`), as a late ECU does rather than bursting.
+        """
         if now_ns < self.world.now_ns:
             raise SimError(f"cannot step backwards to {now_ns} ns from {self.world.now_ns} ns")
         self._drain(now_ns)
         while True:
-            target = min(self._schedule.next_due_ns(), now_ns)
+            target = min(self._schedule.next_due_ns(), now_ns) if catch_up else now_ns
             out = self.world.advance(target)
             for object_list in out.object_lists:
                 self._perceive(object_list.objects, object_list.stamp_ns)
@@ -280,7 +286,7 @@ class EcuEmulator:
             due, _ = keeper.keep_time()
             if until_ns is not None and due >= until_ns:
                 break
-            self.step(max(due, self.world.now_ns))
+            self.step(max(due, self.world.now_ns), catch_up=False)
             for message in self.take_inputs():
                 if publish is not None:
                     publish(message)
