@@ -304,4 +304,5 @@ class EcuEmulator:
             "saturated": dict(self.encoder.saturated),
             "skipped_slots": self.skipped_slots,
             "object_lists": self.stats.object_lists,
+            "world_time_s": self.world.t_s(self.world.now_ns),
         }

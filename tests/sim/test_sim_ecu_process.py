@@ -140,6 +140,7 @@ class _Recorder:
         self.mapping = default_mapping().bind(self.codec)
         self.monitor = ReceptionMonitor(self.codec)
         self.stamps: dict[str, list[float]] = {name: [] for name in self.monitor.messages}
+        self.received = dict.fromkeys(self.monitor.messages, 0)
         self.values: dict[str, object] = {}
         self.enabled_seen = False
         self._stop = threading.Event()
@@ -147,14 +148,17 @@ class _Recorder:
         self._thread.start()
 
     def _run(self) -> None:
-        while not self._stop.is_set():
+        while True:
             msg = self.bus.recv(0.05)
             if msg is None:
+                if self._stop.is_set():
+                    return  # stopped and drained
                 continue
             decoded = self.monitor.update(msg, time.monotonic_ns())
             if decoded is None:
                 continue
             self.stamps[decoded.message].append(msg.timestamp)
+            self.received[decoded.message] += 1
             q = self.mapping.inputs_from(decoded)
             self.values.update(q)
             if q.get("dbw_enabled") is True:
@@ -284,24 +288,39 @@ enabled = false
     recorder = _Recorder(bus)
     sim = _Process(config)
     try:
-        assert _wait(lambda: all(recorder.count(n) >= 150 for n in recorder.stamps), 60.0), (
-            recorder.periods_ms(),
-            sim.proc.poll(),
+        # Python starts slowly in an emulated guest: wait for the first frames, then record a
+        # window of frames (how long it lasts is not what is tested)
+        started = _wait(lambda: all(recorder.count(n) >= 2 for n in recorder.stamps), 240.0)
+        for stamps in recorder.stamps.values():
+            stamps.clear()
+        counted = started and _wait(
+            lambda: all(recorder.count(n) >= 100 for n in recorder.stamps), 20.0
         )
     finally:
-        rc, _, err = sim.stop()
+        rc, out, err = sim.stop()
         recorder.close()
         bus.shutdown()
+    assert started, (rc, out, err)
     assert rc == 0, err
+    counters = json.loads(out.strip().splitlines()[-1])
     periods = recorder.periods_ms()
-    print("vcan mean periods (ms, kernel receive stamps, emulated guest):", periods)
+    print("sim counters:", counters)
+    print("vcan mean periods (ms, kernel receive stamps):", periods)
     print("vcan median periods (ms):", recorder.periods_ms(np.median))
     errors = recorder.monitor.errors
-    # every frame decoded: good checksums, lengths and rolling counters
+    # every frame decoded with the DBC: good checksums, lengths and rolling counters, none lost
     assert errors.frames == errors.good > 0, errors
+    assert recorder.received == counters["tx_frames"]
     codec = Codec.default()
+    world_ms = counters["world_time_s"] * 1e3
+    kept_up = counted and not any(counters["skipped_slots"].values())
     for name, period in periods.items():
         cycle = codec.spec(name).cycle_time_ms
         assert cycle is not None
-        # the absolute schedule keeps the mean rate; a late loop skips slots (lowers it)
-        assert abs(period - cycle) <= 0.1 * cycle, (name, period)
+        # every slot of the DBC cycle up to the end was sent, or skipped and counted (a
+        # simulator too slow for real time, as in an emulated guest, skips late slots)
+        slots = counters["tx_frames"][name] + counters["skipped_slots"][name]
+        assert abs(slots - world_ms / cycle) <= 2, (name, slots, world_ms)
+        if kept_up:
+            # the absolute schedule keeps the mean rate on the bus
+            assert abs(period - cycle) <= 0.1 * cycle, (name, period)
