@@ -482,3 +482,22 @@ def test_a_reading_beyond_the_signal_range_saturates_and_is_counted(
             values.update(mapping.inputs_from(codec.decode(msg.arbitration_id, msg.data)))
     assert values["wheel_speed_fl_mps"] == pytest.approx(81.91 / 3.6)
     assert ecu.encoder.saturated["WHEEL_SPEEDS"] == ecu.stats.tx_frames["WHEEL_SPEEDS"] * 4
+
+
+def test_stepping_on_the_frame_grid_sends_every_frame_at_its_slot(channel: str) -> None:
+    # a bench stepping 10 ms at a time gets the same frames as one stepping every 1 ms
+    sent: dict[int, list[tuple[int, bytes]]] = {}
+    for step_ms in (1, 10):
+        ecu_bus = can.Bus(interface="virtual", channel=f"{channel}-{step_ms}")
+        rx = can.Bus(interface="virtual", channel=f"{channel}-{step_ms}")
+        try:
+            ecu = EcuEmulator(ecu_bus, _world())
+            for k in range(step_ms, 1001, step_ms):
+                ecu.step(k * MS)
+            sent[step_ms] = [(m.arbitration_id, bytes(m.data)) for m in _drain(rx)]
+            assert not any(ecu.skipped_slots.values())
+        finally:
+            ecu_bus.shutdown()
+            rx.shutdown()
+    assert len(sent[1]) == 400
+    assert sent[10] == sent[1]

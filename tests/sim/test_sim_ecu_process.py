@@ -324,3 +324,9 @@ enabled = false
         if kept_up:
             # the absolute schedule keeps the mean rate on the bus
             assert abs(period - cycle) <= 0.1 * cycle, (name, period)
+
+
+def test_the_example_config_validates() -> None:
+    cfg = load_sim_config(ROOT / "deploy" / "sim-vcan.toml")
+    assert cfg.bus.interface == "socketcan" and cfg.bus.channel == "vcan0"
+    assert cfg.zenoh.connect == ("tcp/127.0.0.1:7447",)
