@@ -12,6 +12,10 @@ car), ``traffic`` (scripted vehicles), ``perception`` (range and occlusion, obje
 ``scenarios`` (the bench's four scenarios), ``world`` (a scenario's whole world and its
 ground-truth log), ``metrics`` (run metrics from logged series), ``geometry`` (circles, paths).
 
+The exception: ``ecu`` (with ``ecu_frames``, ``ecu_perception``, ``ecu_config``) is the ECU
+emulator that does the I/O -- the simulated car on a python-can bus and its Zenoh inputs for
+the daemon, stepped in lock-step or run in real time by ``amdrive sim``.
+
 Errors: :class:`drive.sim.errors.SimError` is the base of every error raised here; invalid
 parameters raise :class:`drive.sim.errors.SimConfigError` (also a ``ValueError``) or pydantic's
 ``ValidationError``.

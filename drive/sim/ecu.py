@@ -66,6 +66,7 @@ class EcuStats:
     tx_frames: dict[str, int] = field(default_factory=dict)
     tx_errors: int = 0
     object_lists: int = 0
+    inputs_dropped: int = 0  # input messages nobody took before the queue filled
 
 
 class EcuEmulator:
@@ -254,9 +255,10 @@ class EcuEmulator:
     def _perceive(self, objects: list[PerceivedObject], stamp_ns: int) -> None:
         s = self.world.vehicle.state
         self.stats.object_lists += 1
-        self._inputs.extend(
-            self.perception.messages(objects, s.x_m, s.y_m, stamp_ns + self.stamp_offset_ns)
-        )
+        new = self.perception.messages(objects, s.x_m, s.y_m, stamp_ns + self.stamp_offset_ns)
+        maxlen = self._inputs.maxlen or 0
+        self.stats.inputs_dropped += max(len(self._inputs) + len(new) - maxlen, 0)
+        self._inputs.extend(new)
 
     # -- real time ------------------------------------------------------------------------
     def run(
@@ -304,5 +306,6 @@ class EcuEmulator:
             "saturated": dict(self.encoder.saturated),
             "skipped_slots": self.skipped_slots,
             "object_lists": self.stats.object_lists,
+            "inputs_dropped": self.stats.inputs_dropped,
             "world_time_s": self.world.t_s(self.world.now_ns),
         }

@@ -22,7 +22,7 @@ from drive.sim.ecu_perception import (
 from drive.sim.geometry import Path
 from drive.sim.perception import PerceivedObject
 from drive.sim.scenarios import SCENARIO_NAMES, build_scenario
-from drive.sim.world import SimWorld
+from drive.sim.world import SimWorld, WorldParams
 from drive.zenoh_inputs import InputStore, parse_input
 
 MS = 1_000_000
@@ -153,5 +153,19 @@ def test_lock_step_inputs_pass_the_daemons_input_store() -> None:
         # the van is seen at once; the car hidden in front of it only once it pulls out (3 s)
         assert first_seen["vehicle-1"] == 1  # the first list (stamped 0) at the first step
         assert 3000 < first_seen["vehicle-2"] < 6000
+    finally:
+        bus.shutdown()
+
+
+def test_inputs_nobody_takes_are_dropped_oldest_first_and_counted() -> None:
+    bus = can.Bus(interface="virtual", channel=f"ecu-test-{uuid.uuid4().hex[:8]}")
+    try:
+        world = SimWorld(build_scenario("curve"), WorldParams(perception_period_ms=1))
+        ecu = EcuEmulator(bus, world)
+        ecu.step(1000 * MS)  # 1001 object lists, two messages each, queue of 1000
+        assert ecu.stats.inputs_dropped == 2 * 1001 - 1000
+        taken = ecu.take_inputs()
+        assert len(taken) == 1000 and taken[-1].stamp_ns == 1000 * MS
+        assert ecu.take_inputs() == []
     finally:
         bus.shutdown()
