@@ -34,6 +34,7 @@ def _run(args: argparse.Namespace) -> int:
     import time
 
     from drive.bus import open_bus
+    from drive.sim.dbw import FaultCode
     from drive.sim.ecu import EcuEmulator
     from drive.sim.ecu_config import load_sim_config
     from drive.sim.ecu_perception import InputMessage, ZenohInputPublisher
@@ -78,6 +79,8 @@ def _run(args: argparse.Namespace) -> int:
                 engage_on_request=cfg.engage_on_request,
             )
             bus.set_filters(ecu.filters())
+            for fault in cfg.faults:
+                ecu.schedule_fault(fault.t_s, FaultCode[fault.code])
             until = None if cfg.duration_s is None else start_ns + round(cfg.duration_s * 1e9)
             print(
                 f"amdrive sim: {scenario.name} (seed {scenario.seed}) on "

@@ -24,6 +24,10 @@ benches on a simulated clock); :meth:`EcuEmulator.run` is the real-time loop on 
 clock (a :class:`~drive.realtime.RateKeeper` at ``tick_hz``). The world's clock is the one the
 emulator is stepped with, so build the world with ``start_ns`` on that clock.
 
+Faults: :meth:`EcuEmulator.schedule_fault` makes the kit latch a fault code (actuator or
+sensor failure) at a scenario time; it shows in ``DBW_STATUS`` and the kit brings the car to
+a stop.
+
 The driver model: the world's car follows a :class:`~drive.sim.vehicle.DriverScript`; pass
 ``driver`` to replace the world's default (press ENGAGE at ``engage_at_s``) with a script that
 also presses the brake pedal, the accelerator or applies steering torque at given times. The
@@ -46,7 +50,7 @@ from can_dbc.mapping import VehicleMapping, default_mapping
 from can_dbc.monitor import MonitorConfig, ReceptionMonitor
 from drive.bus import can_filters, frame_message
 from drive.realtime import RateKeeper, RateStats
-from drive.sim.dbw import DbwMode
+from drive.sim.dbw import DbwMode, FaultCode
 from drive.sim.ecu_frames import CommandDecoder, VehicleFrameEncoder
 from drive.sim.ecu_perception import InputMessage, PerceptionOutput, PerceptionOutputParams
 from drive.sim.errors import SimError
@@ -128,6 +132,8 @@ class EcuEmulator:
         self._schedule = EmissionScheduler(
             self.encoder.cycles_ms(), start_ns=world.now_ns + 1_000_000
         )
+        self._faults: list[tuple[int, FaultCode]] = []
+        self._world_start_ns = world.now_ns - round(world.t_s(world.now_ns) * 1e9)
         self.rejected = dict.fromkeys(self.commands.messages, 0)
         self.stats = EcuStats(tx_frames=dict.fromkeys(self.encoder.messages, 0))
         self._inputs: deque[InputMessage] = deque(maxlen=1000)
@@ -147,6 +153,11 @@ class EcuEmulator:
         """Frame slots missed because the caller fell more than a cycle behind."""
         return dict(self._schedule.skipped)
 
+    def schedule_fault(self, t_s: float, code: FaultCode) -> None:
+        """The kit latches ``code`` at scenario time ``t_s`` (an actuator or sensor failure)."""
+        self._faults.append((self._world_start_ns + round(t_s * 1e9), code))
+        self._faults.sort()
+
     # -- lock-step ------------------------------------------------------------------------
     def step(self, now_ns: int, *, catch_up: bool = True) -> None:
         """Drain the received frames, advance the world to ``now_ns``, send the frames due.
@@ -161,7 +172,11 @@ class EcuEmulator:
         self._drain(now_ns)
         while True:
             target = min(self._schedule.next_due_ns(), now_ns) if catch_up else now_ns
+            if self._faults:
+                target = min(target, max(self._faults[0][0], self.world.now_ns))
             out = self.world.advance(target)
+            while self._faults and self._faults[0][0] <= self.world.now_ns:
+                self.world.vehicle.dbw.inject_fault(self._faults.pop(0)[1])
             for object_list in out.object_lists:
                 self._perceive(object_list.objects, object_list.stamp_ns)
             t = self.world.now_ns

@@ -28,6 +28,10 @@ Example (every field optional; the defaults run on any machine, on a ``virtual``
     t_s = 8.0
     brake_pedal_pct = 30.0        # brake override at 8 s
 
+    [[faults]]                    # the kit latches a fault (DBW_STATUS.FAULT_CODE name)
+    t_s = 12.0
+    code = "BRAKE_ACTUATOR"
+
 An invalid value raises :class:`drive.errors.ConfigError` (a ``ValueError``: exit status 2)
 naming its field, e.g. ``sim.toml: seed: Input should be a valid integer``.
 """
@@ -36,7 +40,7 @@ from __future__ import annotations
 
 import tomllib
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
@@ -48,6 +52,22 @@ from drive.sim.ecu_perception import PerceptionOutputParams
 from drive.sim.scenarios import SCENARIO_NAMES
 from drive.sim.vehicle import DriverEvent
 from drive.sim.world import WorldParams
+
+
+class FaultEvent(BaseModel):
+    """The DBW kit latches fault ``code`` (``DBW_STATUS.FAULT_CODE`` name) at ``t_s``."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    t_s: Annotated[float, Field(ge=0.0)]
+    code: Literal[
+        "INVALID_COMMAND_FRAMES",
+        "COMMAND_OUT_OF_RANGE",
+        "THROTTLE_ACTUATOR",
+        "BRAKE_ACTUATOR",
+        "STEER_ACTUATOR",
+        "VEHICLE_SENSOR",
+    ]
 
 
 class SimConfig(BaseModel):
@@ -73,6 +93,7 @@ class SimConfig(BaseModel):
     # The driver also presses ENGAGE once when amdrive first asks to engage (the daemon may
     # start after the simulator, later than engage_at_s plus the kit's engage window).
     engage_on_request: bool = True
+    faults: list[FaultEvent] = Field(default_factory=list)
 
     @field_validator("scenario")
     @classmethod

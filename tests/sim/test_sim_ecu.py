@@ -407,3 +407,32 @@ def test_stepping_on_the_frame_grid_sends_every_frame_at_its_slot(channel: str) 
             rx.shutdown()
     assert len(sent[1]) == 400
     assert sent[10] == sent[1]
+
+
+def test_a_scheduled_fault_shows_in_dbw_status_and_stops_the_car(
+    buses: tuple[can.BusABC, can.BusABC],
+) -> None:
+    from drive.sim.dbw import FaultCode
+
+    ecu_bus, daemon_bus = buses
+    codec = Codec.default()
+    mapping = default_mapping().bind(codec)
+    ecu = EcuEmulator(ecu_bus, _world())
+    ecu.schedule_fault(1.0, FaultCode.BRAKE_ACTUATOR)
+    commander = Commander(daemon_bus, codec)
+    commander.throttle_pct = ecu.world.vehicle.plant.steady_state_throttle_pct(15.0)
+    codes: list[tuple[int, int]] = []
+    for k in range(1, 1201):
+        if k % 20 == 0:
+            commander.send()
+        ecu.step(k * MS)
+        for msg in _drain(daemon_bus):
+            q = mapping.inputs_from(codec.decode(msg.arbitration_id, msg.data))
+            if "dbw_fault_code" in q:
+                codes.append((k, int(q["dbw_fault_code"])))
+        if k == 999:
+            assert ecu.world.vehicle.mode is DbwMode.ENABLED
+    assert ecu.world.vehicle.mode is DbwMode.STOPPING
+    assert all(code == 0 for k, code in codes if k < 1000)
+    assert [code for k, code in codes if k > 1000] == [4] * len([k for k, _ in codes if k > 1000])
+    assert ecu.world.vehicle.dbw_output.command.brake_pct > 0.0

@@ -102,8 +102,10 @@ def test_a_short_run_in_process_exits_0_with_counters(
     path = _write(tmp_path, "duration_s = 0.3\n[zenoh]\nenabled = false\n")
     assert main(["sim", "--config", str(path)]) == 0
     counters = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    # 0.3 s of 10 ms and 20 ms frames; the real-time loop may miss the last slot or two
-    assert 25 <= counters["tx_frames"]["IMU"] <= 30
+    # every 10 ms slot of the 0.3 s was sent, or skipped and counted (a loaded machine)
+    slots = counters["tx_frames"]["IMU"] + counters["skipped_slots"]["IMU"]
+    assert abs(slots - counters["world_time_s"] * 100) <= 2
+    assert counters["tx_frames"]["IMU"] > 0 and 0.0 < counters["world_time_s"] <= 0.3
     assert counters["tx_errors"] == 0 and counters["rate"]["ticks"] > 0
 
 
@@ -330,3 +332,11 @@ def test_the_example_config_validates() -> None:
     cfg = load_sim_config(ROOT / "deploy" / "sim-vcan.toml")
     assert cfg.bus.interface == "socketcan" and cfg.bus.channel == "vcan0"
     assert cfg.zenoh.connect == ("tcp/127.0.0.1:7447",)
+
+
+def test_faults_in_the_config(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    cfg = load_sim_config(_write(tmp_path, '[[faults]]\nt_s = 2.0\ncode = "STEER_ACTUATOR"\n'))
+    assert cfg.faults[0].code == "STEER_ACTUATOR"
+    bad = _write(tmp_path, '[[faults]]\nt_s = 2.0\ncode = "FLAT_TYRE"\n')
+    assert main(["sim", "--config", str(bad)]) == 2
+    assert "faults.0.code:" in capsys.readouterr().err
