@@ -405,7 +405,8 @@ def test_stepping_on_the_frame_grid_sends_every_frame_at_its_slot(channel: str) 
         finally:
             ecu_bus.shutdown()
             rx.shutdown()
-    assert len(sent[1]) == 400
+    # one second: four 10 ms messages (wheel speeds front and rear, IMU, steering) + two 20 ms ones
+    assert len(sent[1]) == 4 * 100 + 2 * 50
     assert sent[10] == sent[1]
 
 

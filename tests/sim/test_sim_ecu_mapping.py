@@ -37,74 +37,77 @@ def _drain(bus: can.BusABC) -> list[can.Message]:
     return out
 
 
-_SPLIT_WHEELS = """BO_ 176 WHEEL_SPEEDS_FRONT: 8 VEHICLE
- SG_ WHEEL_SPEED_FL : 7|16@0+ (0.01,0) [0|655.35] "km/h" AMDRIVE
- SG_ WHEEL_SPEED_FR : 23|16@0+ (0.01,0) [0|655.35] "km/h" AMDRIVE
- SG_ COUNTER : 51|4@0+ (1,0) [0|15] "" AMDRIVE
- SG_ CHECKSUM : 63|8@0+ (1,0) [0|255] "" AMDRIVE
-
-BO_ 178 WHEEL_SPEEDS_REAR: 8 VEHICLE
- SG_ WHEEL_SPEED_RL : 7|16@0+ (0.01,0) [0|655.35] "km/h" AMDRIVE
- SG_ WHEEL_SPEED_RR : 23|16@0+ (0.01,0) [0|655.35] "km/h" AMDRIVE
+_ONE_FRAME_WHEELS = """BO_ 176 WHEEL_SPEEDS: 8 VEHICLE
+ SG_ WHEEL_SPEED_FL : 7|13@0+ (0.01,0) [0|81.91] "km/h" AMDRIVE
+ SG_ WHEEL_SPEED_FR : 10|13@0+ (0.01,0) [0|81.91] "km/h" AMDRIVE
+ SG_ WHEEL_SPEED_RL : 29|13@0+ (0.01,0) [0|81.91] "km/h" AMDRIVE
+ SG_ WHEEL_SPEED_RR : 32|13@0+ (0.01,0) [0|81.91] "km/h" AMDRIVE
  SG_ COUNTER : 51|4@0+ (1,0) [0|15] "" AMDRIVE
  SG_ CHECKSUM : 63|8@0+ (1,0) [0|255] "" AMDRIVE
 """
 
 
-def _split_wheels_codec(tmp_path: Path) -> tuple[Codec, VehicleMapping]:
-    """The packaged DBC with WHEEL_SPEEDS split in two (as branch ``wheels`` does), and the
-    default mapping with the wheel quantities moved to the new messages."""
+def _one_frame_wheels_codec(tmp_path: Path) -> tuple[Codec, VehicleMapping]:
+    """The packaged DBC with its two wheel-speed frames merged into one 13-bit-per-wheel frame
+    (the layout of an older contract, range 81.91 km/h), and the default mapping with the
+    wheel quantities moved to it."""
 
-    text = default_dbc_path().read_text()
-    start = text.index("BO_ 176 WHEEL_SPEEDS:")
-    end = text.index("BO_ 177 IMU:")
-    text = text[:start] + _SPLIT_WHEELS + "\n" + text[end:]
-    text = text.replace(
-        'BA_ "GenMsgCycleTime" BO_ 176 10;',
-        'BA_ "GenMsgCycleTime" BO_ 176 10;\nBA_ "GenMsgCycleTime" BO_ 178 10;',
-    )
-    start = text.index("CM_ BO_ 176 ")
-    text = text[:start] + text[text.index("\n", start) + 1 :]
-    path = tmp_path / "split.dbc"
-    path.write_text(text)
+    lines = default_dbc_path().read_text().splitlines(keepends=True)
+    out: list[str] = []
+    skipping = False
+    for line in lines:
+        if line.startswith(("BO_ 176 ", "BO_ 178 ")):
+            skipping = True
+            if line.startswith("BO_ 176 "):
+                out.append(_ONE_FRAME_WHEELS)
+            continue
+        if skipping:
+            if line.strip():
+                continue
+            skipping = False
+        if any(tag in line for tag in ("BO_ 178 ", "SG_ 178 ", "VAL_ 176 ", "VAL_ 178 ")):
+            continue
+        if line.startswith(("CM_ BO_ 176 ", "CM_ SG_ 176 WHEEL")):
+            continue
+        out.append(line)
+    path = tmp_path / "one_frame.dbc"
+    path.write_text("".join(out))
     codec = Codec.from_file(path)
     data = default_mapping().model_dump()
-    for wheel, message in (("fl", "FRONT"), ("fr", "FRONT"), ("rl", "REAR"), ("rr", "REAR")):
-        data["inputs"][f"wheel_speed_{wheel}_mps"]["message"] = f"WHEEL_SPEEDS_{message}"
+    for wheel in ("fl", "fr", "rl", "rr"):
+        data["inputs"][f"wheel_speed_{wheel}_mps"]["message"] = "WHEEL_SPEEDS"
     return codec, VehicleMapping.model_validate(data)
 
 
 def _fast_world() -> SimWorld:
-    """Ego and lead at 24 m/s: beyond the packaged DBC's 81.91 km/h wheel-speed range."""
+    """Ego and lead at 24 m/s: beyond the one-frame layout's 81.91 km/h wheel-speed range."""
     overrides = {"ego_speed_mps": 24.0, "lead_speed_mps": 24.0}
     return SimWorld(build_scenario("sudden-braking", overrides=overrides))
 
 
-def test_a_dbc_with_split_wheel_speeds_needs_only_its_mapping(
-    buses: tuple[can.BusABC, can.BusABC], tmp_path: Path
-) -> None:
-    ecu_bus, daemon_bus = buses
-    codec, mapping = _split_wheels_codec(tmp_path)
-    ecu = EcuEmulator(ecu_bus, _fast_world(), codec=codec, mapping=mapping)
-    bound = mapping.bind(Codec.from_file(tmp_path / "split.dbc"))
-    monitor = ReceptionMonitor(bound.codec)
+def _run(
+    ecu: EcuEmulator, daemon_bus: can.BusABC, codec: Codec, mapping: VehicleMapping
+) -> tuple[dict[str, float | int | bool], dict[str, list[int]]]:
+    bound = mapping.bind(codec)
+    monitor = ReceptionMonitor(codec)
     values: dict[str, float | int | bool] = {}
-    stamps: dict[str, list[int]] = {n: [] for n in monitor.messages}
+    stamps: dict[str, list[int]] = {}
     for k in range(1, 501):
         ecu.step(k * MS)
         for msg in _drain(daemon_bus):
             decoded = monitor.update(msg, k * MS)
             assert decoded is not None
-            stamps[decoded.message].append(k)
+            stamps.setdefault(decoded.message, []).append(k)
             values.update(bound.inputs_from(decoded))
-    assert set(stamps) == {
-        "WHEEL_SPEEDS_FRONT",
-        "WHEEL_SPEEDS_REAR",
-        "IMU",
-        "STEERING_FEEDBACK",
-        "DRIVER_INPUT",
-        "DBW_STATUS",
-    }
+    return values, stamps
+
+
+def test_the_packaged_split_wheel_speeds_carry_24_mps_without_saturation(
+    buses: tuple[can.BusABC, can.BusABC],
+) -> None:
+    ecu_bus, daemon_bus = buses
+    ecu = EcuEmulator(ecu_bus, _fast_world())
+    values, stamps = _run(ecu, daemon_bus, Codec.default(), default_mapping())
     for name in ("WHEEL_SPEEDS_FRONT", "WHEEL_SPEEDS_REAR"):
         assert set(np.diff(stamps[name])) == {10}, name
     speed = ecu.world.vehicle.state.speed_mps
@@ -114,17 +117,15 @@ def test_a_dbc_with_split_wheel_speeds_needs_only_its_mapping(
     assert sum(ecu.encoder.saturated.values()) == 0
 
 
-def test_a_reading_beyond_the_signal_range_saturates_and_is_counted(
-    buses: tuple[can.BusABC, can.BusABC],
+def test_a_dbc_with_one_wheel_speed_frame_needs_only_its_mapping_and_saturation_is_counted(
+    buses: tuple[can.BusABC, can.BusABC], tmp_path: Path
 ) -> None:
     ecu_bus, daemon_bus = buses
-    codec = Codec.default()
-    mapping = default_mapping().bind(codec)
-    ecu = EcuEmulator(ecu_bus, _fast_world())
-    values: dict[str, float | int | bool] = {}
-    for k in range(1, 101):
-        ecu.step(k * MS)
-        for msg in _drain(daemon_bus):
-            values.update(mapping.inputs_from(codec.decode(msg.arbitration_id, msg.data)))
+    codec, mapping = _one_frame_wheels_codec(tmp_path)
+    ecu = EcuEmulator(ecu_bus, _fast_world(), codec=codec, mapping=mapping)
+    values, stamps = _run(ecu, daemon_bus, Codec.from_file(tmp_path / "one_frame.dbc"), mapping)
+    assert set(stamps) == {"WHEEL_SPEEDS", "IMU", "STEERING_FEEDBACK", "DRIVER_INPUT", "DBW_STATUS"}
+    assert set(np.diff(stamps["WHEEL_SPEEDS"])) == {10}
+    # 24 m/s is beyond this layout's range: every wheel of every frame saturates, and is counted
     assert values["wheel_speed_fl_mps"] == pytest.approx(81.91 / 3.6)
     assert ecu.encoder.saturated["WHEEL_SPEEDS"] == ecu.stats.tx_frames["WHEEL_SPEEDS"] * 4
