@@ -61,6 +61,8 @@ from drive.sim.world import SimWorld
 
 log = logging.getLogger(__name__)
 
+MAX_REALTIME_STEP_NS = 50_000_000  # the most world time one real-time step advances
+
 
 @dataclass
 class EcuStats:
@@ -138,6 +140,7 @@ class EcuEmulator:
         self.stats = EcuStats(tx_frames=dict.fromkeys(self.encoder.messages, 0))
         self._inputs: deque[InputMessage] = deque(maxlen=1000)
         self.rate: RateStats | None = None
+        self.world_lag_max_ns = 0  # real time: how far the world fell behind the wall clock
 
     @property
     def frame_ids(self) -> tuple[tuple[int, bool], ...]:
@@ -303,7 +306,12 @@ class EcuEmulator:
             due, _ = keeper.keep_time()
             if until_ns is not None and due >= until_ns:
                 break
-            self.step(max(due, self.world.now_ns), catch_up=False)
+            # A world slower than real time (an emulated guest, a loaded machine) falls
+            # behind the wall clock instead of trying to catch up in ever longer steps: each
+            # step advances at most MAX_REALTIME_STEP_NS, so a stop request is seen promptly.
+            target = min(max(due, self.world.now_ns), self.world.now_ns + MAX_REALTIME_STEP_NS)
+            self.world_lag_max_ns = max(self.world_lag_max_ns, due - target)
+            self.step(target, catch_up=False)
             for message in self.take_inputs():
                 if publish is not None:
                     publish(message)
@@ -323,4 +331,5 @@ class EcuEmulator:
             "object_lists": self.stats.object_lists,
             "inputs_dropped": self.stats.inputs_dropped,
             "world_time_s": self.world.t_s(self.world.now_ns),
+            "world_lag_max_s": self.world_lag_max_ns * 1e-9,
         }
