@@ -140,6 +140,11 @@ class PlannerRunner:
         return self._proc is not None and self._proc.is_alive()
 
     @property
+    def pid(self) -> int | None:
+        """Process id of the worker (``None`` when not started)."""
+        return None if self._proc is None else int(self._proc.pid)
+
+    @property
     def busy(self) -> bool:
         """A request is being solved."""
         return self._busy_id is not None

@@ -1,0 +1,795 @@
+"""The drive daemon: the I/O around :class:`drive.core.DriveCore`.
+
+One :meth:`Daemon.step` at ``now_ns`` (monotonic) does, in this order:
+
+1. **receive** -- drains the frames received since the last step without blocking (from the
+   bus given to the constructor with ``recv(timeout=0)``, or from the queue the
+   :class:`drive.bus.CanLink` receive thread fills, each frame stamped on arrival), logs every
+   one, and passes it through the :class:`can_dbc.monitor.ReceptionMonitor`: only a good frame
+   (checksum, counter) of a *valid* message (on time, good streak) reaches the core, as SI
+   quantities of the mapping layer grouped by watchdog input;
+2. **plan result** -- takes a finished solve (``"process"`` mode: a non-blocking poll of the
+   :class:`drive.planner_runner.PlannerRunner`): a solved plan goes to the core stamped with
+   the state time it was planned from (the core's sampler compensates its age at every use);
+   an exception, a failure status (``max_iterations``, ``infeasible``, ``error``) or an overrun
+   goes to the core as a planner failure (fallback on the previous plan, then a stop);
+3. **command tick** when due (``control.command_rate_hz`` on an absolute grid): the core's
+   tick, the command quantities encoded by the mapping/codec (counters and checksums filled by
+   the packer) and sent; then the tick's telemetry and safety events are queued;
+4. **planning** when due (``control.plan_rate_hz``): the core's planning request goes to the
+   planner process (never waited for: a solve can never delay a command frame), or in
+   ``"inline"`` mode is solved right here (for lock-step benches on a simulated clock).
+
+:meth:`Daemon.run` is the real-time loop: a :class:`drive.realtime.RateKeeper` at the command
+rate on the monotonic clock, ``sd_notify`` ``READY=1``/``WATCHDOG=1``/``STOPPING=1``, and on
+SIGTERM/SIGINT: disengage, neutral command frames for ``NEUTRAL_ROUNDS`` periods, flush the
+frame log, exit status 0. Without a bus given it opens one from ``[bus]`` through a
+:class:`~drive.bus.CanLink`, which reopens it after bus errors: while it is gone the inputs time
+out, the gate stops and disengages, and the loop keeps ticking, so the first frames after the
+bus comes back are the neutral/stop frames.
+
+Telemetry goes through :class:`drive.telemetry.TelemetryPublisher`; when Zenoh cannot be opened
+the daemon runs on with a :class:`~drive.telemetry.NullPublisher` (counted in
+``counters.zenoh_unavailable`` and logged). Inputs (goal, obstacles, pose) arrive over Zenoh or
+through :meth:`Daemon.submit_input` -- the same validation and store either way.
+"""
+
+from __future__ import annotations
+
+import collections
+import importlib
+import logging
+import math
+import signal
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from types import FrameType
+from typing import Any, Literal
+
+import can
+from pydantic import ValidationError
+
+from can_dbc.codec import Codec
+from can_dbc.errors import CanDbcError
+from can_dbc.mapping import SYSTEM_STATES, default_mapping
+from can_dbc.monitor import ReceptionMonitor
+from drive import sdnotify
+from drive.bus import BusConfig as LinkConfig
+from drive.bus import CanLink, can_filters, frame_message
+from drive.config import DriveConfig
+from drive.core import INPUT_GROUPS, DriveCore, TickOutput
+from drive.errors import ConfigError, DriveError, TelemetryError
+from drive.framelog import FrameLog, FrameLogConfig
+from drive.messages import CanMessageStatsMsg, CanStatsMsg
+from drive.planner_adapter import planner_config
+from drive.planner_runner import PlannerProcessError, PlannerRunner
+from drive.realtime import RateKeeper
+from drive.telemetry import NullPublisher, TelemetryPublisher
+from drive.telemetry_builders import plan_msg, safety_event_msg, solver_msg
+from drive.zenoh_inputs import InputStore
+
+log = logging.getLogger(__name__)
+
+PlannerMode = Literal["process", "inline"]
+
+#: The AM-MPC on the validated ``[planner]`` section.
+DEFAULT_PLANNER_FACTORY = "drive.planner_adapter:make_planner"
+#: Command periods of neutral frames sent on shutdown.
+NEUTRAL_ROUNDS = 5
+#: A command frame sent later than this after its due time is late.
+LATE_TOLERANCE_NS = 2_000_000
+#: Frames taken per step at most (a flood cannot starve the command tick).
+MAX_FRAMES_PER_STEP = 2000
+_CAN_STATS_PERIOD_NS = 1_000_000_000
+_SENSOR_GROUPS = frozenset({"wheel_speeds", "imu", "steering"})
+
+
+@dataclass(slots=True)
+class DaemonCounters:
+    """Counts since start (the core, monitor, gate and planner runner count their own too)."""
+
+    steps: int = 0
+    rx_frames: int = 0
+    rx_to_core: int = 0
+    rx_rejected: int = 0  # bad checksum/counter/length/ID: counted by reason in the monitor
+    rx_not_valid: int = 0  # good frame of a message not (yet) valid: not given to the core
+    command_ticks: int = 0
+    late_ticks: int = 0
+    skipped_ticks: int = 0
+    tx_frames: int = 0
+    tx_failed: int = 0
+    encode_errors: int = 0
+    plan_requests: int = 0
+    plans_accepted: int = 0
+    planner_failures: int = 0
+    planner_overruns: int = 0
+    planner_deaths: int = 0
+    no_request: int = 0
+    zenoh_unavailable: int = 0
+    inputs_accepted: int = 0
+    inputs_rejected: int = 0
+    timeouts: dict[str, int] = field(default_factory=dict)
+
+
+@dataclass(frozen=True, slots=True)
+class TickRecord:
+    """One command tick, for the loop benchmark (kept only with ``record_ticks``)."""
+
+    due_ns: int
+    sent_ns: int  # monotonic, after the last command frame went out
+    sensor_rx_ns: int | None  # monotonic reception of the newest sensor frame before the tick
+    sensor_bus_ts_s: float | None  # its bus timestamp (wall, set by the sender's bus)
+    sent_wall_s: float
+    planner_ns: int  # planner work in this step before the frames went out (poll + hand-over)
+    planner_busy: bool  # the planner process was solving at send time
+    state: str
+
+
+class _ThreadClock:
+    """The input store's monotonic clock: the stamp given to submit_input, else the clock."""
+
+    def __init__(self, clock_ns: Callable[[], int]) -> None:
+        self._clock = clock_ns
+        self._local = threading.local()
+
+    def set(self, now_ns: int | None) -> None:
+        self._local.now = now_ns
+
+    def __call__(self) -> int:
+        now = getattr(self._local, "now", None)
+        return self._clock() if now is None else int(now)
+
+
+def link_config(cfg: DriveConfig) -> LinkConfig:
+    """The CanLink settings for ``[bus]`` (:class:`ConfigError` naming ``bus.<field>``)."""
+    try:
+        return LinkConfig(
+            interface=cfg.bus.interface,
+            channel=cfg.bus.channel,
+            bitrate=cfg.bus.bitrate,
+        )
+    except ValidationError as e:
+        first = e.errors()[0]
+        loc = ".".join(str(p) for p in first["loc"])
+        raise ConfigError(f"bus.{loc}: {first['msg']}") from e
+
+
+def _load_factory(factory: str) -> Callable[[Any], Any]:
+    module_name, _, attr = factory.partition(":")
+    if not module_name or not attr:
+        raise ConfigError(f"planner factory must be 'module:callable', got {factory!r}")
+    try:
+        made: Callable[[Any], Any] = getattr(importlib.import_module(module_name), attr)
+    except (ImportError, AttributeError) as e:
+        raise ConfigError(f"planner factory {factory!r}: {e}") from e
+    return made
+
+
+class Daemon:
+    """The drive loop with its I/O: bus, planner, telemetry, inputs, frame log.
+
+    Parameters
+    ----------
+    cfg
+        The validated config (``[planner]`` is validated here by ``planner.PlannerConfig``).
+    bus
+        An open python-can bus to use as is (the caller owns and closes it); ``None``: start()
+        opens ``[bus]`` through a reconnecting :class:`~drive.bus.CanLink`.
+    planner_mode
+        ``"process"``: a spawned planner process (default on the car); ``"inline"``: solved in
+        :meth:`step` (lock-step benches on a simulated clock).
+    clock_ns, wall_clock_ns
+        Monotonic clock (control, used by :meth:`run`) and wall clock (telemetry stamps, input
+        ages).
+    planner_factory
+        ``"module:callable"`` building the planner from the ``[planner]`` table.
+    publisher
+        Telemetry publisher to use; ``None``: open Zenoh from ``[zenoh]`` in :meth:`start`
+        (a :class:`NullPublisher` if disabled or unavailable).
+    record_ticks
+        Keep a :class:`TickRecord` per command tick (benchmarks).
+
+    Raises
+    ------
+    ConfigError
+        A bad ``[planner]``, ``[bus]`` or ``[logging]`` value; the message names the field.
+    """
+
+    def __init__(
+        self,
+        cfg: DriveConfig,
+        *,
+        bus: can.BusABC | None = None,
+        planner_mode: PlannerMode = "process",
+        clock_ns: Callable[[], int] = time.monotonic_ns,
+        wall_clock_ns: Callable[[], int] = time.time_ns,
+        planner_factory: str = DEFAULT_PLANNER_FACTORY,
+        publisher: TelemetryPublisher | NullPublisher | None = None,
+        record_ticks: bool = False,
+    ) -> None:
+        if planner_mode not in ("process", "inline"):
+            raise ValueError(f"planner_mode must be 'process' or 'inline', got {planner_mode!r}")
+        self.cfg = cfg
+        self.planner_mode: PlannerMode = planner_mode
+        self.planner_config = planner_config(cfg.planner)
+        self._planner_factory = planner_factory
+        self._clock = clock_ns
+        self._wall = wall_clock_ns
+        try:
+            codec = Codec.from_file(cfg.bus.dbc) if cfg.bus.dbc else Codec.default()
+            self.mapping = default_mapping().bind(codec)
+        except CanDbcError as e:
+            raise ConfigError(f"bus.dbc: {e}") from e
+        self.codec = codec
+        self.monitor = ReceptionMonitor(codec, self.mapping.input_messages)
+        # message -> [(watchdog group, quantities of the group in that message)]
+        self._groups: dict[str, list[tuple[str, tuple[str, ...]]]] = {}
+        for spec in self.mapping.input_specs():
+            by_group: dict[str, list[str]] = {}
+            for quantity, group in INPUT_GROUPS.items():
+                try:
+                    if self.mapping.input_message(quantity) == spec.name:
+                        by_group.setdefault(group, []).append(quantity)
+                except CanDbcError:
+                    continue  # not mapped on this car
+            self._groups[spec.name] = [(g, tuple(q)) for g, q in by_group.items()]
+        self._input_clock = _ThreadClock(clock_ns)
+        self.inputs = InputStore(
+            max_age_s=cfg.zenoh.input_max_age_s,
+            wall_clock_ns=wall_clock_ns,
+            mono_clock_ns=self._input_clock,
+        )
+        self.core = DriveCore(cfg, inputs=self.inputs)
+        self._link_config = link_config(cfg) if bus is None else None
+        self._frame_log_config: FrameLogConfig | None = None
+        if cfg.logging.frame_log_path is not None:
+            try:
+                self._frame_log_config = FrameLogConfig(
+                    path=cfg.logging.frame_log_path,
+                    max_bytes=cfg.logging.rotation_max_bytes,
+                )
+            except ValidationError as e:
+                msg = e.errors()[0]["msg"].removeprefix("Value error, ")
+                raise ConfigError(f"logging.frame_log_path: {msg}") from e
+        self.counters = DaemonCounters()
+        self.ticks: list[TickRecord] = []
+        self._record = record_ticks
+        self._bus = bus
+        self._link: CanLink | None = None
+        self._rx_queue: collections.deque[tuple[can.Message, int]] = collections.deque()
+        self.frame_log: FrameLog | None = None
+        self.publisher: TelemetryPublisher | NullPublisher | None = publisher
+        self._own_publisher = publisher is None
+        self._session: Any = None
+        self._zenoh_inputs: Any = None
+        self._runner: PlannerRunner | None = None
+        self._inline_planner: Any = None
+        self._restart: threading.Thread | None = None
+        self._started = False
+        self._closed = False
+        self._stop = threading.Event()
+        self._cmd_period_ns = round(1e9 / cfg.control.command_rate_hz)
+        self._plan_period_ns = round(1e9 / cfg.control.plan_rate_hz)
+        self._next_cmd_ns: int | None = None
+        self._next_plan_ns: int | None = None
+        self._next_stats_ns: int | None = None
+        self._last_out: TickOutput | None = None
+        self._sensor_rx_ns: int | None = None
+        self._sensor_bus_ts: float | None = None
+        self._was_valid: dict[str, bool] = dict.fromkeys(self.monitor.messages, False)
+        self._last_log_s: dict[str, float] = {}
+
+    # ------------------------------------------------------------------ life cycle
+    def start(self) -> None:
+        """Start the planner, open the frame log, the bus (if none given) and Zenoh.
+
+        Raises
+        ------
+        DriveError
+            The planner cannot be built, or the frame log or bus config is unusable.
+        """
+        if self._started:
+            return
+        if self.planner_mode == "process":
+            self._runner = PlannerRunner(self._planner_factory, dict(self.cfg.planner))
+            self._runner.start()
+        else:
+            self._inline_planner = _load_factory(self._planner_factory)(dict(self.cfg.planner))
+        if self._frame_log_config is not None:
+            self.frame_log = FrameLog(self._frame_log_config)
+        if self._bus is None and self._link_config is not None:
+            sent = [self.frame_log.log_sent] if self.frame_log is not None else []
+            self._link = CanLink(
+                self._link_config,
+                [self._on_link_frame],
+                filters=can_filters(self.monitor.frame_ids),
+                sent_listeners=sent,
+            )
+            self._link.start()
+        if self.publisher is None:
+            self.publisher = self._open_zenoh()
+        self._started = True
+
+    def _open_zenoh(self) -> TelemetryPublisher | NullPublisher:
+        zcfg = self.cfg.zenoh
+        if not zcfg.enabled:
+            return NullPublisher("zenoh disabled in config")
+        from drive.telemetry import open_session
+        from drive.zenoh_inputs import ZenohInputs
+
+        try:
+            self._session = open_session(zcfg)
+            publisher = TelemetryPublisher(
+                self._session, self.cfg.vehicle_id, queue_size=zcfg.publish_queue
+            )
+            self._zenoh_inputs = ZenohInputs(self._session, self.cfg.vehicle_id, self.inputs)
+        except (TelemetryError, ImportError) as e:
+            self.counters.zenoh_unavailable += 1
+            log.warning("zenoh unavailable, running without telemetry and Zenoh inputs: %s", e)
+            self._close_session()
+            return NullPublisher(str(e))
+        return publisher
+
+    def _close_session(self) -> None:
+        if self._zenoh_inputs is not None:
+            self._zenoh_inputs.close()
+            self._zenoh_inputs = None
+        if self._session is not None:
+            try:
+                self._session.close()
+            except Exception as e:  # closing a broken session must not stop the shutdown
+                log.debug("zenoh session close: %s", e)
+            self._session = None
+
+    def close(self) -> None:
+        """Stop the planner, the bus link, telemetry and the frame log (flushed). Idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        if self._runner is not None:
+            self._runner.close()
+        if self._restart is not None:
+            self._restart.join(5.0)
+        if self._link is not None:
+            self._link.stop()
+        if self.publisher is not None and self._own_publisher:
+            self.publisher.close()
+        self._close_session()
+        if self.frame_log is not None:
+            self.frame_log.stop()
+
+    def __enter__(self) -> Daemon:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    @property
+    def link(self) -> CanLink | None:
+        """The reconnecting bus link (``None`` when a bus was given)."""
+        return self._link
+
+    @property
+    def last_tick(self) -> TickOutput | None:
+        """The latest command tick (commands, events, state)."""
+        return self._last_out
+
+    @property
+    def planner_pid(self) -> int | None:
+        """Process id of the planner process (``"process"`` mode)."""
+        return None if self._runner is None else self._runner.pid
+
+    # ------------------------------------------------------------------ inputs
+    def submit_input(self, topic: str, payload: bytes, now_ns: int) -> bool:
+        """Offer a Zenoh input message (``input/goal``, ``input/obstacles``, ``input/pose``).
+
+        The same validation as the Zenoh subscription (rejections counted by reason in
+        ``inputs``); ``now_ns`` is its monotonic reception time. Returns whether it was accepted.
+        """
+        self._input_clock.set(now_ns)
+        try:
+            ok = self.inputs.offer(topic, payload)
+        finally:
+            self._input_clock.set(None)
+        if ok:
+            self.counters.inputs_accepted += 1
+        else:
+            self.counters.inputs_rejected += 1
+        return ok
+
+    # ------------------------------------------------------------------ the step
+    def _on_link_frame(self, msg: can.Message) -> None:
+        # the CanLink receive thread: stamp on arrival, hand over to the loop
+        self._rx_queue.append((msg, self._clock()))
+
+    def step(self, now_ns: int) -> None:
+        """Receive, take a plan, send the command frames and plan, each when due (no blocking
+        except an ``"inline"`` solve)."""
+        if not self._started:
+            self.start()
+        self.counters.steps += 1
+        if self._next_cmd_ns is None:
+            self._next_cmd_ns = now_ns
+            self._next_plan_ns = now_ns
+            self._next_stats_ns = now_ns + _CAN_STATS_PERIOD_NS
+        self._receive(now_ns)
+        t0 = time.perf_counter_ns()
+        self._poll_planner(now_ns)
+        planner_ns = time.perf_counter_ns() - t0
+        if now_ns >= self._next_cmd_ns:
+            self._command_tick(now_ns, planner_ns)
+        if self._next_plan_ns is not None and now_ns >= self._next_plan_ns:
+            self._next_plan_ns = self._advance(self._next_plan_ns, self._plan_period_ns, now_ns)
+            self._plan(now_ns)
+        if self._next_stats_ns is not None and now_ns >= self._next_stats_ns:
+            self._next_stats_ns += _CAN_STATS_PERIOD_NS
+            self._publish("can/stats", self.can_stats())
+            if self.publisher is not None and not isinstance(self.publisher, NullPublisher):
+                self.publisher.publish_stats()
+
+    @staticmethod
+    def _advance(due_ns: int, period_ns: int, now_ns: int) -> int:
+        nxt = due_ns + period_ns
+        if now_ns >= nxt:  # more than a period behind: skip ahead, never burst
+            nxt += ((now_ns - nxt) // period_ns + 1) * period_ns
+        return nxt
+
+    def _receive(self, now_ns: int) -> None:
+        bus = self._bus
+        for _ in range(MAX_FRAMES_PER_STEP):
+            if bus is not None:
+                try:
+                    msg = bus.recv(timeout=0.0)
+                except (can.CanError, OSError) as e:
+                    self._warn("rx", "receive failed: %s", e)
+                    return
+                if msg is None:
+                    return
+                stamp = now_ns
+            else:
+                if not self._rx_queue:
+                    return
+                msg, stamp = self._rx_queue.popleft()
+            self._take_frame(msg, stamp)
+
+    def _take_frame(self, msg: can.Message, stamp_ns: int) -> None:
+        self.counters.rx_frames += 1
+        if self.frame_log is not None:
+            self.frame_log.on_message_received(msg)
+        decoded = self.monitor.update(msg, stamp_ns)
+        if decoded is None:
+            self.counters.rx_rejected += 1
+            return
+        name = decoded.message
+        if not self.monitor.valid(name, stamp_ns):
+            self.counters.rx_not_valid += 1
+            return
+        quantities = self.mapping.inputs_from(decoded)
+        for group, names in self._groups.get(name, ()):
+            self.core.on_frame(group, {q: float(quantities[q]) for q in names}, stamp_ns)
+            if group in _SENSOR_GROUPS:
+                self._sensor_rx_ns = stamp_ns
+                self._sensor_bus_ts = msg.timestamp
+        self.counters.rx_to_core += 1
+
+    # ------------------------------------------------------------------ act
+    def _command_tick(self, now_ns: int, planner_ns: int) -> None:
+        due = self._next_cmd_ns if self._next_cmd_ns is not None else now_ns
+        nxt = self._advance(due, self._cmd_period_ns, now_ns)
+        self.counters.skipped_ticks += (nxt - due) // self._cmd_period_ns - 1
+        self._next_cmd_ns = nxt
+        out = self.core.tick(now_ns)
+        self._last_out = out
+        self._send_quantities(out.quantities)
+        sent_ns = self._clock()
+        self.counters.command_ticks += 1
+        if sent_ns - due > LATE_TOLERANCE_NS:
+            self.counters.late_ticks += 1
+        if self._record:
+            self.ticks.append(
+                TickRecord(
+                    due_ns=due,
+                    sent_ns=sent_ns,
+                    sensor_rx_ns=self._sensor_rx_ns,
+                    sensor_bus_ts_s=self._sensor_bus_ts,
+                    sent_wall_s=time.time(),
+                    planner_ns=planner_ns,
+                    planner_busy=self._runner is not None and self._runner.busy,
+                    state=out.commands.system_state,
+                )
+            )
+        self._check_timeouts(now_ns)
+        wall = self._wall()
+        offset = wall - now_ns
+        for event in out.events:
+            self._publish("safety/event", safety_event_msg(event, mono_to_wall_ns=offset))
+        for topic, message in self.core.telemetry(out, now_ns=now_ns, wall_ns=wall):
+            self._publish(topic, message)
+
+    def _send_quantities(self, quantities: dict[str, float | bool | str]) -> None:
+        values: dict[str, float | int | bool] = {
+            k: v for k, v in quantities.items() if not isinstance(v, str)
+        }
+        values["system_state"] = SYSTEM_STATES[str(quantities["system_state"])]
+        try:
+            frames = self.mapping.encode(values)
+        except CanDbcError as e:
+            # the gate keeps every value in range; if one is not, send nothing half-made but
+            # the neutral frames (which disengage the DBW kit), and count it
+            self.counters.encode_errors += 1
+            self._warn("encode", "command frames could not be encoded, sending neutral: %s", e)
+            frames = self.mapping.encode(self._neutral_values())
+        for frame in frames:
+            self._send(frame_message(frame))
+
+    def _send(self, msg: can.Message) -> None:
+        if self._link is not None:
+            ok = self._link.send(msg)
+        elif self._bus is not None:
+            try:
+                self._bus.send(msg)
+                ok = True
+            except (can.CanError, OSError) as e:
+                ok = False
+                self._warn("tx", "send 0x%X failed: %s", msg.arbitration_id, e)
+            if ok and self.frame_log is not None:
+                self.frame_log.log_sent(msg)
+        else:
+            ok = False
+        if ok:
+            self.counters.tx_frames += 1
+        else:
+            self.counters.tx_failed += 1
+
+    def _neutral_values(self) -> dict[str, float | int | bool]:
+        steer = 0.0
+        rate = self.core.gate.steer_rate_limit_radps(0.0)
+        out = self._last_out
+        if out is not None:
+            measured = out.state.steer_wheel_angle_rad
+            steer = measured if math.isfinite(measured) else out.commands.steer_wheel_angle_cmd_rad
+            limit = self.cfg.safety.max_steer_wheel_angle_rad
+            steer = min(max(steer, -limit), limit)
+            rate = out.commands.steer_wheel_rate_limit_radps
+        return {
+            "throttle_pct": 0.0,
+            "throttle_enable": False,
+            "brake_pct": 0.0,
+            "brake_enable": False,
+            "steer_wheel_angle_cmd_rad": steer,
+            "steer_wheel_rate_limit_radps": rate,
+            "steer_enable": False,
+            "enable_request": False,
+            "system_state": SYSTEM_STATES["DISENGAGED"],
+            "speed_setpoint_mps": 0.0,
+            "accel_setpoint_mps2": 0.0,
+            "yaw_rate_setpoint_radps": 0.0,
+        }
+
+    def send_neutral(self) -> None:
+        """Send one round of neutral command frames (every enable off, DISENGAGED)."""
+        for frame in self.mapping.encode(self._neutral_values()):
+            self._send(frame_message(frame))
+
+    def _check_timeouts(self, now_ns: int) -> None:
+        for name in self.monitor.messages:
+            valid = self.monitor.valid(name, now_ns)
+            if self._was_valid[name] and not valid:
+                self.counters.timeouts[name] = self.counters.timeouts.get(name, 0) + 1
+            self._was_valid[name] = valid
+
+    # ------------------------------------------------------------------ plan
+    def _poll_planner(self, now_ns: int) -> None:
+        runner = self._runner
+        if runner is None:
+            if self._restart is not None and not self._restart.is_alive():
+                self._restart = None
+            return
+        try:
+            result = runner.poll(0.0)
+        except PlannerProcessError as e:
+            self._planner_died(str(e))
+            return
+        if result is None:
+            return
+        first_line = result.error.splitlines()[0] if result.error else ""
+        self._on_result(result.plan, first_line, result.stamp_ns, now_ns)
+
+    def _on_result(self, plan: Any, error: str, stamp_ns: int, now_ns: int) -> None:
+        if error or plan is None:
+            self.counters.planner_failures += 1
+            self.core.on_planner_failure(f"planner raised: {error}")
+            self._warn("planner", "planner raised: %s", error)
+            return
+        wall = self._wall()
+        if not bool(getattr(plan, "ok", False)):
+            self.counters.planner_failures += 1
+            status = getattr(plan, "status", "?")
+            self.core.on_planner_failure(f"planner status {status}")
+            self._warn("planner", "planner returned %s: %s", status, getattr(plan, "message", ""))
+        elif self.core.on_plan(plan, stamp_ns):
+            self.counters.plans_accepted += 1
+            self._publish(
+                "plan", plan_msg(plan, plan_stamp_mono_ns=stamp_ns, mono_to_wall_ns=wall - now_ns)
+            )
+        else:
+            self.counters.planner_failures += 1
+        try:
+            self._publish(
+                "solver",
+                solver_msg(plan, overruns=self.counters.planner_overruns,
+                           failures=self.counters.planner_failures, wall_ns=wall),
+            )  # fmt: skip
+        except (AttributeError, TypeError, ValueError) as e:  # a foreign plan type
+            self._warn("telemetry", "solver telemetry: %s", e)
+
+    def _plan(self, now_ns: int) -> None:
+        request, reason = self.core.planning_request(now_ns)
+        if request is None:
+            self.counters.no_request += 1
+            self.core.on_planner_failure(f"nothing to plan from: {reason}")
+            return
+        self.counters.plan_requests += 1
+        if self._inline_planner is not None:
+            try:
+                plan = self._inline_planner.plan(request)
+            except Exception as e:  # the planner's failure is a fallback, never a crash
+                self._on_result(None, f"{type(e).__name__}: {e}", request.stamp_ns, now_ns)
+                return
+            self._on_result(plan, "", request.stamp_ns, now_ns)
+            return
+        runner = self._runner
+        if runner is None:
+            self.counters.planner_failures += 1
+            self.core.on_planner_failure("planner process restarting")
+            return
+        try:
+            sent = runner.submit(request, request.stamp_ns)
+        except PlannerProcessError as e:
+            self._planner_died(str(e))
+            return
+        if not sent:
+            self.counters.planner_overruns += 1
+            self.core.on_planner_failure("planner overrun: previous solve still running")
+            self._warn("overrun", "planner overrun: the previous solve is still running")
+
+    def _planner_died(self, detail: str) -> None:
+        self.counters.planner_deaths += 1
+        self.counters.planner_failures += 1
+        self.core.on_planner_failure(f"planner process died: {detail}")
+        log.error("planner process died (%s); restarting it in the background", detail)
+        old, self._runner = self._runner, None
+        if old is not None:
+            old.close(timeout_s=0.0)
+
+        def restart() -> None:
+            runner = PlannerRunner(self._planner_factory, dict(self.cfg.planner))
+            try:
+                runner.start()
+            except DriveError as e:
+                log.error("planner restart failed: %s", e)
+                return
+            if self._closed:
+                runner.close()
+            else:
+                self._runner = runner
+
+        self._restart = threading.Thread(target=restart, name="planner-restart", daemon=True)
+        self._restart.start()
+
+    # ------------------------------------------------------------------ telemetry
+    def _publish(self, topic: str, message: Any) -> None:
+        if self.publisher is not None:
+            self.publisher.publish(topic, message)
+
+    def can_stats(self) -> CanStatsMsg:
+        """The monitor's reception counts per message and the transmission counts."""
+        now = self._clock()
+        rx = {}
+        for name in self.monitor.messages:
+            errors = self.monitor.message_errors(name)
+            age = self.monitor.age_ns(name, now)
+            rx[name] = CanMessageStatsMsg(
+                received=errors.good,
+                bad_checksum=errors.bad_checksum,
+                bad_counter=errors.bad_counter,
+                timeouts=self.counters.timeouts.get(name, 0),
+                age_s=None if age is None else age / 1e9,
+            )
+        link = self._link
+        return CanStatsMsg(
+            stamp_ns=self._wall(),
+            rx=rx,
+            tx_frames=self.counters.tx_frames,
+            tx_errors=self.counters.tx_failed,
+            bus_errors=0 if link is None else link.stats.bus_errors,
+        )
+
+    def _warn(self, key: str, message: str, *args: object) -> None:
+        now = time.monotonic()
+        if now - self._last_log_s.get(key, -math.inf) >= 1.0:
+            self._last_log_s[key] = now
+            log.warning(message, *args)
+
+    # ------------------------------------------------------------------ real time
+    def request_stop(self) -> None:
+        """Ask :meth:`run` to stop after the current step (thread- and signal-safe)."""
+        self._stop.set()
+
+    def run(self, *, duration_s: float | None = None) -> int:
+        """The real-time loop until SIGTERM/SIGINT, :meth:`request_stop` or ``duration_s``.
+
+        Returns the exit status (0): the car is disengaged, neutral frames were sent and the
+        frame log is flushed and closed.
+        """
+        previous: dict[int, Any] = {}  # signal number -> handler
+        if threading.current_thread() is threading.main_thread():
+
+            def on_signal(signum: int, frame: FrameType | None) -> None:
+                del frame
+                log.info("signal %d: disengaging and stopping", signum)
+                self._stop.set()
+
+            for sig in (signal.SIGTERM, signal.SIGINT):
+                previous[int(sig)] = signal.signal(sig, on_signal)
+        try:
+            self.start()
+            keeper = RateKeeper(
+                self.cfg.control.command_rate_hz,
+                lag_tolerance_s=LATE_TOLERANCE_NS / 1e9,
+                clock_ns=self._clock,
+            )
+            self._next_cmd_ns = keeper.next_due_ns
+            self._next_plan_ns = keeper.next_due_ns
+            self._next_stats_ns = keeper.next_due_ns + _CAN_STATS_PERIOD_NS
+            watchdog_s = sdnotify.watchdog_period_s()
+            next_watchdog = 0
+            sdnotify.notify("READY=1")
+            log.info(
+                "amdrive running: %s bus %r, planner %s, %.0f Hz commands, %.0f Hz planning",
+                self.cfg.bus.interface, self.cfg.bus.channel, self.planner_mode,
+                self.cfg.control.command_rate_hz, self.cfg.control.plan_rate_hz,
+            )  # fmt: skip
+            start = self._clock()
+            end = None if duration_s is None else start + int(duration_s * 1e9)
+            while not self._stop.is_set():
+                keeper.keep_time()
+                now = self._clock()
+                self.step(now)
+                if watchdog_s is not None and now >= next_watchdog:
+                    sdnotify.notify("WATCHDOG=1")
+                    next_watchdog = now + int(watchdog_s * 1e9 / 2)
+                if end is not None and now >= end:
+                    break
+            sdnotify.notify("STOPPING=1")
+            self.shutdown()
+        finally:
+            self.close()
+            for signum, handler in previous.items():
+                signal.signal(signum, handler)
+        return 0
+
+    def shutdown(self) -> None:
+        """Disengage: neutral command frames for :data:`NEUTRAL_ROUNDS` command periods."""
+        state = self.core.gate.state.value
+        log.info("shutdown: disengaging from %s, sending neutral commands", state)
+        self._publish(
+            "safety/event",
+            safety_event_msg(
+                _shutdown_event(self._clock(), state), mono_to_wall_ns=self._wall() - self._clock()
+            ),
+        )
+        for k in range(NEUTRAL_ROUNDS):
+            if k:
+                time.sleep(self._cmd_period_ns / 1e9)
+            self._receive(self._clock())
+            self.send_neutral()
+
+
+def _shutdown_event(now_ns: int, state: str) -> Any:
+    from drive.safety import SafetyEvent
+
+    return SafetyEvent(now_ns, "transition", state, "DISENGAGED", "shutdown")

@@ -1,0 +1,60 @@
+"""The AM-MPC behind the daemon's planning requests: the ``"module:callable"`` of PlannerRunner.
+
+:func:`make_planner` (``drive.planner_adapter:make_planner``) takes the ``[planner]`` table of
+the daemon config, validates it with ``planner.PlannerConfig`` (errors name the field,
+``planner.horizon_steps: must be > 0``) and builds one :class:`planner.MpcPlanner`, set up once
+and warm-started from its previous plan. :meth:`MpcAdapter.plan` turns a
+:class:`drive.core.PlanningRequest` (plain dicts, picklable) into ``planner.EgoState``,
+``planner.Goal`` and ``planner.Obstacle`` and solves at the request's stamp.
+
+A solve that does not succeed is returned as the planner's own ``Plan`` with ``ok == False``
+(its ``status`` says why: ``max_iterations``, ``infeasible``, ``error``); the daemon hands such a
+plan to the core as a planner failure (fallback on the previous plan), never as a plan to
+follow. A request the planner rejects (a ``ValueError`` from its validation) raises: the runner
+reports it as an error result, which is a failure as well.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any, Literal
+
+import planner
+from drive.config import validate_section
+
+
+class MpcAdapter:
+    """One :class:`planner.MpcPlanner` answering :class:`drive.core.PlanningRequest` s."""
+
+    def __init__(self, config: planner.PlannerConfig, solver: Literal["am", "joint"] = "am"):
+        self.config = config
+        self.mpc = planner.MpcPlanner(config, solver=solver)
+
+    def plan(self, request: Any) -> planner.Plan:
+        """Solve one ``PlanningRequest`` (``stamp_ns``, ``ego``, ``goal``, ``obstacles``).
+
+        Raises
+        ------
+        ValueError
+            The request does not validate as the planner's inputs (non-finite state, obstacle
+            arrays not on the plan's grid, ...).
+        """
+        ego = planner.EgoState(**request.ego)
+        goal = planner.Goal(**request.goal)
+        obstacles = [planner.Obstacle(**o) for o in request.obstacles]
+        return self.mpc.plan(ego, goal, obstacles, stamp_s=request.stamp_ns / 1e9)
+
+
+def planner_config(section: Mapping[str, Any], *, source: str = "config") -> planner.PlannerConfig:
+    """The validated ``[planner]`` section (:class:`drive.errors.ConfigError` naming the field)."""
+    return validate_section(planner.PlannerConfig, dict(section), path="planner", source=source)
+
+
+def make_planner(section: Mapping[str, Any]) -> MpcAdapter:
+    """The factory PlannerRunner calls: ``"drive.planner_adapter:make_planner"``."""
+    return MpcAdapter(planner_config(section))
+
+
+def make_joint_planner(section: Mapping[str, Any]) -> MpcAdapter:
+    """The same with the joint SCP baseline (``"drive.planner_adapter:make_joint_planner"``)."""
+    return MpcAdapter(planner_config(section), solver="joint")
