@@ -122,7 +122,8 @@ class TickRecord:
     sensor_rx_ns: int | None  # monotonic reception of the newest sensor frame before the tick
     sensor_bus_ts_s: float | None  # its bus timestamp (wall, set by the sender's bus)
     sent_wall_s: float
-    planner_ns: int  # planner work in this step before the frames went out (poll + hand-over)
+    planner_ns: int  # planner work (poll, hand-over, submit or inline solve) of the step before
+    prev_step_end_ns: int | None  # when that step ended (after its due time: it delayed this one)
     planner_busy: bool  # the planner process was solving at send time
     state: str
 
@@ -255,6 +256,7 @@ class Daemon:
                 raise ConfigError(f"logging.frame_log_path: {msg}") from e
         self.counters = DaemonCounters()
         self.ticks: list[TickRecord] = []
+        self.solve_times_s: list[float] = []  # with record_ticks: every solve's own time
         self._record = record_ticks
         self._bus = bus
         self._link: CanLink | None = None
@@ -280,6 +282,8 @@ class Daemon:
         self._sensor_bus_ts: float | None = None
         self._was_valid: dict[str, bool] = dict.fromkeys(self.monitor.messages, False)
         self._last_log_s: dict[str, float] = {}
+        self._prev_planner_ns = 0
+        self._prev_step_end_ns: int | None = None
 
     # ------------------------------------------------------------------ life cycle
     def start(self) -> None:
@@ -406,8 +410,12 @@ class Daemon:
         self._rx_queue.append((msg, self._clock()))
 
     def step(self, now_ns: int) -> None:
-        """Receive, take a plan, send the command frames and plan, each when due (no blocking
-        except an ``"inline"`` solve)."""
+        """Receive, send the command frames when due, then take a plan and plan when due.
+
+        Nothing blocks except an ``"inline"`` solve. The planner's work comes after the command
+        frames of the step, so it can never delay them; a plan taken here is used from the
+        next command tick on (its age compensated).
+        """
         if not self._started:
             self.start()
         self.counters.steps += 1
@@ -416,14 +424,15 @@ class Daemon:
             self._next_plan_ns = now_ns
             self._next_stats_ns = now_ns + _CAN_STATS_PERIOD_NS
         self._receive(now_ns)
+        if now_ns >= self._next_cmd_ns:
+            self._command_tick(now_ns)
         t0 = time.perf_counter_ns()
         self._poll_planner(now_ns)
-        planner_ns = time.perf_counter_ns() - t0
-        if now_ns >= self._next_cmd_ns:
-            self._command_tick(now_ns, planner_ns)
         if self._next_plan_ns is not None and now_ns >= self._next_plan_ns:
             self._next_plan_ns = self._advance(self._next_plan_ns, self._plan_period_ns, now_ns)
             self._plan(now_ns)
+        self._prev_planner_ns = time.perf_counter_ns() - t0
+        self._prev_step_end_ns = self._clock()
         if self._next_stats_ns is not None and now_ns >= self._next_stats_ns:
             self._next_stats_ns += _CAN_STATS_PERIOD_NS
             self._publish("can/stats", self.can_stats())
@@ -476,7 +485,7 @@ class Daemon:
         self.counters.rx_to_core += 1
 
     # ------------------------------------------------------------------ act
-    def _command_tick(self, now_ns: int, planner_ns: int) -> None:
+    def _command_tick(self, now_ns: int) -> None:
         due = self._next_cmd_ns if self._next_cmd_ns is not None else now_ns
         nxt = self._advance(due, self._cmd_period_ns, now_ns)
         self.counters.skipped_ticks += (nxt - due) // self._cmd_period_ns - 1
@@ -496,7 +505,8 @@ class Daemon:
                     sensor_rx_ns=self._sensor_rx_ns,
                     sensor_bus_ts_s=self._sensor_bus_ts,
                     sent_wall_s=time.time(),
-                    planner_ns=planner_ns,
+                    planner_ns=self._prev_planner_ns,
+                    prev_step_end_ns=self._prev_step_end_ns,
                     planner_busy=self._runner is not None and self._runner.busy,
                     state=out.commands.system_state,
                 )
@@ -605,6 +615,8 @@ class Daemon:
             self._warn("planner", "planner raised: %s", error)
             return
         wall = self._wall()
+        if self._record:
+            self.solve_times_s.append(float(getattr(plan, "solve_time_s", math.nan)))
         if not bool(getattr(plan, "ok", False)):
             self.counters.planner_failures += 1
             status = getattr(plan, "status", "?")

@@ -21,9 +21,10 @@ import can
 from can_dbc.codec import Codec
 from can_dbc.mapping import COMMANDS, INPUTS, UNITS, default_mapping
 from can_dbc.monitor import ReceptionMonitor
+from drive.config import DriveConfig, validate_config
 from drive.sim.dbw import COMMAND_FRAMES
 from drive.sim.plant import PlantParams
-from drive.sim.vehicle import SimulatedVehicle
+from drive.sim.vehicle import SimulatedVehicle, SimVehicleParams
 
 
 class BusVehicle:
@@ -128,3 +129,26 @@ def sim_calibration(params: PlantParams | None = None) -> dict[str, Any]:
         "brake_map": {"speeds_mps": speeds, "accels_mps2": decels, "pedal_pct": brake},
         "coast_accel_mps2": max(coast, -3.0),
     }
+
+
+def bench_config(car: SimulatedVehicle | None = None, **sections: Any) -> DriveConfig:
+    """The bench config for ``car``: its calibration, Zenoh off, the pose from "GNSS".
+
+    The calibration a bench engineer would do on this car: pedal maps from its longitudinal
+    model, its geometry, its IMU yaw-rate bias (measured at standstill). ``sections`` are
+    merged over it (a table replaces the table of the same name).
+    """
+    geometry = SimVehicleParams().plant if car is None else car.params.plant
+    data: dict[str, Any] = {
+        "zenoh": {"enabled": False, "external_pose": True},
+        "control": {**sim_calibration(geometry), "lookahead_s": 0.1},
+        "vehicle": {
+            "wheelbase_m": geometry.lateral.wheelbase_m,
+            "steering_ratio": geometry.steering.steering_ratio,
+        },
+        "estimator": {
+            "yaw_rate_bias_radps": 0.0 if car is None else car.sensors.yaw_rate_bias_radps
+        },
+    }
+    data.update(sections)
+    return validate_config(data)

@@ -17,11 +17,10 @@ from typing import Any
 
 import can
 
-from drive.bench.loop_vehicle import BusVehicle, sim_calibration
-from drive.config import DriveConfig, validate_config
+from drive.bench.loop_vehicle import BusVehicle, bench_config
 from drive.daemon import Daemon, PlannerMode
 from drive.planner_adapter import MpcAdapter, planner_config
-from drive.sim.vehicle import DriverScript, SimulatedVehicle, SimVehicleParams
+from drive.sim.vehicle import DriverScript, SimulatedVehicle
 
 WALL0_NS = 1_800_000_000_000_000_000
 MS = 1_000_000
@@ -29,29 +28,6 @@ _channels = itertools.count()
 
 #: How many plans the failing planners solve before they fail.
 GOOD_PLANS = 40
-
-
-def bench_config(car: SimulatedVehicle | None = None, **sections: Any) -> DriveConfig:
-    """The bench config for ``car``: its calibration, Zenoh off, the pose from "GNSS".
-
-    The calibration a bench engineer would do on this car: pedal maps from its longitudinal
-    model, its geometry, its IMU yaw-rate bias (measured at standstill). ``sections`` are
-    merged over it (a table replaces the table of the same name).
-    """
-    geometry = SimVehicleParams().plant if car is None else car.params.plant
-    data: dict[str, Any] = {
-        "zenoh": {"enabled": False, "external_pose": True},
-        "control": {**sim_calibration(geometry), "lookahead_s": 0.1},
-        "vehicle": {
-            "wheelbase_m": geometry.lateral.wheelbase_m,
-            "steering_ratio": geometry.steering.steering_ratio,
-        },
-        "estimator": {
-            "yaw_rate_bias_radps": 0.0 if car is None else car.sensors.yaw_rate_bias_radps
-        },
-    }
-    data.update(sections)
-    return validate_config(data)
 
 
 @dataclass
@@ -71,6 +47,18 @@ class Trace:
             if t >= after_s and s == state:
                 return t
         return None
+
+    def entered_last(self, state: str, before_s: float) -> float | None:
+        """When the gate last entered ``state`` before ``before_s``."""
+        entered = None
+        prev = None
+        for t, s in zip(self.t_s, self.gate, strict=True):
+            if t >= before_s:
+                break
+            if s == state and prev != state:
+                entered = t
+            prev = s
+        return entered
 
     def at(self, t_s: float) -> int:
         """Index of the sample at ``t_s``."""

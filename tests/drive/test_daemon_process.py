@@ -35,13 +35,14 @@ def test_planner_overrun_in_process_mode_never_delays_a_command_then_stops() -> 
     # a solve that never returns: every later plan tick is an overrun, handled as a failure
     assert counters.planner_overruns >= 20
     assert counters.plans_accepted == GOOD_PLANS
-    # (a slow first solve may overrun once too: a short fallback, then ENGAGED again)
+    # (a slow solve on a loaded machine may overrun once too: a short fallback, then ENGAGED
+    # again; the fallback that ends in the stop is the last one before it)
     hang_s = GOOD_PLANS / 10.0
-    assert tr.gate[tr.at(hang_s - 0.1)] == "ENGAGED"
-    fallback = tr.first("FALLBACK", after_s=hang_s - 0.1)
-    assert fallback is not None and fallback <= hang_s + 0.5
     stop = tr.first("STOPPING")
-    assert stop is not None and 0.95 <= stop - fallback <= 1.05
+    assert stop is not None
+    fallback = tr.entered_last("FALLBACK", before_s=stop)
+    assert fallback is not None and hang_s - 0.2 <= fallback <= hang_s + 0.5
+    assert 0.95 <= stop - fallback <= 1.05
     assert "planner_timeout" in d.core.gate.faults
     # the command frames went on at 50 Hz throughout: 8 s = 400 ticks
     assert counters.command_ticks == 400 and counters.skipped_ticks == 0

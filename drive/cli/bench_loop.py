@@ -1,0 +1,327 @@
+"""``amdrive bench loop``: the whole daemon in real time against the simulated car.
+
+The daemon runs as on the car -- :meth:`drive.daemon.Daemon.run` on the monotonic clock, the
+AM-MPC (N = 50 by default) in its planner process at 10 Hz, commands at 50 Hz, the bus opened by
+its :class:`~drive.bus.CanLink` -- on a python-can ``virtual`` channel. The simulated car
+(:class:`drive.bench.loop_vehicle.BusVehicle`) runs on the same channel in a thread of its own
+at 1 kHz and also plays the route planner (a goal 40 m ahead on the lane, 10 Hz) and GNSS (pose,
+20 Hz) through the daemon's input validation. The safety driver presses ENGAGE after 2 s.
+
+Measured (state whether the machine was shared when you quote them):
+
+- command-period jitter: ``|period - 1/rate|`` between consecutive command rounds, p50/p99/max;
+  and the lag of each round after its due time on the rate keeper's grid;
+- sensor-frame-to-command latency: from the bus timestamp of the newest sensor frame (set when
+  the car sent it) to the command round that used it being sent, p50/p99/max;
+- CPU of the daemon: process CPU time over wall time, without the simulated car's thread (its
+  own thread CPU time is subtracted); the planner process's CPU separately (``/proc``);
+- late command rounds (lag > 2 ms) and, of those, how many were late because of the planner:
+  the loop's step before ran into the round's due time with more than 0.5 ms of planner work
+  (taking a result, submitting a request); and how many fell while the planner process was
+  solving (CPU contention on a shared machine: the solve itself runs in another process).
+
+Prints a table and writes ``<out>/loop.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+#: When the safety driver presses ENGAGE (the DBW kit's command watchdog has settled by then).
+ENGAGE_S = 2.0
+
+
+def add_subparser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    parser = subparsers.add_parser(
+        "loop", help="the daemon in real time against the simulated car: jitter, latency, CPU"
+    )
+    parser.add_argument("--duration", type=float, default=20.0, help="seconds of driving")
+    parser.add_argument("--horizon", type=int, default=50, help="planner horizon N")
+    parser.add_argument("--seed", type=int, default=0, help="the simulated car's seed")
+    parser.add_argument(
+        "--zenoh-port",
+        type=int,
+        default=0,
+        help="publish telemetry on tcp/127.0.0.1:PORT (0: a free port; -1: off)",
+    )
+    parser.add_argument("--out", type=Path, default=Path("bench-out"), help="output folder")
+    parser.set_defaults(func=_run)
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _proc_cpu_s(pid: int | None) -> float | None:
+    if pid is None:
+        return None
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return None
+    ticks = os.sysconf("SC_CLK_TCK")
+    return (int(fields[11]) + int(fields[12])) / ticks  # utime + stime
+
+
+def _stats_ms(values_ns: Any) -> dict[str, float]:
+    a = np.asarray(values_ns, dtype=float) / 1e6
+    if a.size == 0:
+        return {"n": 0}
+    return {
+        "p50_ms": float(np.percentile(a, 50)),
+        "p99_ms": float(np.percentile(a, 99)),
+        "max_ms": float(a.max()),
+        "n": int(a.size),
+    }
+
+
+class _Car(threading.Thread):
+    """The simulated car, route planner and GNSS at 1 kHz on the monotonic clock."""
+
+    def __init__(self, daemon: Any, vehicle: Any, start_ns: int, stop_after_ns: int) -> None:
+        super().__init__(name="bench-car", daemon=True)
+        self.daemon_ = daemon
+        self.vehicle = vehicle
+        self.start_ns = start_ns
+        self.stop_after_ns = stop_after_ns
+        self.cpu_s = 0.0
+        self.planner_cpu_s: float | None = None
+        self.late_steps = 0
+        self.error: BaseException | None = None
+        self._halt = threading.Event()
+
+    def stop(self) -> None:
+        self._halt.set()
+
+    def run(self) -> None:
+        try:
+            self._loop()
+        except BaseException as e:  # reported by the bench, never lost in a thread
+            self.error = e
+
+    def _loop(self) -> None:
+        cpu0 = time.thread_time()
+        car = self.vehicle.vehicle
+        step_ns = 1_000_000
+        k = 0
+        planner_cpu0 = _proc_cpu_s(self.daemon_.planner_pid)
+        while not self._halt.is_set():
+            k += 1
+            due = self.start_ns + k * step_ns
+            now = time.monotonic_ns()
+            if due > now:
+                time.sleep((due - now) / 1e9)
+            elif now - due > 5 * step_ns:
+                self.late_steps += 1
+            now = max(time.monotonic_ns(), due)
+            self.vehicle.step(now)
+            if k % 100 == 0:
+                st = car.state
+                wall = time.time_ns()
+                goal = {"stamp_ns": wall, "x_m": st.x_m + 40.0, "y_m": 0.0, "theta_rad": 0.0}
+                self.daemon_.submit_input("input/goal", json.dumps(goal).encode(), now)
+            if k % 50 == 0:
+                st = car.state
+                pose = {"stamp_ns": time.time_ns(), "x_m": st.x_m, "y_m": st.y_m,
+                        "theta_rad": st.heading_rad}  # fmt: skip
+                self.daemon_.submit_input("input/pose", json.dumps(pose).encode(), now)
+            if now - self.start_ns >= self.stop_after_ns and self.planner_cpu_s is None:
+                end = _proc_cpu_s(self.daemon_.planner_pid)
+                if end is not None and planner_cpu0 is not None:
+                    self.planner_cpu_s = end - planner_cpu0
+        self.cpu_s = time.thread_time() - cpu0
+
+
+def _run(args: argparse.Namespace) -> int:
+    import can
+
+    from drive.bench.loop_vehicle import BusVehicle, bench_config
+    from drive.daemon import LATE_TOLERANCE_NS, Daemon
+    from drive.sim.vehicle import DriverScript, SimulatedVehicle
+
+    if not args.duration > 0:
+        raise ValueError("--duration: must be > 0")
+    if args.horizon < 1:
+        raise ValueError("--horizon: must be >= 1")
+    channel = f"amdrive-bench-loop-{os.getpid()}"
+    probe = SimulatedVehicle(seed=args.seed)  # the car's calibration (same seed, same biases)
+    zenoh: dict[str, Any] = {"enabled": False, "external_pose": True}
+    if args.zenoh_port >= 0:
+        port = args.zenoh_port or _free_port()
+        zenoh = {"enabled": True, "external_pose": True, "listen": [f"tcp/127.0.0.1:{port}"]}
+    cfg = bench_config(
+        probe,
+        bus={"interface": "virtual", "channel": channel},
+        zenoh=zenoh,
+        planner={"horizon_steps": args.horizon, "dt_s": 0.1},
+    )
+    daemon = Daemon(cfg, planner_mode="process", record_ticks=True)
+    car_bus = can.Bus(interface="virtual", channel=channel)
+    load_before = os.getloadavg()
+    try:
+        daemon.start()
+        # the car's clock starts now (the planner process took its time to start)
+        start_ns = time.monotonic_ns()
+        car = SimulatedVehicle(
+            seed=args.seed, y_m=0.5, driver=DriverScript.engage_at(ENGAGE_S), start_ns=start_ns
+        )
+        vehicle = BusVehicle(car_bus, car)
+        runner = _Car(daemon, vehicle, start_ns, int((args.duration - 0.2) * 1e9))
+        runner.start()
+        cpu0, wall0 = time.process_time(), time.monotonic()
+        daemon.run(duration_s=args.duration)
+        wall_s = time.monotonic() - wall0
+        runner.stop()
+        runner.join(5.0)
+        cpu_s = time.process_time() - cpu0
+    finally:
+        daemon.close()
+        car_bus.shutdown()
+    if runner.error is not None:
+        raise RuntimeError(f"the simulated car failed: {runner.error}") from runner.error
+    load_after = os.getloadavg()
+    result = _summarise(daemon, runner, car, cpu_s=cpu_s, wall_s=wall_s, late_ns=LATE_TOLERANCE_NS)
+    result.update(
+        {
+            "config": {"duration_s": args.duration, "horizon_steps": args.horizon,
+                       "plan_rate_hz": cfg.control.plan_rate_hz,
+                       "command_rate_hz": cfg.control.command_rate_hz,
+                       "zenoh": bool(zenoh["enabled"]), "seed": args.seed},
+            "machine": {"platform": platform.platform(), "python": platform.python_version(),
+                        "cpus": os.cpu_count(), "loadavg_before": load_before,
+                        "loadavg_after": load_after},
+        }
+    )  # fmt: skip
+    args.out.mkdir(parents=True, exist_ok=True)
+    path = args.out / "loop.json"
+    path.write_text(json.dumps(result, indent=2) + "\n")
+    _print(result)
+    print(f"wrote {path}")
+    return 0
+
+
+def _summarise(
+    daemon: Any, runner: _Car, car: Any, *, cpu_s: float, wall_s: float, late_ns: int
+) -> dict[str, Any]:
+    ticks = daemon.ticks
+    sent = np.array([t.sent_ns for t in ticks], dtype=np.int64)
+    due = np.array([t.due_ns for t in ticks], dtype=np.int64)
+    period_ns = round(1e9 / daemon.cfg.control.command_rate_hz)
+    jitter = np.abs(np.diff(sent) - period_ns)
+    lag = sent - due
+    late = lag > late_ns
+    # late because of the planner: the step before ran into this round's due time, and its
+    # planner work (taking a result, submitting, an inline solve) took more than 0.5 ms
+    planner_late = np.array(
+        [
+            t.prev_step_end_ns is not None
+            and t.prev_step_end_ns > t.due_ns
+            and t.planner_ns > 500_000
+            for t in ticks
+        ]
+    )
+    busy = np.array([t.planner_busy for t in ticks])
+    latency = [
+        (t.sent_wall_s - t.sensor_bus_ts_s) * 1e9
+        for t in ticks
+        if t.sensor_bus_ts_s is not None and t.state != "FAULT"
+    ]
+    states: dict[str, int] = {}
+    for t in ticks:
+        states[t.state] = states.get(t.state, 0) + 1
+    solve = np.asarray([s for s in daemon.solve_times_s if np.isfinite(s)], dtype=float)
+    daemon_cpu_s = cpu_s - runner.cpu_s
+    c = daemon.counters
+    return {
+        "command_rounds": len(ticks),
+        "jitter": _stats_ms(jitter),
+        "jitter_while_solving": _stats_ms(jitter[busy[1:]]),
+        "jitter_while_idle": _stats_ms(jitter[~busy[1:]]),
+        "lag": _stats_ms(lag),
+        "late": {
+            "tolerance_ms": late_ns / 1e6,
+            "late_rounds": int(late.sum()),
+            "late_because_of_planner_work": int((late & planner_late).sum()),
+            "late_while_planner_solving": int((late & busy).sum()),
+            "skipped_rounds": c.skipped_ticks,
+        },
+        "sensor_to_command_latency": _stats_ms(latency),
+        "cpu": {
+            "daemon_percent_of_one_core": 100.0 * daemon_cpu_s / wall_s,
+            "daemon_cpu_s": daemon_cpu_s,
+            "car_thread_cpu_s": runner.cpu_s,
+            "planner_process_percent_of_one_core": (
+                None if runner.planner_cpu_s is None else 100.0 * runner.planner_cpu_s / wall_s
+            ),
+            "wall_s": wall_s,
+        },
+        "planner": {
+            "solves": len(daemon.solve_times_s),
+            "solve_time": _stats_ms(solve * 1e9),
+            "accepted": c.plans_accepted,
+            "failures": c.planner_failures,
+            "overruns": c.planner_overruns,
+        },
+        "gate_states": states,
+        "drive": {
+            "x_m": car.state.x_m,
+            "y_m": car.state.y_m,
+            "speed_mps": car.state.speed_mps,
+            "car_late_steps": runner.late_steps,
+        },
+        "counters": {
+            "rx_frames": c.rx_frames,
+            "rx_rejected": c.rx_rejected,
+            "tx_frames": c.tx_frames,
+            "tx_failed": c.tx_failed,
+            "zenoh_unavailable": c.zenoh_unavailable,
+        },
+    }
+
+
+def _print(r: dict[str, Any]) -> None:
+    def row(name: str, s: dict[str, float]) -> str:
+        if not s.get("n"):
+            return f"{name:<34} (none)"
+        return (
+            f"{name:<34} p50 {s['p50_ms']:7.3f}  p99 {s['p99_ms']:7.3f}  max {s['max_ms']:7.3f} ms"
+            f"  (n={s['n']})"
+        )
+
+    m = r["machine"]
+    print(f"amdrive bench loop: {r['config']['duration_s']} s, N = {r['config']['horizon_steps']}"
+          f", load before/after {m['loadavg_before'][0]:.2f}/{m['loadavg_after'][0]:.2f}"
+          f" on {m['cpus']} CPUs")  # fmt: skip
+    print(row("command-period jitter", r["jitter"]))
+    print(row("  while the planner solves", r["jitter_while_solving"]))
+    print(row("  while the planner is idle", r["jitter_while_idle"]))
+    print(row("command lag after due time", r["lag"]))
+    print(row("sensor frame -> command latency", r["sensor_to_command_latency"]))
+    print(row("planner solve time", r["planner"]["solve_time"]))
+    late = r["late"]
+    print(f"late rounds (> {late['tolerance_ms']} ms): {late['late_rounds']} of "
+          f"{r['command_rounds']}; because of planner work in the loop: "
+          f"{late['late_because_of_planner_work']}; while the planner process solved: "
+          f"{late['late_while_planner_solving']}; skipped: {late['skipped_rounds']}")  # fmt: skip
+    cpu = r["cpu"]
+    planner_cpu = cpu["planner_process_percent_of_one_core"]
+    print(f"CPU: daemon {cpu['daemon_percent_of_one_core']:.1f} % of one core"
+          f" (car thread excluded); planner process "
+          f"{'n/a' if planner_cpu is None else f'{planner_cpu:.1f} %'}")  # fmt: skip
+    print(
+        f"gate states (rounds): {r['gate_states']}; plans {r['planner']['accepted']}, "
+        f"failures {r['planner']['failures']}, overruns {r['planner']['overruns']}"
+    )
