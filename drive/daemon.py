@@ -243,7 +243,9 @@ class Daemon:
             mono_clock_ns=self._input_clock,
         )
         self.core = DriveCore(cfg, inputs=self.inputs)
-        self._link_config = link_config(cfg) if bus is None else None
+        # the CanLink's settings (reconnect back-off, udp_multicast port): may be replaced
+        # before start()
+        self.link_config: LinkConfig | None = link_config(cfg) if bus is None else None
         self._frame_log_config: FrameLogConfig | None = None
         if cfg.logging.frame_log_path is not None:
             try:
@@ -303,10 +305,10 @@ class Daemon:
             self._inline_planner = _load_factory(self._planner_factory)(dict(self.cfg.planner))
         if self._frame_log_config is not None:
             self.frame_log = FrameLog(self._frame_log_config)
-        if self._bus is None and self._link_config is not None:
+        if self._bus is None and self.link_config is not None:
             sent = [self.frame_log.log_sent] if self.frame_log is not None else []
             self._link = CanLink(
-                self._link_config,
+                self.link_config,
                 [self._on_link_frame],
                 filters=can_filters(self.monitor.frame_ids),
                 sent_listeners=sent,

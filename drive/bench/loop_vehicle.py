@@ -14,6 +14,7 @@ Fault hooks for tests: :attr:`BusVehicle.drop` (message names not sent: a sensor
 
 from __future__ import annotations
 
+import time
 from typing import Any
 
 import can
@@ -95,7 +96,7 @@ class BusVehicle:
             if frame.name in self.corrupt:
                 data[-1] ^= 0x5A  # the checksum byte (byte 7 in the contract's DBC)
             msg = can.Message(
-                arbitration_id=encoded.frame_id, data=bytes(data),
+                timestamp=time.time(), arbitration_id=encoded.frame_id, data=bytes(data),
                 is_extended_id=encoded.is_extended_id,
             )  # fmt: skip
             self.bus.send(msg)

@@ -53,6 +53,11 @@ def add_subparser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser
         default=0,
         help="publish telemetry on tcp/127.0.0.1:PORT (0: a free port; -1: off)",
     )
+    parser.add_argument(
+        "--car", choices=("thread", "process"), default="thread",
+        help="the simulated car in a thread of the daemon's process on a virtual bus (default), "
+        "or in its own process on udp_multicast (no GIL shared with the daemon)",
+    )  # fmt: skip
     parser.add_argument("--out", type=Path, default=Path("bench-out"), help="output folder")
     parser.set_defaults(func=_run)
 
@@ -88,61 +93,138 @@ def _stats_ms(values_ns: Any) -> dict[str, float]:
     }
 
 
-class _Car(threading.Thread):
-    """The simulated car, route planner and GNSS at 1 kHz on the monotonic clock."""
+def _drive_car(
+    vehicle: Any, submit: Any, start_ns: int, halt: Any, on_second: Any = None
+) -> tuple[int, int]:
+    """The car at 1 kHz on the monotonic clock, plus route planner (10 Hz) and GNSS (20 Hz).
 
-    def __init__(self, daemon: Any, vehicle: Any, start_ns: int, stop_after_ns: int) -> None:
+    ``submit(topic, payload, now_ns)`` delivers an input; returns ``(steps, late steps)``.
+    """
+    car = vehicle.vehicle
+    step_ns = 1_000_000
+    k = late = 0
+    while not halt():
+        k += 1
+        due = start_ns + k * step_ns
+        now = time.monotonic_ns()
+        if due > now:
+            time.sleep((due - now) / 1e9)
+        elif now - due > 5 * step_ns:
+            late += 1
+        now = max(time.monotonic_ns(), due)
+        vehicle.step(now)
+        if k % 100 == 0:
+            st = car.state
+            goal = {"stamp_ns": time.time_ns(), "x_m": st.x_m + 40.0, "y_m": 0.0, "theta_rad": 0.0}
+            submit("input/goal", json.dumps(goal).encode(), now)
+        if k % 50 == 0:
+            st = car.state
+            pose = {"stamp_ns": time.time_ns(), "x_m": st.x_m, "y_m": st.y_m,
+                    "theta_rad": st.heading_rad}  # fmt: skip
+            submit("input/pose", json.dumps(pose).encode(), now)
+        if on_second is not None and k % 1000 == 0:
+            on_second()
+    return k, late
+
+
+class _Car(threading.Thread):
+    """The simulated car in a thread of the daemon's process (``virtual`` bus)."""
+
+    def __init__(self, daemon: Any, vehicle: Any, start_ns: int) -> None:
         super().__init__(name="bench-car", daemon=True)
         self.daemon_ = daemon
         self.vehicle = vehicle
         self.start_ns = start_ns
-        self.stop_after_ns = stop_after_ns
         self.cpu_s = 0.0
-        self.planner_cpu_s: float | None = None
         self.late_steps = 0
         self.error: BaseException | None = None
+        self.state: Any = None
         self._halt = threading.Event()
 
     def stop(self) -> None:
         self._halt.set()
 
     def run(self) -> None:
+        cpu0 = time.thread_time()
         try:
-            self._loop()
+            _, self.late_steps = _drive_car(
+                self.vehicle, self.daemon_.submit_input, self.start_ns, self._halt.is_set
+            )
         except BaseException as e:  # reported by the bench, never lost in a thread
             self.error = e
-
-    def _loop(self) -> None:
-        cpu0 = time.thread_time()
-        car = self.vehicle.vehicle
-        step_ns = 1_000_000
-        k = 0
-        planner_cpu0 = _proc_cpu_s(self.daemon_.planner_pid)
-        while not self._halt.is_set():
-            k += 1
-            due = self.start_ns + k * step_ns
-            now = time.monotonic_ns()
-            if due > now:
-                time.sleep((due - now) / 1e9)
-            elif now - due > 5 * step_ns:
-                self.late_steps += 1
-            now = max(time.monotonic_ns(), due)
-            self.vehicle.step(now)
-            if k % 100 == 0:
-                st = car.state
-                wall = time.time_ns()
-                goal = {"stamp_ns": wall, "x_m": st.x_m + 40.0, "y_m": 0.0, "theta_rad": 0.0}
-                self.daemon_.submit_input("input/goal", json.dumps(goal).encode(), now)
-            if k % 50 == 0:
-                st = car.state
-                pose = {"stamp_ns": time.time_ns(), "x_m": st.x_m, "y_m": st.y_m,
-                        "theta_rad": st.heading_rad}  # fmt: skip
-                self.daemon_.submit_input("input/pose", json.dumps(pose).encode(), now)
-            if now - self.start_ns >= self.stop_after_ns and self.planner_cpu_s is None:
-                end = _proc_cpu_s(self.daemon_.planner_pid)
-                if end is not None and planner_cpu0 is not None:
-                    self.planner_cpu_s = end - planner_cpu0
+        self.state = self.vehicle.vehicle.state
         self.cpu_s = time.thread_time() - cpu0
+
+
+def _car_process(channel: str, port: int, seed: int, queues: tuple[Any, Any, Any]) -> None:
+    """The simulated car in a process of its own (``udp_multicast`` bus); inputs via a queue."""
+    import can
+
+    inputs, halt, result = queues
+
+    from drive.bench.loop_vehicle import BusVehicle
+    from drive.sim.vehicle import DriverScript, SimulatedVehicle
+
+    bus = can.Bus(interface="udp_multicast", channel=channel, port=port)
+    try:
+        start_ns = time.monotonic_ns()  # CLOCK_MONOTONIC is the same in every process
+        car = SimulatedVehicle(
+            seed=seed, y_m=0.5, driver=DriverScript.engage_at(ENGAGE_S), start_ns=start_ns
+        )
+        vehicle = BusVehicle(bus, car)
+        _, late = _drive_car(vehicle, lambda t, p, n: inputs.put((t, p, n)), start_ns, halt.is_set)
+        st = car.state
+        result.put({"x_m": st.x_m, "y_m": st.y_m, "speed_mps": st.speed_mps, "late": late})
+    finally:
+        inputs.put(None)
+        bus.shutdown()
+
+
+class _CarProcess:
+    """The car in a spawned process, its inputs fed to the daemon by a thread (CPU measured)."""
+
+    def __init__(self, daemon: Any, channel: str, port: int, seed: int) -> None:
+        import multiprocessing as mp
+
+        ctx = mp.get_context("spawn")
+        self.daemon_ = daemon
+        self._inputs = ctx.Queue()
+        self._halt = ctx.Event()
+        self._result = ctx.Queue()
+        self._proc = ctx.Process(
+            target=_car_process, name="bench-car",
+            args=(channel, port, seed, (self._inputs, self._halt, self._result)),
+        )  # fmt: skip
+        self._feeder = threading.Thread(target=self._feed, name="bench-inputs", daemon=True)
+        self.cpu_s = 0.0
+        self.late_steps = 0
+        self.error: BaseException | None = None
+        self.state: Any = None
+
+    def _feed(self) -> None:
+        cpu0 = time.thread_time()
+        while (item := self._inputs.get()) is not None:
+            self.daemon_.submit_input(*item)
+        self.cpu_s = time.thread_time() - cpu0
+
+    def start(self) -> None:
+        self._proc.start()
+        self._feeder.start()
+
+    def stop(self) -> None:
+        self._halt.set()
+
+    def join(self, timeout_s: float) -> None:
+        try:
+            got = self._result.get(timeout=timeout_s)
+        except Exception as e:  # queue.Empty: the car process died
+            self.error = RuntimeError(f"no result from the car process: {e}")
+            got = None
+        self._proc.join(timeout_s)
+        self._feeder.join(timeout_s)
+        if got is not None:
+            self.late_steps = got["late"]
+            self.state = got
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -156,50 +238,79 @@ def _run(args: argparse.Namespace) -> int:
         raise ValueError("--duration: must be > 0")
     if args.horizon < 1:
         raise ValueError("--horizon: must be >= 1")
-    channel = f"amdrive-bench-loop-{os.getpid()}"
+    in_process = args.car == "thread"
+    channel = f"amdrive-bench-loop-{os.getpid()}" if in_process else "239.74.163.7"
+    udp_port = _free_port()
     probe = SimulatedVehicle(seed=args.seed)  # the car's calibration (same seed, same biases)
     zenoh: dict[str, Any] = {"enabled": False, "external_pose": True}
     if args.zenoh_port >= 0:
         port = args.zenoh_port or _free_port()
         zenoh = {"enabled": True, "external_pose": True, "listen": [f"tcp/127.0.0.1:{port}"]}
+    bus = {"interface": "virtual" if in_process else "udp_multicast", "channel": channel}
     cfg = bench_config(
-        probe,
-        bus={"interface": "virtual", "channel": channel},
-        zenoh=zenoh,
-        planner={"horizon_steps": args.horizon, "dt_s": 0.1},
+        probe, bus=bus, zenoh=zenoh, planner={"horizon_steps": args.horizon, "dt_s": 0.1}
     )
     daemon = Daemon(cfg, planner_mode="process", record_ticks=True)
-    car_bus = can.Bus(interface="virtual", channel=channel)
+    if not in_process and daemon.link_config is not None:
+        # the daemon's CanLink opens udp_multicast on its BusConfig port
+        daemon.link_config = daemon.link_config.model_copy(update={"udp_port": udp_port})
+    car_bus = can.Bus(interface="virtual", channel=channel) if in_process else None
     load_before = os.getloadavg()
+    runner: _Car | _CarProcess
+    planner_cpu: list[float] = []
     try:
         daemon.start()
-        # the car's clock starts now (the planner process took its time to start)
-        start_ns = time.monotonic_ns()
-        car = SimulatedVehicle(
-            seed=args.seed, y_m=0.5, driver=DriverScript.engage_at(ENGAGE_S), start_ns=start_ns
-        )
-        vehicle = BusVehicle(car_bus, car)
-        runner = _Car(daemon, vehicle, start_ns, int((args.duration - 0.2) * 1e9))
+        if in_process and car_bus is not None:
+            # the car's clock starts now (the planner process took its time to start)
+            start_ns = time.monotonic_ns()
+            car = SimulatedVehicle(
+                seed=args.seed, y_m=0.5, driver=DriverScript.engage_at(ENGAGE_S),
+                start_ns=start_ns,
+            )  # fmt: skip
+            runner = _Car(daemon, BusVehicle(car_bus, car), start_ns)
+        else:
+            runner = _CarProcess(daemon, channel, udp_port, args.seed)
         runner.start()
         cpu0, wall0 = time.process_time(), time.monotonic()
-        daemon.run(duration_s=args.duration)
+        planner0 = _proc_cpu_s(daemon.planner_pid)
+
+        def stop() -> None:
+            # the planner process's CPU is read while it still runs
+            planner_cpu.append(_proc_cpu_s(daemon.planner_pid) or 0.0)
+            daemon.request_stop()
+
+        stopper = threading.Timer(args.duration, stop)
+        stopper.start()
+        daemon.run()
         wall_s = time.monotonic() - wall0
         runner.stop()
-        runner.join(5.0)
+        runner.join(10.0)
         cpu_s = time.process_time() - cpu0
     finally:
         daemon.close()
-        car_bus.shutdown()
+        if car_bus is not None:
+            car_bus.shutdown()
+    planner_cpu_s = None
+    if planner0 is not None and planner_cpu and planner_cpu[0]:
+        planner_cpu_s = planner_cpu[0] - planner0
     if runner.error is not None:
         raise RuntimeError(f"the simulated car failed: {runner.error}") from runner.error
     load_after = os.getloadavg()
-    result = _summarise(daemon, runner, car, cpu_s=cpu_s, wall_s=wall_s, late_ns=LATE_TOLERANCE_NS)
+    result = _summarise(
+        daemon,
+        runner,
+        cpu_s=cpu_s,
+        wall_s=wall_s,
+        late_ns=LATE_TOLERANCE_NS,
+        planner_cpu_s=planner_cpu_s,
+    )
     result.update(
         {
             "config": {"duration_s": args.duration, "horizon_steps": args.horizon,
                        "plan_rate_hz": cfg.control.plan_rate_hz,
                        "command_rate_hz": cfg.control.command_rate_hz,
-                       "zenoh": bool(zenoh["enabled"]), "seed": args.seed},
+                       "zenoh": bool(zenoh["enabled"]), "seed": args.seed,
+                       "car": args.car, "bus": bus["interface"]},
             "machine": {"platform": platform.platform(), "python": platform.python_version(),
                         "cpus": os.cpu_count(), "loadavg_before": load_before,
                         "loadavg_after": load_after},
@@ -214,7 +325,13 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def _summarise(
-    daemon: Any, runner: _Car, car: Any, *, cpu_s: float, wall_s: float, late_ns: int
+    daemon: Any,
+    runner: _Car | _CarProcess,
+    *,
+    cpu_s: float,
+    wall_s: float,
+    late_ns: int,
+    planner_cpu_s: float | None,
 ) -> dict[str, Any]:
     ticks = daemon.ticks
     sent = np.array([t.sent_ns for t in ticks], dtype=np.int64)
@@ -264,7 +381,7 @@ def _summarise(
             "daemon_cpu_s": daemon_cpu_s,
             "car_thread_cpu_s": runner.cpu_s,
             "planner_process_percent_of_one_core": (
-                None if runner.planner_cpu_s is None else 100.0 * runner.planner_cpu_s / wall_s
+                None if planner_cpu_s is None else 100.0 * planner_cpu_s / wall_s
             ),
             "wall_s": wall_s,
         },
@@ -277,9 +394,9 @@ def _summarise(
         },
         "gate_states": states,
         "drive": {
-            "x_m": car.state.x_m,
-            "y_m": car.state.y_m,
-            "speed_mps": car.state.speed_mps,
+            "x_m": _get(runner.state, "x_m"),
+            "y_m": _get(runner.state, "y_m"),
+            "speed_mps": _get(runner.state, "speed_mps"),
             "car_late_steps": runner.late_steps,
         },
         "counters": {
@@ -290,6 +407,13 @@ def _summarise(
             "zenoh_unavailable": c.zenoh_unavailable,
         },
     }
+
+
+def _get(state: Any, name: str) -> float | None:
+    if state is None:
+        return None
+    value = state[name] if isinstance(state, dict) else getattr(state, name)
+    return float(value)
 
 
 def _print(r: dict[str, Any]) -> None:
