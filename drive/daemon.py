@@ -37,14 +37,12 @@ through :meth:`Daemon.submit_input` -- the same validation and store either way.
 from __future__ import annotations
 
 import collections
-import importlib
 import logging
 import math
 import signal
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
 from types import FrameType
 from typing import Any, Literal
 
@@ -60,6 +58,15 @@ from drive.bus import BusConfig as LinkConfig
 from drive.bus import CanLink, can_filters, frame_message
 from drive.config import DriveConfig
 from drive.core import INPUT_GROUPS, DriveCore, TickOutput
+from drive.daemon_support import (
+    DaemonCounters,
+    ThreadClock,
+    TickRecord,
+    link_config,
+    load_factory,
+    neutral_values,
+    shutdown_event,
+)
 from drive.errors import ConfigError, DriveError, TelemetryError
 from drive.framelog import FrameLog, FrameLogConfig
 from drive.messages import CanMessageStatsMsg, CanStatsMsg
@@ -84,88 +91,6 @@ LATE_TOLERANCE_NS = 2_000_000
 MAX_FRAMES_PER_STEP = 2000
 _CAN_STATS_PERIOD_NS = 1_000_000_000
 _SENSOR_GROUPS = frozenset({"wheel_speeds", "imu", "steering"})
-
-
-@dataclass(slots=True)
-class DaemonCounters:
-    """Counts since start (the core, monitor, gate and planner runner count their own too)."""
-
-    steps: int = 0
-    rx_frames: int = 0
-    rx_to_core: int = 0
-    rx_rejected: int = 0  # bad checksum/counter/length/ID: counted by reason in the monitor
-    rx_not_valid: int = 0  # good frame of a message not (yet) valid: not given to the core
-    command_ticks: int = 0
-    late_ticks: int = 0
-    skipped_ticks: int = 0
-    tx_frames: int = 0
-    tx_failed: int = 0
-    encode_errors: int = 0
-    plan_requests: int = 0
-    plans_accepted: int = 0
-    planner_failures: int = 0
-    planner_overruns: int = 0
-    planner_deaths: int = 0
-    no_request: int = 0
-    zenoh_unavailable: int = 0
-    inputs_accepted: int = 0
-    inputs_rejected: int = 0
-    timeouts: dict[str, int] = field(default_factory=dict)
-
-
-@dataclass(frozen=True, slots=True)
-class TickRecord:
-    """One command tick, for the loop benchmark (kept only with ``record_ticks``)."""
-
-    due_ns: int
-    sent_ns: int  # monotonic, after the last command frame went out
-    sensor_rx_ns: int | None  # monotonic reception of the newest sensor frame before the tick
-    sensor_bus_ts_s: float | None  # its bus timestamp (wall, set by the sender's bus)
-    sent_wall_s: float
-    planner_ns: int  # planner work (poll, hand-over, submit or inline solve) of the step before
-    prev_step_end_ns: int | None  # when that step ended (after its due time: it delayed this one)
-    planner_busy: bool  # the planner process was solving at send time
-    state: str
-
-
-class _ThreadClock:
-    """The input store's monotonic clock: the stamp given to submit_input, else the clock."""
-
-    def __init__(self, clock_ns: Callable[[], int]) -> None:
-        self._clock = clock_ns
-        self._local = threading.local()
-
-    def set(self, now_ns: int | None) -> None:
-        self._local.now = now_ns
-
-    def __call__(self) -> int:
-        now = getattr(self._local, "now", None)
-        return self._clock() if now is None else int(now)
-
-
-def link_config(cfg: DriveConfig) -> LinkConfig:
-    """The CanLink settings for ``[bus]`` (:class:`ConfigError` naming ``bus.<field>``)."""
-    try:
-        return LinkConfig(
-            interface=cfg.bus.interface,
-            channel=cfg.bus.channel,
-            bitrate=cfg.bus.bitrate,
-        )
-    except ValidationError as e:
-        first = e.errors()[0]
-        loc = ".".join(str(p) for p in first["loc"])
-        raise ConfigError(f"bus.{loc}: {first['msg']}") from e
-
-
-def _load_factory(factory: str) -> Callable[[Any], Any]:
-    module_name, _, attr = factory.partition(":")
-    if not module_name or not attr:
-        raise ConfigError(f"planner factory must be 'module:callable', got {factory!r}")
-    try:
-        made: Callable[[Any], Any] = getattr(importlib.import_module(module_name), attr)
-    except (ImportError, AttributeError) as e:
-        raise ConfigError(f"planner factory {factory!r}: {e}") from e
-    return made
 
 
 class Daemon:
@@ -236,7 +161,7 @@ class Daemon:
                 except CanDbcError:
                     continue  # not mapped on this car
             self._groups[spec.name] = [(g, tuple(q)) for g, q in by_group.items()]
-        self._input_clock = _ThreadClock(clock_ns)
+        self._input_clock = ThreadClock(clock_ns)
         self.inputs = InputStore(
             max_age_s=cfg.zenoh.input_max_age_s,
             wall_clock_ns=wall_clock_ns,
@@ -302,7 +227,7 @@ class Daemon:
             self._runner = PlannerRunner(self._planner_factory, dict(self.cfg.planner))
             self._runner.start()
         else:
-            self._inline_planner = _load_factory(self._planner_factory)(dict(self.cfg.planner))
+            self._inline_planner = load_factory(self._planner_factory)(dict(self.cfg.planner))
         if self._frame_log_config is not None:
             self.frame_log = FrameLog(self._frame_log_config)
         if self._bus is None and self.link_config is not None:
@@ -557,29 +482,7 @@ class Daemon:
             self.counters.tx_failed += 1
 
     def _neutral_values(self) -> dict[str, float | int | bool]:
-        steer = 0.0
-        rate = self.core.gate.steer_rate_limit_radps(0.0)
-        out = self._last_out
-        if out is not None:
-            measured = out.state.steer_wheel_angle_rad
-            steer = measured if math.isfinite(measured) else out.commands.steer_wheel_angle_cmd_rad
-            limit = self.cfg.safety.max_steer_wheel_angle_rad
-            steer = min(max(steer, -limit), limit)
-            rate = out.commands.steer_wheel_rate_limit_radps
-        return {
-            "throttle_pct": 0.0,
-            "throttle_enable": False,
-            "brake_pct": 0.0,
-            "brake_enable": False,
-            "steer_wheel_angle_cmd_rad": steer,
-            "steer_wheel_rate_limit_radps": rate,
-            "steer_enable": False,
-            "enable_request": False,
-            "system_state": SYSTEM_STATES["DISENGAGED"],
-            "speed_setpoint_mps": 0.0,
-            "accel_setpoint_mps2": 0.0,
-            "yaw_rate_setpoint_radps": 0.0,
-        }
+        return neutral_values(self.cfg, self.core.gate, self._last_out)
 
     def send_neutral(self) -> None:
         """Send one round of neutral command frames (every enable off, DISENGAGED)."""
@@ -793,7 +696,7 @@ class Daemon:
         self._publish(
             "safety/event",
             safety_event_msg(
-                _shutdown_event(self._clock(), state), mono_to_wall_ns=self._wall() - self._clock()
+                shutdown_event(self._clock(), state), mono_to_wall_ns=self._wall() - self._clock()
             ),
         )
         for k in range(NEUTRAL_ROUNDS):
@@ -801,9 +704,3 @@ class Daemon:
                 time.sleep(self._cmd_period_ns / 1e9)
             self._receive(self._clock())
             self.send_neutral()
-
-
-def _shutdown_event(now_ns: int, state: str) -> Any:
-    from drive.safety import SafetyEvent
-
-    return SafetyEvent(now_ns, "transition", state, "DISENGAGED", "shutdown")

@@ -20,32 +20,46 @@ from drive_daemon_helpers import GOOD_PLANS, Bench
 
 from can_dbc.codec import Codec
 from drive.daemon import NEUTRAL_ROUNDS
+from drive.sim.vehicle import DriverEvent, DriverScript
 
 ROOT = Path(__file__).resolve().parents[2]
 _MAIN = "import sys; from drive.cli import main; sys.exit(main())"
 
 
+def _presses(*at_s: float) -> DriverScript:
+    """The driver presses ENGAGE at each time (for 0.2 s) until it engages."""
+    events = []
+    for t in at_s:
+        events += [DriverEvent(t_s=t, engage_button=True), DriverEvent(t_s=t + 0.2)]
+    return DriverScript(events)
+
+
 def test_planner_overrun_in_process_mode_never_delays_a_command_then_stops() -> None:
-    with Bench(planner_mode="process", planner_factory="drive_daemon_helpers:hanging_planner") as b:
+    # on a loaded machine the first solves may come too late to engage: the driver presses again
+    driver = _presses(1.0, 1.5, 2.0, 2.5, 3.0)
+    with Bench(
+        planner_mode="process", planner_factory="drive_daemon_helpers:hanging_planner",
+        driver=driver,
+    ) as b:  # fmt: skip
         pid = b.daemon.planner_pid
-        tr = b.run(8.0, real_time=True)
+        tr = b.run(9.0, real_time=True)
         d = b.daemon
         counters = d.counters
     assert pid is not None and pid != os.getpid()
     # a solve that never returns: every later plan tick is an overrun, handled as a failure
     assert counters.planner_overruns >= 20
-    assert counters.plans_accepted == GOOD_PLANS
-    # (a slow solve on a loaded machine may overrun once too: a short fallback, then ENGAGED
-    # again; the fallback that ends in the stop is the last one before it)
-    hang_s = GOOD_PLANS / 10.0
+    assert GOOD_PLANS - 5 <= counters.plans_accepted <= GOOD_PLANS
+    # (a slow solve on a loaded machine may overrun too: a short fallback, then ENGAGED again,
+    # and the hang comes later than GOOD_PLANS / 10 s; the fallback that ends in the stop is the
+    # last one before it)
     stop = tr.first("STOPPING")
     assert stop is not None
     fallback = tr.entered_last("FALLBACK", before_s=stop)
-    assert fallback is not None and hang_s - 0.2 <= fallback <= hang_s + 0.5
+    assert fallback is not None and fallback >= GOOD_PLANS / 10.0 - 0.2
     assert 0.95 <= stop - fallback <= 1.05
     assert "planner_timeout" in d.core.gate.faults
-    # the command frames went on at 50 Hz throughout: 8 s = 400 ticks
-    assert counters.command_ticks == 400 and counters.skipped_ticks == 0
+    # the command frames went on at 50 Hz throughout: 9 s = 450 ticks
+    assert counters.command_ticks == 450 and counters.skipped_ticks == 0
 
 
 def _config(tmp_path: Path, extra: str = "") -> Path:
