@@ -58,23 +58,22 @@ from drive.bus import BusConfig as LinkConfig
 from drive.bus import CanLink, can_filters, frame_message
 from drive.config import DriveConfig
 from drive.core import INPUT_GROUPS, DriveCore, TickOutput
+from drive.daemon_planning import PlanningDriver
 from drive.daemon_support import (
     DaemonCounters,
     ThreadClock,
     TickRecord,
     link_config,
-    load_factory,
     neutral_values,
     shutdown_event,
 )
-from drive.errors import ConfigError, DriveError, TelemetryError
+from drive.errors import ConfigError, TelemetryError
 from drive.framelog import FrameLog, FrameLogConfig
 from drive.messages import CanMessageStatsMsg, CanStatsMsg
 from drive.planner_adapter import planner_config
-from drive.planner_runner import PlannerProcessError, PlannerRunner
 from drive.realtime import RateKeeper
 from drive.telemetry import NullPublisher, TelemetryPublisher
-from drive.telemetry_builders import plan_msg, safety_event_msg, solver_msg
+from drive.telemetry_builders import safety_event_msg
 from drive.zenoh_inputs import InputStore
 
 log = logging.getLogger(__name__)
@@ -140,7 +139,6 @@ class Daemon:
         self.cfg = cfg
         self.planner_mode: PlannerMode = planner_mode
         self.planner_config = planner_config(cfg.planner)
-        self._planner_factory = planner_factory
         self._clock = clock_ns
         self._wall = wall_clock_ns
         try:
@@ -183,7 +181,6 @@ class Daemon:
                 raise ConfigError(f"logging.frame_log_path: {msg}") from e
         self.counters = DaemonCounters()
         self.ticks: list[TickRecord] = []
-        self.solve_times_s: list[float] = []  # with record_ticks: every solve's own time
         self._record = record_ticks
         self._bus = bus
         self._link: CanLink | None = None
@@ -193,9 +190,11 @@ class Daemon:
         self._own_publisher = publisher is None
         self._session: Any = None
         self._zenoh_inputs: Any = None
-        self._runner: PlannerRunner | None = None
-        self._inline_planner: Any = None
-        self._restart: threading.Thread | None = None
+        self.planning = PlanningDriver(
+            self.core, self.counters, mode=planner_mode, factory=planner_factory,
+            section=dict(cfg.planner), publish=self._publish, warn=self._warn,
+            wall_clock_ns=wall_clock_ns, record=record_ticks,
+        )  # fmt: skip
         self._started = False
         self._closed = False
         self._stop = threading.Event()
@@ -223,11 +222,7 @@ class Daemon:
         """
         if self._started:
             return
-        if self.planner_mode == "process":
-            self._runner = PlannerRunner(self._planner_factory, dict(self.cfg.planner))
-            self._runner.start()
-        else:
-            self._inline_planner = load_factory(self._planner_factory)(dict(self.cfg.planner))
+        self.planning.start()
         if self._frame_log_config is not None:
             self.frame_log = FrameLog(self._frame_log_config)
         if self._bus is None and self.link_config is not None:
@@ -279,10 +274,7 @@ class Daemon:
         if self._closed:
             return
         self._closed = True
-        if self._runner is not None:
-            self._runner.close()
-        if self._restart is not None:
-            self._restart.join(5.0)
+        self.planning.close()
         if self._link is not None:
             self._link.stop()
         if self.publisher is not None and self._own_publisher:
@@ -311,7 +303,12 @@ class Daemon:
     @property
     def planner_pid(self) -> int | None:
         """Process id of the planner process (``"process"`` mode)."""
-        return None if self._runner is None else self._runner.pid
+        return self.planning.pid
+
+    @property
+    def solve_times_s(self) -> list[float]:
+        """Every solve's own time (kept with ``record_ticks``)."""
+        return self.planning.solve_times_s
 
     # ------------------------------------------------------------------ inputs
     def submit_input(self, topic: str, payload: bytes, now_ns: int) -> bool:
@@ -354,10 +351,10 @@ class Daemon:
         if now_ns >= self._next_cmd_ns:
             self._command_tick(now_ns)
         t0 = time.perf_counter_ns()
-        self._poll_planner(now_ns)
+        self.planning.poll(now_ns)
         if self._next_plan_ns is not None and now_ns >= self._next_plan_ns:
             self._next_plan_ns = self._advance(self._next_plan_ns, self._plan_period_ns, now_ns)
-            self._plan(now_ns)
+            self.planning.plan(now_ns)
         self._prev_planner_ns = time.perf_counter_ns() - t0
         self._prev_step_end_ns = self._clock()
         if self._next_stats_ns is not None and now_ns >= self._next_stats_ns:
@@ -434,7 +431,7 @@ class Daemon:
                     sent_wall_s=time.time(),
                     planner_ns=self._prev_planner_ns,
                     prev_step_end_ns=self._prev_step_end_ns,
-                    planner_busy=self._runner is not None and self._runner.busy,
+                    planner_busy=self.planning.busy,
                     state=out.commands.system_state,
                 )
             )
@@ -497,106 +494,6 @@ class Daemon:
             self._was_valid[name] = valid
 
     # ------------------------------------------------------------------ plan
-    def _poll_planner(self, now_ns: int) -> None:
-        runner = self._runner
-        if runner is None:
-            if self._restart is not None and not self._restart.is_alive():
-                self._restart = None
-            return
-        try:
-            result = runner.poll(0.0)
-        except PlannerProcessError as e:
-            self._planner_died(str(e))
-            return
-        if result is None:
-            return
-        first_line = result.error.splitlines()[0] if result.error else ""
-        self._on_result(result.plan, first_line, result.stamp_ns, now_ns)
-
-    def _on_result(self, plan: Any, error: str, stamp_ns: int, now_ns: int) -> None:
-        if error or plan is None:
-            self.counters.planner_failures += 1
-            self.core.on_planner_failure(f"planner raised: {error}")
-            self._warn("planner", "planner raised: %s", error)
-            return
-        wall = self._wall()
-        if self._record:
-            self.solve_times_s.append(float(getattr(plan, "solve_time_s", math.nan)))
-        if not bool(getattr(plan, "ok", False)):
-            self.counters.planner_failures += 1
-            status = getattr(plan, "status", "?")
-            self.core.on_planner_failure(f"planner status {status}")
-            self._warn("planner", "planner returned %s: %s", status, getattr(plan, "message", ""))
-        elif self.core.on_plan(plan, stamp_ns):
-            self.counters.plans_accepted += 1
-            self._publish(
-                "plan", plan_msg(plan, plan_stamp_mono_ns=stamp_ns, mono_to_wall_ns=wall - now_ns)
-            )
-        else:
-            self.counters.planner_failures += 1
-        try:
-            self._publish(
-                "solver",
-                solver_msg(plan, overruns=self.counters.planner_overruns,
-                           failures=self.counters.planner_failures, wall_ns=wall),
-            )  # fmt: skip
-        except (AttributeError, TypeError, ValueError) as e:  # a foreign plan type
-            self._warn("telemetry", "solver telemetry: %s", e)
-
-    def _plan(self, now_ns: int) -> None:
-        request, reason = self.core.planning_request(now_ns)
-        if request is None:
-            self.counters.no_request += 1
-            self.core.on_planner_failure(f"nothing to plan from: {reason}")
-            return
-        self.counters.plan_requests += 1
-        if self._inline_planner is not None:
-            try:
-                plan = self._inline_planner.plan(request)
-            except Exception as e:  # the planner's failure is a fallback, never a crash
-                self._on_result(None, f"{type(e).__name__}: {e}", request.stamp_ns, now_ns)
-                return
-            self._on_result(plan, "", request.stamp_ns, now_ns)
-            return
-        runner = self._runner
-        if runner is None:
-            self.counters.planner_failures += 1
-            self.core.on_planner_failure("planner process restarting")
-            return
-        try:
-            sent = runner.submit(request, request.stamp_ns)
-        except PlannerProcessError as e:
-            self._planner_died(str(e))
-            return
-        if not sent:
-            self.counters.planner_overruns += 1
-            self.core.on_planner_failure("planner overrun: previous solve still running")
-            self._warn("overrun", "planner overrun: the previous solve is still running")
-
-    def _planner_died(self, detail: str) -> None:
-        self.counters.planner_deaths += 1
-        self.counters.planner_failures += 1
-        self.core.on_planner_failure(f"planner process died: {detail}")
-        log.error("planner process died (%s); restarting it in the background", detail)
-        old, self._runner = self._runner, None
-        if old is not None:
-            old.close(timeout_s=0.0)
-
-        def restart() -> None:
-            runner = PlannerRunner(self._planner_factory, dict(self.cfg.planner))
-            try:
-                runner.start()
-            except DriveError as e:
-                log.error("planner restart failed: %s", e)
-                return
-            if self._closed:
-                runner.close()
-            else:
-                self._runner = runner
-
-        self._restart = threading.Thread(target=restart, name="planner-restart", daemon=True)
-        self._restart.start()
-
     # ------------------------------------------------------------------ telemetry
     def _publish(self, topic: str, message: Any) -> None:
         if self.publisher is not None:
