@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import json
+import os
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
@@ -196,3 +197,10 @@ def infeasible_planner(section: dict[str, Any]) -> _FailingAfter:
 def hanging_planner(section: dict[str, Any]) -> _FailingAfter:
     """Solves :data:`GOOD_PLANS` requests, then never returns (every later request overruns)."""
     return _FailingAfter(section, lambda: time.sleep(3600.0))
+
+
+def dying_planner(section: dict[str, Any]) -> _FailingAfter:
+    """Solves :data:`GOOD_PLANS` / 2 requests, then its process exits (each instance anew)."""
+    planner = _FailingAfter(section, lambda: os._exit(3))
+    planner.calls = GOOD_PLANS // 2
+    return planner

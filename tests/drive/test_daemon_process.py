@@ -62,6 +62,28 @@ def test_planner_overrun_in_process_mode_never_delays_a_command_then_stops() -> 
     assert counters.command_ticks == 450 and counters.skipped_ticks == 0
 
 
+def test_a_dead_planner_process_is_restarted_while_the_loop_goes_on() -> None:
+    with Bench(
+        planner_mode="process", planner_factory="drive_daemon_helpers:dying_planner",
+        driver=_presses(1.0, 1.5, 2.0),
+    ) as b:  # fmt: skip
+        pids: set[int] = set()
+
+        def note_pid(bench: Bench) -> None:
+            pid = bench.daemon.planner_pid
+            if pid is not None:
+                pids.add(pid)
+
+        tr = b.run(8.0, each_ms=note_pid, real_time=True)
+        counters = b.daemon.counters
+    assert counters.planner_deaths >= 1
+    assert len(pids) >= 2  # a new process after the death
+    # the restarted planner planned again (each instance solves GOOD_PLANS / 2 before dying)
+    assert counters.plans_accepted > GOOD_PLANS // 2
+    assert counters.command_ticks == 400 and counters.skipped_ticks == 0
+    assert "FALLBACK" in tr.gate
+
+
 def _config(tmp_path: Path, extra: str = "") -> Path:
     cfg = tmp_path / "bench.toml"
     cfg.write_text(
