@@ -2,23 +2,23 @@
 
 One :meth:`Daemon.step` at ``now_ns`` (monotonic) does, in this order:
 
-1. **receive** -- drains the frames received since the last step without blocking (from the
-   bus given to the constructor with ``recv(timeout=0)``, or from the queue the
-   :class:`drive.bus.CanLink` receive thread fills, each frame stamped on arrival), logs every
-   one, and passes it through the :class:`can_dbc.monitor.ReceptionMonitor`: only a good frame
-   (checksum, counter) of a *valid* message (on time, good streak) reaches the core, as SI
-   quantities of the mapping layer grouped by watchdog input;
-2. **plan result** -- takes a finished solve (``"process"`` mode: a non-blocking poll of the
-   :class:`drive.planner_runner.PlannerRunner`): a solved plan goes to the core stamped with
-   the state time it was planned from (the core's sampler compensates its age at every use);
-   an exception, a failure status (``max_iterations``, ``infeasible``, ``error``) or an overrun
-   goes to the core as a planner failure (fallback on the previous plan, then a stop);
-3. **command tick** when due (``control.command_rate_hz`` on an absolute grid): the core's
+1. **receive** -- takes the frames received since the last step without blocking: from the bus
+   given to the constructor (``recv(timeout=0)``, each frame stamped with ``now_ns``), or from
+   the :class:`drive.bus.CanLink` receive thread, which stamps each frame on arrival, logs it
+   and checks it there (off the command path). Every frame is logged and passed through the
+   :class:`can_dbc.monitor.ReceptionMonitor`: only a good frame (checksum, counter) of a
+   *valid* message (on time, good streak) reaches the core, as SI quantities of the mapping
+   layer grouped by watchdog input;
+2. **command tick** when due (``control.command_rate_hz`` on an absolute grid): the core's
    tick, the command quantities encoded by the mapping/codec (counters and checksums filled by
    the packer) and sent; then the tick's telemetry and safety events are queued;
-4. **planning** when due (``control.plan_rate_hz``): the core's planning request goes to the
-   planner process (never waited for: a solve can never delay a command frame), or in
-   ``"inline"`` mode is solved right here (for lock-step benches on a simulated clock).
+3. **planning**, after the frames of the step went out (so it can never delay them): a
+   finished solve is taken (``"process"`` mode: a non-blocking poll of the planner process)
+   and, at ``control.plan_rate_hz``, the core's planning request is submitted, or in
+   ``"inline"`` mode solved right here (lock-step benches on a simulated clock). See
+   :mod:`drive.daemon_planning`: a solved plan goes to the core stamped with the state time it
+   was planned from (its age is compensated at every use); an exception, a failure status or
+   an overrun goes to the core as a planner failure (fallback, then a stop).
 
 :meth:`Daemon.run` is the real-time loop: a :class:`drive.realtime.RateKeeper` at the command
 rate on the monotonic clock, ``sd_notify`` ``READY=1``/``WATCHDOG=1``/``STOPPING=1``, and on
@@ -79,6 +79,7 @@ from drive.zenoh_inputs import InputStore
 log = logging.getLogger(__name__)
 
 PlannerMode = Literal["process", "inline"]
+_Groups = tuple[list[tuple[str, dict[str, float]]], int, float]
 
 #: The AM-MPC on the validated ``[planner]`` section.
 DEFAULT_PLANNER_FACTORY = "drive.planner_adapter:make_planner"
@@ -184,7 +185,8 @@ class Daemon:
         self._record = record_ticks
         self._bus = bus
         self._link: CanLink | None = None
-        self._rx_queue: collections.deque[tuple[can.Message, int]] = collections.deque()
+        # decoded frames from the CanLink receive thread: (groups, stamp, bus timestamp)
+        self._rx_queue: collections.deque[_Groups] = collections.deque()
         self.frame_log: FrameLog | None = None
         self.publisher: TelemetryPublisher | NullPublisher | None = publisher
         self._own_publisher = publisher is None
@@ -330,8 +332,12 @@ class Daemon:
 
     # ------------------------------------------------------------------ the step
     def _on_link_frame(self, msg: can.Message) -> None:
-        # the CanLink receive thread: stamp on arrival, hand over to the loop
-        self._rx_queue.append((msg, self._clock()))
+        # the CanLink receive thread: stamp on arrival, log, check and decode here (the monitor
+        # is fed from one thread, this one), hand the quantities over to the loop
+        stamp = self._clock()
+        groups = self._decode(msg, stamp)
+        if groups:
+            self._rx_queue.append((groups, stamp, msg.timestamp))
 
     def step(self, now_ns: int) -> None:
         """Receive, send the command frames when due, then take a plan and plan when due.
@@ -381,31 +387,41 @@ class Daemon:
                     return
                 if msg is None:
                     return
-                stamp = now_ns
+                groups = self._decode(msg, now_ns)
+                if groups:
+                    self._feed(groups, now_ns, msg.timestamp)
             else:
                 if not self._rx_queue:
                     return
-                msg, stamp = self._rx_queue.popleft()
-            self._take_frame(msg, stamp)
+                self._feed(*self._rx_queue.popleft())
 
-    def _take_frame(self, msg: can.Message, stamp_ns: int) -> None:
+    def _decode(self, msg: can.Message, stamp_ns: int) -> list[tuple[str, dict[str, float]]] | None:
+        """Log a received frame; its quantities by watchdog group if it is good and valid."""
         self.counters.rx_frames += 1
         if self.frame_log is not None:
             self.frame_log.on_message_received(msg)
         decoded = self.monitor.update(msg, stamp_ns)
         if decoded is None:
             self.counters.rx_rejected += 1
-            return
+            return None
         name = decoded.message
         if not self.monitor.valid(name, stamp_ns):
             self.counters.rx_not_valid += 1
-            return
+            return None
         quantities = self.mapping.inputs_from(decoded)
-        for group, names in self._groups.get(name, ()):
-            self.core.on_frame(group, {q: float(quantities[q]) for q in names}, stamp_ns)
+        return [
+            (group, {q: float(quantities[q]) for q in names})
+            for group, names in self._groups.get(name, ())
+        ]
+
+    def _feed(
+        self, groups: list[tuple[str, dict[str, float]]], stamp_ns: int, bus_ts: float
+    ) -> None:
+        for group, values in groups:
+            self.core.on_frame(group, values, stamp_ns)
             if group in _SENSOR_GROUPS:
                 self._sensor_rx_ns = stamp_ns
-                self._sensor_bus_ts = msg.timestamp
+                self._sensor_bus_ts = bus_ts
         self.counters.rx_to_core += 1
 
     # ------------------------------------------------------------------ act

@@ -16,11 +16,15 @@ reports it as an error result, which is a failure as well.
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Mapping
 from typing import Any, Literal
 
 import planner
 from drive.config import validate_section
+from drive.realtime import leave_realtime
+
+log = logging.getLogger(__name__)
 
 
 class MpcAdapter:
@@ -51,7 +55,13 @@ def planner_config(section: Mapping[str, Any], *, source: str = "config") -> pla
 
 
 def make_planner(section: Mapping[str, Any]) -> MpcAdapter:
-    """The factory PlannerRunner calls: ``"drive.planner_adapter:make_planner"``."""
+    """The factory PlannerRunner calls: ``"drive.planner_adapter:make_planner"``.
+
+    Called in the planner process: it first leaves a real-time scheduling policy inherited from
+    the daemon (``CPUSchedulingPolicy=fifo``), so a solve never competes with the control loop.
+    """
+    if leave_realtime():
+        log.info("planner process: real-time policy dropped to SCHED_OTHER")
     return MpcAdapter(planner_config(section))
 
 

@@ -8,6 +8,7 @@ are injected, so tests run on a simulated clock.
 
 from __future__ import annotations
 
+import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -78,3 +79,31 @@ class RateKeeper:
             self._next_ns += missed * self.period_ns
             self.stats.skipped += missed
         return due, lag_ns / 1e9
+
+
+def enter_realtime(priority: int) -> bool:
+    """Run the calling thread (and the threads and processes it starts later) at ``SCHED_FIFO``.
+
+    What ``CPUSchedulingPolicy=fifo`` in the systemd unit does for the whole daemon. Returns
+    False (and changes nothing) where the OS refuses (no privilege, no RT scheduler).
+    """
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (OSError, AttributeError, ValueError):
+        return False
+    return True
+
+
+def leave_realtime() -> bool:
+    """Drop an inherited real-time policy back to ``SCHED_OTHER``; return whether it had one.
+
+    The planner process calls it: a solve must never compete with the control loop at
+    real-time priority (a child inherits the daemon's ``SCHED_FIFO`` across fork and exec).
+    """
+    try:
+        if os.sched_getscheduler(0) not in (os.SCHED_FIFO, os.SCHED_RR):
+            return False
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    except (OSError, AttributeError):
+        return False
+    return True

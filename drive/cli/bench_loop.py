@@ -58,6 +58,11 @@ def add_subparser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser
         help="the simulated car in a thread of the daemon's process on a virtual bus (default), "
         "or in its own process on udp_multicast (no GIL shared with the daemon)",
     )  # fmt: skip
+    parser.add_argument(
+        "--rt-priority", type=int, default=0, metavar="N",
+        help="run the daemon's process at SCHED_FIFO N, as the systemd unit does (the planner "
+        "process and the car drop to SCHED_OTHER); 0: off (default)",
+    )  # fmt: skip
     parser.add_argument("--out", type=Path, default=Path("bench-out"), help="output folder")
     parser.set_defaults(func=_run)
 
@@ -145,6 +150,9 @@ class _Car(threading.Thread):
         self._halt.set()
 
     def run(self) -> None:
+        from drive.realtime import leave_realtime
+
+        leave_realtime()  # this thread only: the car is not part of the daemon
         cpu0 = time.thread_time()
         try:
             _, self.late_steps = _drive_car(
@@ -160,6 +168,9 @@ def _car_process(channel: str, port: int, seed: int, queues: tuple[Any, Any, Any
     """The simulated car in a process of its own (``udp_multicast`` bus); inputs via a queue."""
     import can
 
+    from drive.realtime import leave_realtime
+
+    leave_realtime()  # the car is not part of the daemon: never at its priority
     inputs, halt, result = queues
 
     from drive.bench.loop_vehicle import BusVehicle
@@ -258,6 +269,13 @@ def _run(args: argparse.Namespace) -> int:
     load_before = os.getloadavg()
     runner: _Car | _CarProcess
     planner_cpu: list[float] = []
+    rt = False
+    if args.rt_priority:
+        from drive.realtime import enter_realtime
+
+        rt = enter_realtime(args.rt_priority)
+        if not rt:
+            print(f"warning: SCHED_FIFO {args.rt_priority} refused: running without it")
     try:
         daemon.start()
         if in_process and car_bus is not None:
@@ -310,7 +328,8 @@ def _run(args: argparse.Namespace) -> int:
                        "plan_rate_hz": cfg.control.plan_rate_hz,
                        "command_rate_hz": cfg.control.command_rate_hz,
                        "zenoh": bool(zenoh["enabled"]), "seed": args.seed,
-                       "car": args.car, "bus": bus["interface"]},
+                       "car": args.car, "bus": bus["interface"],
+                       "rt_priority": args.rt_priority if rt else 0},
             "machine": {"platform": platform.platform(), "python": platform.python_version(),
                         "cpus": os.cpu_count(), "loadavg_before": load_before,
                         "loadavg_after": load_after},

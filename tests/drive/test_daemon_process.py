@@ -81,7 +81,9 @@ def test_a_dead_planner_process_is_restarted_while_the_loop_goes_on() -> None:
     # the restarted planner planned again (each instance solves GOOD_PLANS / 2 before dying)
     assert counters.plans_accepted > GOOD_PLANS // 2
     assert counters.command_ticks == 400 and counters.skipped_ticks == 0
-    assert "FALLBACK" in tr.gate
+    # while it was gone, every plan tick was a failure for the gate (fallback, or no engaging)
+    assert counters.planner_failures > counters.planner_deaths
+    del tr
 
 
 def _config(tmp_path: Path, extra: str = "") -> Path:
