@@ -74,7 +74,7 @@ def test_a_dead_planner_process_is_restarted_while_the_loop_goes_on() -> None:
             if pid is not None:
                 pids.add(pid)
 
-        tr = b.run(8.0, each_ms=note_pid, real_time=True)
+        b.run(8.0, each_ms=note_pid, real_time=True)
         counters = b.daemon.counters
     assert counters.planner_deaths >= 1
     assert len(pids) >= 2  # a new process after the death
@@ -83,7 +83,6 @@ def test_a_dead_planner_process_is_restarted_while_the_loop_goes_on() -> None:
     assert counters.command_ticks == 400 and counters.skipped_ticks == 0
     # while it was gone, every plan tick was a failure for the gate (fallback, or no engaging)
     assert counters.planner_failures > counters.planner_deaths
-    del tr
 
 
 def _config(tmp_path: Path, extra: str = "") -> Path:
