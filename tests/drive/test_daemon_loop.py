@@ -7,10 +7,12 @@ inputs, through the same validation as over Zenoh. The AM-MPC runs inline (simul
 
 from __future__ import annotations
 
+import json
+import math
 import socket
 
 import pytest
-from drive_daemon_helpers import GOOD_PLANS, Bench
+from drive_daemon_helpers import GOOD_PLANS, MS, WALL0_NS, Bench
 
 from drive.sim.vehicle import DriverEvent, DriverScript
 from drive.telemetry import NullPublisher
@@ -164,3 +166,38 @@ def test_zenoh_unavailable_the_daemon_runs_without_telemetry_and_counts_it() -> 
     assert isinstance(d.publisher, NullPublisher) and str(port) in d.publisher.reason
     assert d.publisher.dropped > 0  # what would have been published, counted
     assert tr.gate[-1] == "ENGAGED"
+
+
+def test_obstacles_from_the_inputs_are_avoided_and_losing_them_stops_the_car() -> None:
+    obstacle_x = 30.0
+    ego = (-1.0, 1.0, 3.0)  # planner.Footprint defaults: circles of 1.1 m along the heading
+    closest = [math.inf]
+
+    def each_ms(b: Bench) -> None:
+        if b.now_ns % (100 * MS) == 0 and b.now_ns <= 9_000_000_000:  # then perception stops
+            parked = {"id": "parked", "radius_m": 1.0, "circle_offsets_m": [-1.0, 1.0, 3.0],
+                      "trajectory": [{"t_s": 0.0, "x_m": obstacle_x, "y_m": 0.0}]}  # fmt: skip
+            msg = {"stamp_ns": WALL0_NS + b.now_ns, "obstacles": [parked]}
+            assert b.daemon.submit_input("input/obstacles", json.dumps(msg).encode(), b.now_ns)
+        st = b.car.state
+        c, s = math.cos(st.heading_rad), math.sin(st.heading_rad)
+        for e in ego:
+            for o in (-1.0, 1.0, 3.0):
+                d = math.hypot(st.x_m + e * c - (obstacle_x + o), st.y_m + e * s)
+                closest[0] = min(closest[0], d)
+
+    with Bench() as b:
+        tr = b.run(12.0, each_ms=each_ms)
+        no_request = dict(b.daemon.core.counters.no_request)
+        counters = b.daemon.counters
+    # around the parked car, circles never overlapping (1.1 m + 1.0 m)
+    assert max(tr.x_m) > obstacle_x + 4.0 and max(tr.y_m) > 1.5
+    assert closest[0] > 2.1
+    assert all(s == "ENGAGED" for s in tr.gate[tr.at(1.5) : tr.at(9.4)])
+    assert counters.plans_accepted >= 80
+    # perception went silent at 9 s: stale after 0.5 s, nothing planned blind, fallback, stop
+    assert no_request.get("obstacles stale", 0) > 0
+    fallback = tr.first("FALLBACK", after_s=9.0)
+    assert fallback is not None and 9.5 <= fallback <= 9.7
+    stop = tr.first("STOPPING")
+    assert stop is not None and 0.95 <= stop - fallback <= 1.05
