@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import os
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -104,8 +105,8 @@ frame_log_path = "{tmp_path / "frames.log"}"
     return cfg
 
 
-def _amdrive(*args: str) -> subprocess.Popen[str]:
-    env = dict(os.environ, PYTHONPATH=str(ROOT))
+def _amdrive(*args: str, env_extra: dict[str, str] | None = None) -> subprocess.Popen[str]:
+    env = dict(os.environ, PYTHONPATH=str(ROOT), **(env_extra or {}))
     return subprocess.Popen(
         [sys.executable, "-c", _MAIN, *args], cwd=ROOT, env=env,
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
@@ -115,7 +116,15 @@ def _amdrive(*args: str) -> subprocess.Popen[str]:
 def test_amdrive_run_stops_on_sigterm_with_neutral_frames_and_a_readable_log(
     tmp_path: Path,
 ) -> None:
-    proc = _amdrive("run", "--config", str(_config(tmp_path)))
+    # systemd's side of sd_notify: a datagram socket, a watchdog of 0.2 s
+    notify_path = tmp_path / "notify.sock"
+    notify = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    notify.bind(str(notify_path))
+    notify.settimeout(0.0)
+    proc = _amdrive(
+        "run", "--config", str(_config(tmp_path)),
+        env_extra={"NOTIFY_SOCKET": str(notify_path), "WATCHDOG_USEC": "200000"},
+    )  # fmt: skip
     log = tmp_path / "frames.log"
     deadline = time.monotonic() + 90.0
     # the text log is flushed every second: content means the loop runs
@@ -129,6 +138,15 @@ def test_amdrive_run_stops_on_sigterm_with_neutral_frames_and_a_readable_log(
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 0, err
     assert "shutdown: disengaging" in err and "Traceback" not in err
+    notes = []
+    while True:
+        try:
+            notes.append(notify.recv(256).decode())
+        except BlockingIOError:
+            break
+    notify.close()
+    assert notes[0] == "READY=1" and notes[-1] == "STOPPING=1"
+    assert notes.count("WATCHDOG=1") >= 5  # at least twice per 0.2 s while the loop ran
     codec = Codec.default()
     frames = list(can.LogReader(log))
     assert len(frames) > 50
