@@ -180,6 +180,13 @@ class Daemon:
             except ValidationError as e:
                 msg = e.errors()[0]["msg"].removeprefix("Value error, ")
                 raise ConfigError(f"logging.frame_log_path: {msg}") from e
+            suffix = self._frame_log_config.path.suffix.lower().lstrip(".")
+            if suffix != cfg.logging.frame_log_format:
+                # python-can writes the format of the file's extension: never silently another
+                raise ConfigError(
+                    f"logging.frame_log_format: {cfg.logging.frame_log_format!r} does not match "
+                    f"frame_log_path {cfg.logging.frame_log_path!r} (the extension sets the format)"
+                )
         self.counters = DaemonCounters()
         self.ticks: list[TickRecord] = []
         self._record = record_ticks

@@ -99,6 +99,7 @@ enabled = false
 
 [logging]
 frame_log_path = "{tmp_path / "frames.log"}"
+frame_log_format = "log"
 {extra}
 """
     )
@@ -167,17 +168,19 @@ def test_amdrive_run_stops_on_sigterm_with_neutral_frames_and_a_readable_log(
 
 
 @pytest.mark.parametrize(
-    ("extra", "field"),
+    ("extra", "env", "field"),
     [
-        ("[control]\ncommand_rate_hz = 0\n", "control.command_rate_hz"),
-        ("[planner]\nhorizon_steps = 0\n", "planner.horizon_steps"),
-        ("[safety]\nmax_brake_pct = 120\n", "safety.max_brake_pct"),
+        ("[control]\ncommand_rate_hz = 0\n", {}, "control.command_rate_hz"),
+        ("[planner]\nhorizon_steps = 0\n", {}, "planner.horizon_steps"),
+        ("[safety]\nmax_brake_pct = 120\n", {}, "safety.max_brake_pct"),
+        ("", {"AMDRIVE__BUS__INTERFACE": "pcan-usb"}, "bus.interface"),
+        ("", {"AMDRIVE__LOGGING__FRAME_LOG_FORMAT": "blf"}, "logging.frame_log_format"),
     ],
 )
 def test_amdrive_run_with_a_bad_config_exits_2_naming_the_field(
-    tmp_path: Path, extra: str, field: str
+    tmp_path: Path, extra: str, env: dict[str, str], field: str
 ) -> None:
-    proc = _amdrive("run", "--config", str(_config(tmp_path, extra)))
+    proc = _amdrive("run", "--config", str(_config(tmp_path, extra)), env_extra=env)
     _, err = proc.communicate(timeout=60)
-    assert proc.returncode == 2
+    assert proc.returncode == 2, err
     assert err.startswith("error: ") and field in err and "Traceback" not in err
