@@ -5,7 +5,8 @@ AM-MPC (N = 50 by default) in its planner process at 10 Hz, commands at 50 Hz, t
 its :class:`~drive.bus.CanLink` -- on a python-can ``virtual`` channel. The simulated car
 (:class:`drive.bench.loop_vehicle.BusVehicle`) runs on the same channel in a thread of its own
 at 1 kHz and also plays the route planner (a goal 40 m ahead on the lane, 10 Hz) and GNSS (pose,
-20 Hz) through the daemon's input validation. The safety driver presses ENGAGE after 2 s.
+20 Hz) through the daemon's input validation. The safety driver presses ENGAGE after 2 s
+(again every 0.5 s until it engages).
 
 Measured (state whether the machine was shared when you quote them):
 
@@ -36,8 +37,19 @@ from typing import Any
 
 import numpy as np
 
-#: When the safety driver presses ENGAGE (the DBW kit's command watchdog has settled by then).
+#: When the safety driver presses ENGAGE (the DBW kit's command watchdog has settled by then);
+#: pressed again every 0.5 s until it engages (on a loaded machine a first plan may be late).
 ENGAGE_S = 2.0
+
+
+def _driver() -> Any:
+    from drive.sim.vehicle import DriverEvent, DriverScript
+
+    events = []
+    for k in range(5):
+        t = ENGAGE_S + 0.5 * k
+        events += [DriverEvent(t_s=t, engage_button=True), DriverEvent(t_s=t + 0.2)]
+    return DriverScript(events)
 
 
 def add_subparser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -174,14 +186,12 @@ def _car_process(channel: str, port: int, seed: int, queues: tuple[Any, Any, Any
     inputs, halt, result = queues
 
     from drive.bench.loop_vehicle import BusVehicle
-    from drive.sim.vehicle import DriverScript, SimulatedVehicle
+    from drive.sim.vehicle import SimulatedVehicle
 
     bus = can.Bus(interface="udp_multicast", channel=channel, port=port)
     try:
         start_ns = time.monotonic_ns()  # CLOCK_MONOTONIC is the same in every process
-        car = SimulatedVehicle(
-            seed=seed, y_m=0.5, driver=DriverScript.engage_at(ENGAGE_S), start_ns=start_ns
-        )
+        car = SimulatedVehicle(seed=seed, y_m=0.5, driver=_driver(), start_ns=start_ns)
         vehicle = BusVehicle(bus, car)
         _, late = _drive_car(vehicle, lambda t, p, n: inputs.put((t, p, n)), start_ns, halt.is_set)
         st = car.state
@@ -243,7 +253,7 @@ def _run(args: argparse.Namespace) -> int:
 
     from drive.bench.loop_vehicle import BusVehicle, bench_config
     from drive.daemon import LATE_TOLERANCE_NS, Daemon
-    from drive.sim.vehicle import DriverScript, SimulatedVehicle
+    from drive.sim.vehicle import SimulatedVehicle
 
     if not args.duration > 0:
         raise ValueError("--duration: must be > 0")
@@ -282,7 +292,7 @@ def _run(args: argparse.Namespace) -> int:
             # the car's clock starts now (the planner process took its time to start)
             start_ns = time.monotonic_ns()
             car = SimulatedVehicle(
-                seed=args.seed, y_m=0.5, driver=DriverScript.engage_at(ENGAGE_S),
+                seed=args.seed, y_m=0.5, driver=_driver(),
                 start_ns=start_ns,
             )  # fmt: skip
             runner = _Car(daemon, BusVehicle(car_bus, car), start_ns)

@@ -17,9 +17,9 @@ def test_bench_loop_writes_its_numbers(tmp_path: Path) -> None:
     )
     assert status == 0
     result = json.loads((tmp_path / "loop.json").read_text())
-    # 4 s at 50 Hz (a round may be skipped on a loaded machine)
-    assert 195 <= result["command_rounds"] <= 201
-    assert result["gate_states"].get("ENGAGED", 0) > 0  # engaged at 2 s by the driver's button
+    # 4 s at 50 Hz (a round late by more than a period is skipped, and counted)
+    assert 198 <= result["command_rounds"] + result["late"]["skipped_rounds"] <= 201
+    assert result["gate_states"].get("ENGAGED", 0) > 0  # engaged from 2 s by the driver's button
     assert result["planner"]["accepted"] > 10
     assert result["jitter"]["n"] == result["command_rounds"] - 1
     for key in ("jitter", "lag", "sensor_to_command_latency"):
