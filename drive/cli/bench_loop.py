@@ -391,9 +391,17 @@ def _summarise(
     solve = np.asarray([s for s in daemon.solve_times_s if np.isfinite(s)], dtype=float)
     daemon_cpu_s = cpu_s - runner.cpu_s
     c = daemon.counters
+    worst = int(np.argmax(jitter)) + 1 if jitter.size else 0
     return {
         "command_rounds": len(ticks),
+        "worst_period": {
+            "at_s": float((sent[worst] - sent[0]) / 1e9) if jitter.size else None,
+            "period_ms": float((sent[worst] - sent[worst - 1]) / 1e6) if jitter.size else None,
+            "state": ticks[worst].state if ticks else None,
+        },
         "jitter": _stats_ms(jitter),
+        # the first second holds start-up transients (first inputs, first solve), disengaged
+        "jitter_after_first_s": _stats_ms(jitter[(sent[1:] - sent[0]) > 1_000_000_000]),
         "jitter_while_solving": _stats_ms(jitter[busy[1:]]),
         "jitter_while_idle": _stats_ms(jitter[~busy[1:]]),
         "lag": _stats_ms(lag),
@@ -459,8 +467,12 @@ def _print(r: dict[str, Any]) -> None:
           f", load before/after {m['loadavg_before'][0]:.2f}/{m['loadavg_after'][0]:.2f}"
           f" on {m['cpus']} CPUs")  # fmt: skip
     print(row("command-period jitter", r["jitter"]))
+    print(row("  after the first second", r["jitter_after_first_s"]))
     print(row("  while the planner solves", r["jitter_while_solving"]))
     print(row("  while the planner is idle", r["jitter_while_idle"]))
+    w = r["worst_period"]
+    if w["at_s"] is not None:
+        print(f"  worst period {w['period_ms']:.3f} ms at {w['at_s']:.2f} s ({w['state']})")
     print(row("command lag after due time", r["lag"]))
     print(row("sensor frame -> command latency", r["sensor_to_command_latency"]))
     print(row("planner solve time", r["planner"]["solve_time"]))
