@@ -19,12 +19,13 @@ from collections.abc import Sequence
 
 # group -> list of (module, ...). A group of None means a top-level subcommand.
 _SUBCOMMANDS: dict[str | None, list[str]] = {
-    None: ["drive.cli.sim"],
+    None: ["drive.cli.run", "drive.cli.sim"],
     "bench": [
         "drive.cli.bench_planner",
         "drive.cli.bench_can",
         "drive.cli.bench_sysid",
         "drive.cli.bench_tick",
+        "drive.cli.bench_loop",
     ],
     "telemetry": ["drive.cli.telemetry"],
     "config": ["drive.cli.config_cmd"],
