@@ -25,6 +25,7 @@ _SUBCOMMANDS: dict[str | None, list[str]] = {
         "drive.cli.bench_can",
         "drive.cli.bench_sysid",
         "drive.cli.bench_tick",
+        "drive.cli.bench_scenarios",
     ],
     "telemetry": ["drive.cli.telemetry"],
     "config": ["drive.cli.config_cmd"],

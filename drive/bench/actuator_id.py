@@ -1,0 +1,195 @@
+"""τ of the simulated car, identified the way it is on the real one: a step test and sysid.
+
+The planner's actuator model is the response of the car's body velocity to the commanded
+velocity ``v_c``: the daemon's speed controller closed around the plant (pedal lags, dead
+times, drag). :func:`identify_on_sim` measures exactly that:
+
+1. a **step test** through the same lock-step stack as the scenarios (daemon, ``virtual`` bus,
+   ECU emulator, simulated clock) on an empty straight road, with the daemon's planner
+   replaced by :class:`StepPlanner`: a straight-ahead plan whose ``v_c`` follows
+   :data:`STEP_SCHEDULE` (steps up and down between 6 and 20 m/s, each held
+   :data:`STEP_HOLD_S`);
+2. its frame log (candump, every frame) goes to ``amdrive-sysid``'s pipeline
+   (:func:`sysid.identify.identify`: ``AMD_CONTROL_STATUS.SPEED_SETPOINT`` as the command, the
+   mean wheel speed as the response), which fits τ per step, summarises the planner's τ and fits
+   τ(v) with radial basis functions.
+
+The ``tau-v`` model's RBF convention differs between the two packages: sysid's basis is
+``exp(-½((v - c)/w)²)``, the planner's ``exp(-((v - c)/w)²)``; the same curve in the
+planner's convention has width ``w·√2`` (converted here).
+
+:func:`fixed_identification` is the documented fallback without a step test.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from drive.bench.scenarios import START_NS, ActuatorIdentification
+
+#: (time from the run's start s, commanded speed m/s) of the step test
+STEP_HOLD_S = 10.0
+STEP_SPEEDS_MPS: tuple[float, ...] = (12.0, 16.0, 20.0, 14.0, 8.0, 13.0, 18.0, 10.0)
+STEP_START_MPS = 8.0
+#: the step test's lead-in before the first step (engagement, settling)
+STEP_LEAD_IN_S = 4.0
+STEP_SCHEDULE: tuple[tuple[float, float], ...] = tuple(
+    (STEP_LEAD_IN_S + k * STEP_HOLD_S, v) for k, v in enumerate(STEP_SPEEDS_MPS)
+)
+
+#: τ without a step test: the ``[planner.actuator]`` default of ``deploy/actuator.toml``
+FIXED_TAU_S = 0.45
+
+
+def fixed_identification() -> ActuatorIdentification:
+    """τ = :data:`FIXED_TAU_S` (``deploy/actuator.toml``), not identified on the simulated
+    car; ``tau-v`` then has a flat curve (every weight 0, offset τ)."""
+    return ActuatorIdentification(
+        tau_s=FIXED_TAU_S,
+        tau_v={
+            "speed_centres_mps": [5.0, 12.5, 20.0],
+            "tau_weights_s": [0.0, 0.0, 0.0],
+            "rbf_width_mps": 5.0,
+            "tau_offset_s": FIXED_TAU_S,
+        },
+        source="fixed: deploy/actuator.toml default, not identified on the simulated car",
+    )
+
+
+def commanded_speed_mps(t_s: float) -> float:
+    """The step test's ``v_c`` at ``t_s`` after the start."""
+    v = STEP_START_MPS
+    for t0, speed in STEP_SCHEDULE:
+        if t_s >= t0:
+            v = speed
+    return v
+
+
+class StepPlanner:
+    """A planner for the step test: straight ahead from the current pose, ``v_c`` by the
+    schedule, the body velocity predicted by the first-order model with :data:`FIXED_TAU_S`
+    (the speed controller follows ``v_c``; the predicted ``v`` only shapes its feed-forward).
+    """
+
+    def __init__(self, section: Mapping[str, Any]) -> None:
+        n = int(section.get("horizon_steps", 50))
+        self.n = n
+        self.dt_s = float(section.get("dt_s", 0.1))
+
+    def plan(self, request: Any) -> Any:
+        from planner import Plan
+
+        n, dt = self.n, self.dt_s
+        ego = request.ego
+        t0_s = (request.stamp_ns - START_NS) / 1e9
+        t = np.arange(n + 1, dtype=np.float64) * dt
+        v_cmd = np.array([commanded_speed_mps(t0_s + (k + 1) * dt) for k in range(n)])
+        m = math.exp(-dt / FIXED_TAU_S)
+        v = np.empty(n + 1)
+        v[0] = ego["v_mps"]
+        for k in range(n):
+            v[k + 1] = m * v[k] + (1.0 - m) * v_cmd[k]
+        s = np.concatenate([[0.0], np.cumsum(v[1:] * dt)])
+        th = float(ego["theta_rad"])
+        zeros = np.zeros(n + 1)
+        return Plan(
+            t_s=t,
+            x_m=ego["x_m"] + s * math.cos(th),
+            y_m=ego["y_m"] + s * math.sin(th),
+            theta_rad=np.full(n + 1, th),
+            theta_dot_radps=zeros,
+            v_mps=v,
+            theta_ddot_radps2=np.zeros(n),
+            v_cmd_mps=v_cmd,
+            status="solved",
+            iterations_angular=0,
+            iterations_velocity=0,
+            solve_time_s=0.0,
+            max_violation_m=0.0,
+            max_bound_violation=0.0,
+            solver="step-test",
+        )
+
+
+def make_step_planner(section: Mapping[str, Any]) -> StepPlanner:
+    """The daemon's planner factory of the step test (``drive.bench.actuator_id:...``)."""
+    return StepPlanner(section)
+
+
+def step_test_log(out_dir: Path) -> Path:
+    """Run the step test through the stack; return its frame log (candump)."""
+    from drive.bench.scenarios import run_lockstep
+    from drive.sim.scenarios import build_scenario
+
+    duration = STEP_SCHEDULE[-1][0] + STEP_HOLD_S
+    base = build_scenario(
+        "sudden-braking",
+        overrides={
+            "duration_s": duration,
+            "ego_speed_mps": STEP_START_MPS,
+            "goal_distance_m": 2000.0,
+        },
+    )
+    scenario = base.model_copy(update={"name": "step-test", "traffic": (), "speed_step": None})
+    run = run_lockstep(
+        scenario,
+        {"model": "first-order", "tau_s": FIXED_TAU_S},
+        out_dir=out_dir,
+        stem="step-test",
+        latency_s=0.0,
+        planner_factory="drive.bench.actuator_id:make_step_planner",
+    )
+    return run.log_path
+
+
+def identify_on_sim(
+    out_dir: Path, *, log: Callable[[str], None] = lambda m: print(m, file=sys.stderr)
+) -> ActuatorIdentification:
+    """Step test on the simulated car and sysid's fit of τ and τ(v) (see the module docstring).
+
+    Raises
+    ------
+    sysid.errors.SysidError
+        No usable step in the log (the message says why).
+    """
+    from sysid.identify import identify, read_inputs
+
+    path = step_test_log(out_dir)
+    ident = identify(read_inputs([path], progress=False))
+    planner_part = ident.summary.get("planner", {})
+    tau_s = float(planner_part["tau_s"])
+    tv = ident.tau_v
+    if tv.usable and len(tv.speed_centres_mps) > 0:
+        tau_v: dict[str, Any] = {
+            "speed_centres_mps": [float(c) for c in tv.speed_centres_mps],
+            "tau_weights_s": [float(w) for w in tv.tau_weights_s],
+            "rbf_width_mps": float(tv.rbf_width_mps) * math.sqrt(2.0),
+            "tau_offset_s": float(tv.tau_offset_s),
+        }
+        curve = "tau(v) fitted"
+    else:
+        # cross-validation chose a constant (no centres), or no curve could be fitted: the
+        # tau-v model is then flat, at the constant sysid chose, else at the planner's tau
+        flat = float(tv.tau_offset_s) if tv.usable and math.isfinite(tv.tau_offset_s) else tau_s
+        tau_v = dict(fixed_identification().tau_v)
+        tau_v["tau_offset_s"] = flat
+        curve = (
+            f"tau(v): a constant {flat:.3f} s predicts held-out steps best (tau-v is flat)"
+            if tv.usable
+            else f"no tau(v) curve ({tv.reason}): tau-v flat at tau"
+        )
+    log(
+        f"sysid on {path.name}: {len(ident.fits)} steps fitted, {len(ident.rejected)} rejected; "
+        f"planner tau {tau_s:.3f} s; {curve}"
+    )
+    return ActuatorIdentification(
+        tau_s=tau_s,
+        tau_v=tau_v,
+        source=f"sysid fit of a simulated step test ({len(ident.fits)} steps, {path})",
+    )

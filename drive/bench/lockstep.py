@@ -1,0 +1,84 @@
+"""The daemon on a simulated clock, with the planner's latency kept honest.
+
+:class:`LockstepDaemon` is :class:`drive.daemon.Daemon` in ``"inline"`` planner mode (the solve
+runs synchronously inside :meth:`~drive.daemon.Daemon.step`, so the run is deterministic and
+faster than real time) with one difference: the plan is not handed to the core at the instant
+it was requested. The simulated clock stands still while the solve runs, so handing it over at
+once would give the planner zero latency, which no car has. Instead the result is held and
+released to the command path ``latency`` after the request in *simulated* time:
+
+- ``latency_s=None`` (the bench's default): the solve's measured wall-clock time. On the car
+  the planner process takes that long while the loop keeps commanding from the previous plan;
+  here the same happens in simulated time. The run then depends on the machine's speed (and
+  on its load: this machine is shared), which is the honest answer to "would it work on this
+  computer";
+- ``latency_s=x``: a fixed latency (deterministic runs, e.g. tests with one plan period).
+
+As with the planner process, one solve is in flight at a time: a planning tick that comes due
+while a result is still held back is an overrun (counted, and a planner failure for the core,
+which falls back on the previous plan exactly as the daemon does when the process is busy).
+
+This overrides two hooks of the daemon's planning path (``_plan``, ``_poll_planner``) and
+otherwise uses the daemon unchanged: bus I/O, monitor, core, gate, encoding, inputs.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+from drive.config import DriveConfig
+from drive.daemon import Daemon
+
+
+class LockstepDaemon(Daemon):
+    """The daemon with an inline planner whose plans arrive after their latency.
+
+    ``solve_log`` holds ``(request stamp ns, wall-clock solve time s, status)`` of every solve
+    (``status``: the plan's, or ``"raised"``).
+    """
+
+    def __init__(self, cfg: DriveConfig, *, latency_s: float | None = None, **kwargs: Any) -> None:
+        if latency_s is not None and not latency_s >= 0.0:
+            raise ValueError(f"latency_s: must be >= 0 or None, got {latency_s}")
+        super().__init__(cfg, planner_mode="inline", **kwargs)
+        self.latency_s = latency_s
+        self.solve_log: list[tuple[int, float, str]] = []
+        # (release at ns, plan, error, stamp of the request)
+        self._held: tuple[int, Any, str, int] | None = None
+
+    def _poll_planner(self, now_ns: int) -> None:
+        self._release(now_ns)
+
+    def _release(self, now_ns: int) -> None:
+        held = self._held
+        if held is None or now_ns < held[0]:
+            return
+        self._held = None
+        _, plan, error, stamp_ns = held
+        self._on_result(plan, error, stamp_ns, now_ns)
+
+    def _plan(self, now_ns: int) -> None:
+        if self._held is not None:
+            self.counters.planner_overruns += 1
+            self.core.on_planner_failure("planner overrun: previous solve still running")
+            return
+        request, reason = self.core.planning_request(now_ns)
+        if request is None:
+            self.counters.no_request += 1
+            self.core.on_planner_failure(f"nothing to plan from: {reason}")
+            return
+        self.counters.plan_requests += 1
+        t0 = time.perf_counter()
+        plan: Any = None
+        error = ""
+        try:
+            plan = self._inline_planner.plan(request)
+        except Exception as e:  # the planner's failure is a fallback, never a crash
+            error = f"{type(e).__name__}: {e}"
+        solve_s = time.perf_counter() - t0
+        status = "raised" if plan is None else str(getattr(plan, "status", "?"))
+        self.solve_log.append((request.stamp_ns, solve_s, status))
+        delay_s = solve_s if self.latency_s is None else self.latency_s
+        self._held = (now_ns + round(delay_s * 1e9), plan, error, request.stamp_ns)
+        self._release(now_ns)

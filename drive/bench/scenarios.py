@@ -1,0 +1,510 @@
+"""``amdrive bench scenarios``: the paper's scenarios in closed loop through the real stack.
+
+One run is one scenario (:mod:`drive.sim.scenarios`) with one actuator model in the planner:
+
+- the daemon (:class:`drive.daemon.Daemon`, planner inline) and the simulated car
+  (:class:`drive.sim.ecu.EcuEmulator`: plant, DBW kit, sensors, traffic) each on their own
+  python-can ``virtual`` bus on one channel, unique to the run, so every frame between them is
+  a real DBC frame with counter and checksum;
+- a simulated clock steps both (:data:`STEP_NS`, 1 ms: the simulator's tick and the frame
+  grid), faster than real time; ``realtime=True`` paces the same loop on the monotonic clock;
+- the perception objects of the simulator, the goal and the localization pose go to the daemon
+  through the input validation of its Zenoh inputs (:mod:`drive.bench.scenario_inputs`),
+  without a network;
+- a third bus on the channel taps every frame into ``DIR/<scenario>-<actuator>-<seed>.log``
+  (candump format, python-can's writer through :class:`drive.framelog.FrameLog`), stamped with
+  the simulated time (seconds since the run's start), so the log replays with the run's own
+  timing and ``amdrive-sysid`` fits from it.
+
+Latency of the planner (simulated clock): a solve runs synchronously, so the simulated clock
+stands still during it. The plan is nevertheless handed to the command path only once its
+measured solve time (wall clock) has elapsed in simulated time after the state it was solved
+from — as it would on the car, where the loop keeps commanding from the previous plan while the
+planner process solves. A solve slower than the plan period therefore delays the next request
+too (one solve at a time, as with the planner process).
+
+The planner's actuator model for a run is the ``[planner.actuator]`` section built by
+:func:`actuator_section`; τ comes from an :class:`ActuatorIdentification` (see there).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+import uuid
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import can
+import numpy as np
+
+from drive.bench.scenario_inputs import RouteInputs
+from drive.bench.scenario_summary import run_row
+from drive.config import DriveConfig, validate_config
+from drive.framelog import FrameLog, FrameLogConfig
+from drive.sim.metrics import gap_series_m
+from drive.sim.scenarios import Scenario
+from drive.sim.world import SimWorld, WorldParams
+
+ACTUATOR_NAMES: tuple[str, ...] = ("linear", "first-order", "tau-v")
+
+#: the simulated clock's step: the simulator's tick, a divisor of every frame cycle
+STEP_NS = 1_000_000
+#: the simulated monotonic clock at the start of a run (any value > 0 works)
+START_NS = 1_000_000_000_000
+#: the simulated wall clock at START_NS (stamps of the input messages)
+WALL_EPOCH_NS = 1_800_000_000_000_000_000
+
+#: amdrive starts this long after the simulated car (every input frame has been sent twice)
+DAEMON_START_DELAY_NS = 45_000_000
+_ROUTE_PERIOD_NS = 50_000_000  # localization pose and route goal at 20 Hz
+
+
+@dataclass(frozen=True)
+class ActuatorIdentification:
+    """τ of the simulated car's closed speed loop, for the ``first-order`` and ``tau-v`` models.
+
+    ``source`` says where the numbers come from (a sysid fit on a simulated step-test log, or
+    a fixed value and its origin). ``tau_v`` holds the ``[planner.actuator]`` keys of the
+    ``tau-v`` model (``speed_centres_mps``, ``tau_weights_s``, ``rbf_width_mps``,
+    ``tau_offset_s``) in the planner's RBF convention ``exp(-((v - c) / width)²)``.
+    """
+
+    tau_s: float
+    tau_v: Mapping[str, Any]
+    source: str
+
+
+def actuator_section(name: str, ident: ActuatorIdentification) -> dict[str, Any]:
+    """The ``[planner.actuator]`` table of a run with actuator model ``name``."""
+    if name == "linear":
+        return {"model": "linear"}
+    if name == "first-order":
+        return {"model": "first-order", "tau_s": ident.tau_s}
+    if name == "tau-v":
+        return {"model": "tau-v", "tau_s": ident.tau_s, **dict(ident.tau_v)}
+    raise ValueError(f"--actuator: unknown model {name!r}; choose from {', '.join(ACTUATOR_NAMES)}")
+
+
+def bench_config(
+    channel: str, actuator: Mapping[str, Any], scenario: Scenario, world: WorldParams
+) -> DriveConfig:
+    """The daemon's config of a run: the ``virtual`` bus on ``channel``, the car's geometry
+    as the simulator has it (a calibrated car), the ego footprint of the scenario, the external
+    pose of the bench's localization, and the run's actuator model. Zenoh is off: the inputs
+    come in through :meth:`Daemon.submit_input`."""
+    fp = scenario.ego_footprint
+    plant = world.vehicle.plant
+    return validate_config(
+        {
+            "vehicle": {
+                "wheelbase_m": plant.lateral.wheelbase_m,
+                "steering_ratio": plant.steering.steering_ratio,
+            },
+            "bus": {"interface": "virtual", "channel": channel},
+            "planner": {
+                "actuator": dict(actuator),
+                "ego": {
+                    "circle_offsets_m": [float(o) for o in fp.offsets_m],
+                    "circle_radius_m": fp.radius_m,
+                },
+            },
+            "zenoh": {"enabled": False, "external_pose": True},
+        },
+        source="bench scenarios",
+    )
+
+
+@dataclass
+class RunTrace:
+    """The time series of a run the plots draw (ground truth every 10 ms)."""
+
+    scenario: Scenario
+    actuator: str
+    seed: int
+    t_s: np.ndarray
+    ego: np.ndarray  # (T, 6): x, y, heading, speed, yaw rate, accel_lon
+    traffic: np.ndarray  # (n, T, 4): x, y, heading, speed
+    gaps_m: np.ndarray  # (n, T) surface to surface
+    plan_t_s: list[float] = field(default_factory=list)
+    solve_ms: list[float] = field(default_factory=list)
+    plan_status: list[str] = field(default_factory=list)
+
+
+@dataclass
+class RunResult:
+    """One run: its summary row and its trace."""
+
+    row: dict[str, Any]
+    trace: RunTrace
+
+
+def run_name(scenario: Scenario, actuator: str) -> str:
+    """``<scenario>-<actuator>-<seed>``: the stem of the run's files."""
+    return f"{scenario.name}-{actuator}-{scenario.seed}"
+
+
+class _FrameTap:
+    """Every frame on the channel into the frame log, stamped with the simulated time."""
+
+    def __init__(self, channel: str, path: Path) -> None:
+        self.bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
+        self.log = FrameLog(FrameLogConfig(path=path, max_bytes=0))
+
+    def drain(self, now_ns: int) -> None:
+        t_s = (now_ns - START_NS) / 1e9
+        while (msg := self.bus.recv(0.0)) is not None:
+            msg.timestamp = t_s
+            msg.channel = "can0"
+            self.log.on_message_received(msg)
+
+    def close(self) -> None:
+        self.log.stop()
+        self.bus.shutdown()
+
+
+@dataclass
+class LockstepRun:
+    """What one lock-step run leaves: the daemon and world (their counters, the ground
+    truth), the frame log and the timing."""
+
+    daemon: Any
+    world: SimWorld
+    log_path: Path
+    frames_logged: int
+    wall_s: float
+    engage_s: float  # when the safety driver pressed ENGAGE (NaN: never ready)
+
+
+def run_lockstep(
+    scenario: Scenario,
+    actuator: Mapping[str, Any],
+    *,
+    out_dir: Path,
+    stem: str,
+    realtime: bool = False,
+    latency_s: float | None = None,
+    world_params: WorldParams | None = None,
+    planner_factory: str | None = None,
+) -> LockstepRun:
+    """Daemon and simulated car in lock-step on one ``virtual`` channel (module docstring).
+
+    ``actuator`` is the ``[planner.actuator]`` table; ``latency_s`` the planner's latency in
+    simulated time (``None``: each solve's measured time, :mod:`drive.bench.lockstep`);
+    ``planner_factory`` replaces the AM-MPC (the step test).
+    """
+    from drive.bench.lockstep import LockstepDaemon
+    from drive.sim.ecu import EcuEmulator
+
+    # the safety driver presses ENGAGE once amdrive is ready (below), not on a script
+    world_params = world_params or WorldParams(engage_at_s=None)
+    channel = f"amdrive-bench-{uuid.uuid4().hex[:12]}"
+    cfg = bench_config(channel, actuator, scenario, world_params)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    log_path = out_dir / f"{stem}.log"
+
+    world = SimWorld(scenario, world_params, start_ns=START_NS)
+    route = RouteInputs(scenario, _horizon_s(cfg))
+    clock = _SimClock(START_NS)
+    tap = _FrameTap(channel, log_path)
+    ecu_bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
+    daemon_bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
+    ecu = EcuEmulator(ecu_bus, world, stamp_offset_ns=WALL_EPOCH_NS - START_NS)
+    extra = {} if planner_factory is None else {"planner_factory": planner_factory}
+    daemon = LockstepDaemon(
+        cfg,
+        latency_s=latency_s,
+        bus=daemon_bus,
+        clock_ns=clock.monotonic_ns,
+        wall_clock_ns=clock.wall_ns,
+        **extra,
+    )
+    end_ns = START_NS + round(scenario.duration_s * 1e9)
+    daemon_start_ns = START_NS + DAEMON_START_DELAY_NS
+    wall0 = time.perf_counter()
+    next_route_ns = START_NS
+    engaged_at_ns: int | None = None
+    pace = _Pacer(realtime)
+    try:
+        daemon.start()
+        now = START_NS
+        while now < end_ns:
+            now += STEP_NS
+            clock.now_ns = now
+            pace.wait(now - START_NS)
+            ecu.step(now)
+            if now < daemon_start_ns:
+                tap.drain(now)
+                continue  # the car's ECUs are up before amdrive starts
+            for message in ecu.take_inputs():
+                # the simulator's obstacles; the goal is the bench's route planner's (below)
+                if message.topic == "input/obstacles":
+                    daemon.submit_input(message.topic, message.payload, now)
+            if now >= next_route_ns:
+                next_route_ns += _ROUTE_PERIOD_NS
+                _publish_route(daemon, world, route, clock.wall_ns(), now)
+            daemon.step(now)
+            tap.drain(now)
+            if engaged_at_ns is None and _ready_to_engage(daemon):
+                engaged_at_ns = now
+                ecu.press_engage(now)
+    finally:
+        daemon.close()
+        ecu_bus.shutdown()
+        daemon_bus.shutdown()
+        tap.close()
+    return LockstepRun(
+        daemon=daemon,
+        world=world,
+        log_path=log_path,
+        frames_logged=tap.log.frames,
+        wall_s=time.perf_counter() - wall0,
+        engage_s=math.nan if engaged_at_ns is None else (engaged_at_ns - START_NS) / 1e9,
+    )
+
+
+def run_scenario(
+    scenario: Scenario,
+    actuator: str,
+    ident: ActuatorIdentification,
+    *,
+    out_dir: Path,
+    realtime: bool = False,
+    latency_s: float | None = None,
+    world_params: WorldParams | None = None,
+) -> RunResult:
+    """Run one scenario with one actuator model in closed loop; write its frame log
+    ``out_dir/<scenario>-<actuator>-<seed>.log``.
+
+    Raises
+    ------
+    ValueError
+        Unknown actuator model.
+    drive.errors.DriveError
+        The daemon or the simulator could not be set up.
+    """
+    section = actuator_section(actuator, ident)
+    run = run_lockstep(
+        scenario,
+        section,
+        out_dir=out_dir,
+        stem=run_name(scenario, actuator),
+        realtime=realtime,
+        latency_s=latency_s,
+        world_params=world_params,
+    )
+    return _result(
+        scenario=scenario,
+        actuator=actuator,
+        section=section,
+        run=run,
+        ident=ident,
+        latency_s=latency_s,
+    )
+
+
+def _ready_to_engage(daemon: Any) -> bool:
+    """What the safety driver waits for before pressing ENGAGE: no latched fault in the
+    gate and a plan being followed (amdrive's "ready" lamp)."""
+    core = daemon.core
+    return not core.gate.faults and core.plans.current is not None
+
+
+def _horizon_s(cfg: DriveConfig) -> float:
+    return float(cfg.planner.get("horizon_steps", 50)) * float(cfg.planner.get("dt_s", 0.1))
+
+
+class _SimClock:
+    """The simulated clock: monotonic ``now_ns`` and the wall clock beside it."""
+
+    def __init__(self, now_ns: int) -> None:
+        self.now_ns = now_ns
+
+    def monotonic_ns(self) -> int:
+        return self.now_ns
+
+    def wall_ns(self) -> int:
+        return WALL_EPOCH_NS + (self.now_ns - START_NS)
+
+
+class _Pacer:
+    """Real-time pacing of the simulated clock (a no-op when not real time)."""
+
+    def __init__(self, realtime: bool) -> None:
+        self.realtime = realtime
+        self._t0 = time.monotonic_ns()
+        self.late_s = 0.0
+
+    def wait(self, elapsed_ns: int) -> None:
+        if not self.realtime:
+            return
+        ahead_s = (self._t0 + elapsed_ns - time.monotonic_ns()) / 1e9
+        if ahead_s > 0:
+            time.sleep(ahead_s)
+        else:
+            self.late_s = max(self.late_s, -ahead_s)
+
+
+def _publish_route(
+    daemon: Any, world: SimWorld, route: RouteInputs, wall_ns: int, now_ns: int
+) -> None:
+    """The localization pose and the route goal of ``now_ns`` into the daemon's inputs."""
+    s = world.vehicle.state
+    daemon.submit_input(
+        "input/pose", route.pose_payload(s.x_m, s.y_m, s.heading_rad, stamp_ns=wall_ns), now_ns
+    )
+    daemon.submit_input("input/goal", route.goal_payload(s.x_m, s.y_m, stamp_ns=wall_ns), now_ns)
+
+
+def _result(
+    *,
+    scenario: Scenario,
+    actuator: str,
+    section: Mapping[str, Any],
+    run: LockstepRun,
+    ident: ActuatorIdentification,
+    latency_s: float | None,
+) -> RunResult:
+    daemon, world, wall_s = run.daemon, run.world, run.wall_s
+    metrics = world.metrics()
+    arrays = world.log.arrays()
+    footprints = [v.footprint for v in scenario.traffic]
+    gaps = gap_series_m(arrays["ego"][:, :3], scenario.ego_footprint, arrays["traffic"], footprints)
+    solves = _solve_records(daemon)
+    solve_times = [s for _, s, _ in solves]
+    statuses: dict[str, int] = {}
+    for _, _, status in solves:
+        statuses[status] = statuses.get(status, 0) + 1
+    gate = daemon.core.gate.counters
+    interventions = gate.faults + gate.fallbacks + gate.stops + gate.overrides
+    engaged = arrays["dbw_enabled"]
+    extra = {
+        "actuator_section": dict(section),
+        "tau_source": ident.source if actuator != "linear" else None,
+        "duration_s": scenario.duration_s,
+        "params": scenario.params,
+        "gate_interventions": interventions,
+        "gate_counters": {
+            "faults": gate.faults,
+            "fallbacks": gate.fallbacks,
+            "stops": gate.stops,
+            "overrides": gate.overrides,
+            "engagements": gate.engagements,
+            "engage_refused": gate.engage_refused,
+            "by_fault": dict(gate.by_fault),
+        },
+        "engage_pressed_s": run.engage_s,
+        "latency": "measured solve time" if latency_s is None else f"fixed {latency_s} s",
+        "planner_failures": daemon.counters.planner_failures,
+        "planner_overruns": daemon.counters.planner_overruns,
+        "plans_accepted": daemon.counters.plans_accepted,
+        "plan_statuses": statuses,
+        "engaged_fraction": float(np.mean(engaged)) if len(engaged) else math.nan,
+        "frames_logged": run.frames_logged,
+        "frame_log": str(run.log_path),
+        "wall_s": wall_s,
+        "realtime_factor": scenario.duration_s / wall_s if wall_s > 0 else math.nan,
+    }
+    row = run_row(
+        scenario=scenario.name,
+        actuator=actuator,
+        seed=scenario.seed,
+        randomized=scenario.randomized,
+        metrics=metrics,
+        solve_times_s=solve_times,
+        extra=extra,
+    )
+    trace = RunTrace(
+        scenario=scenario,
+        actuator=actuator,
+        seed=scenario.seed,
+        t_s=arrays["t_s"],
+        ego=arrays["ego"],
+        traffic=arrays["traffic"],
+        gaps_m=gaps,
+        plan_t_s=[(t - START_NS) / 1e9 for t, _, _ in solves],
+        plan_status=[status for _, _, status in solves],
+        solve_ms=[s * 1e3 for s in solve_times],
+    )
+    return RunResult(row, trace)
+
+
+def _solve_records(daemon: Any) -> list[tuple[int, float, str]]:
+    """``(request stamp ns, solve time s, status)`` of every solve of the run."""
+    return list(getattr(daemon, "solve_log", []))
+
+
+#: ``duration_s`` of the default short run: each scenario's event and its aftermath
+SHORT_DURATIONS_S: dict[str, float] = {
+    "occluded-overtake": 8.0,
+    "lane-change": 8.0,
+    "sudden-braking": 7.0,
+    "curve": 10.0,
+}
+
+
+def bench_scenarios(
+    names: list[str],
+    actuators: list[str],
+    *,
+    seeds: int,
+    short: bool,
+    ident: ActuatorIdentification,
+    duration_s: float | None = None,
+    out_dir: Path,
+    realtime: bool = False,
+    log: Callable[[str], None] = lambda _m: None,
+) -> tuple[list[RunResult], dict[str, Any]]:
+    """Every scenario x actuator model x seed; return the runs and the ``summary.json`` doc.
+
+    ``seeds == 1`` runs the nominal scenario (seed 0); ``seeds > 1`` runs the randomized
+    variants 0..K-1 of :func:`drive.sim.scenarios.scenario_variants`. ``short`` replaces each
+    scenario's duration by :data:`SHORT_DURATIONS_S`, ``duration_s`` by that one value.
+    """
+    from drive.bench.scenario_summary import distribution
+    from drive.sim.scenarios import build_scenario, scenario_variants
+
+    results: list[RunResult] = []
+    for name in names:
+        overrides: dict[str, float] | None = None
+        if duration_s is not None:
+            overrides = {"duration_s": duration_s}
+        elif short:
+            overrides = {"duration_s": SHORT_DURATIONS_S[name]}
+        variants = (
+            [build_scenario(name, seed=0, overrides=overrides)]
+            if seeds == 1
+            else scenario_variants(name, seeds, overrides=overrides)
+        )
+        for sc in variants:
+            for act in actuators:
+                res = run_scenario(sc, act, ident, out_dir=out_dir, realtime=realtime)
+                r = res.row
+                log(
+                    f"{run_name(sc, act)}: min gap {r['min_gap_m']:.2f} m, collision "
+                    f"{r['collision']}, overshoot {r['overshoot_pct']:.1f} %, solve p50 "
+                    f"{r['solve_ms_p50']:.0f} ms, {r['wall_s']:.1f} s wall"
+                )
+                results.append(res)
+    rows = [r.row for r in results]
+    doc: dict[str, Any] = {
+        "runs": rows,
+        "distribution": distribution(rows) if seeds > 1 else [],
+        "settings": {
+            "scenarios": names,
+            "actuators": actuators,
+            "seeds": seeds,
+            "short": short,
+            "duration_s": duration_s,
+            "realtime": realtime,
+            "step_ns": STEP_NS,
+            "tau_s": ident.tau_s,
+            "tau_v": dict(ident.tau_v),
+            "tau_source": ident.source,
+            "latency": "a plan reaches the command path after its measured solve time "
+            "has elapsed in simulated time",
+        },
+    }
+    return results, doc

@@ -1,0 +1,121 @@
+"""``amdrive bench scenarios``: the paper's scenarios in closed loop through daemon, bus and sim.
+
+Without flags: a short run of every scenario with all three actuator models (seed 0), about a
+minute; prints the table and where the frame logs, ``summary.json`` and the plots went.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+_THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def add_subparser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    parser = subparsers.add_parser(
+        "scenarios",
+        help="closed-loop scenarios (daemon + simulated car on a virtual bus): gaps, overshoot",
+    )
+    parser.add_argument("--scenario", default="all", help="a scenario name or 'all' (default)")
+    parser.add_argument(
+        "--actuator",
+        default="all",
+        help="the planner's actuator model: linear, first-order, tau-v or all (default)",
+    )
+    parser.add_argument(
+        "--seeds",
+        type=int,
+        default=1,
+        help="K randomized variants per scenario (default 1: the nominal scenario, seed 0)",
+    )
+    parser.add_argument(
+        "--full", action="store_true", help="the scenarios' full durations (default: short)"
+    )
+    parser.add_argument(
+        "--duration", type=float, default=None, help="every scenario's duration (s), overriding"
+    )
+    parser.add_argument(
+        "--realtime", action="store_true", help="pace the simulated clock in real time"
+    )
+    parser.add_argument(
+        "--tau-from",
+        choices=("sysid", "fixed"),
+        default="sysid",
+        help="tau of the first-order and tau-v models: fitted by sysid on a simulated step "
+        "test (default) or the fixed documented value",
+    )
+    parser.add_argument(
+        "--no-plots", action="store_true", help="skip the PNG figures (summary and logs only)"
+    )
+    parser.add_argument("--out", type=Path, default=Path("bench-out/scenarios"), help="folder")
+    parser.set_defaults(func=_run)
+
+
+def _choices(value: str, known: tuple[str, ...], flag: str) -> list[str]:
+    if value == "all":
+        return list(known)
+    if value not in known:
+        raise ValueError(f"{flag}: unknown {value!r}; choose from {', '.join(known)} or all")
+    return [value]
+
+
+def _run(args: argparse.Namespace) -> int:
+    for var in _THREAD_VARS:
+        os.environ.setdefault(var, "1")
+    from drive.bench.actuator_id import fixed_identification, identify_on_sim
+    from drive.bench.scenario_summary import format_distribution, format_table, json_clean
+    from drive.bench.scenarios import ACTUATOR_NAMES, bench_scenarios
+    from drive.sim.scenarios import SCENARIO_NAMES
+
+    names = _choices(args.scenario, SCENARIO_NAMES, "--scenario")
+    actuators = _choices(args.actuator, ACTUATOR_NAMES, "--actuator")
+    if args.duration is not None and not args.duration > 0:
+        raise ValueError(f"--duration: must be > 0, got {args.duration}")
+    if args.seeds < 1:
+        raise ValueError(f"--seeds: must be >= 1, got {args.seeds}")
+    out: Path = args.out
+    out.mkdir(parents=True, exist_ok=True)
+
+    def log(message: str) -> None:
+        print(message, file=sys.stderr, flush=True)
+
+    needs_tau = any(a != "linear" for a in actuators)
+    if needs_tau and args.tau_from == "sysid":
+        log("identifying tau: speed step test on the simulated car, fitted with sysid ...")
+        ident = identify_on_sim(out / "sysid", log=log)
+    else:
+        ident = fixed_identification()
+    log(f"tau {ident.tau_s:.3f} s ({ident.source})")
+    results, doc = bench_scenarios(
+        names,
+        actuators,
+        seeds=args.seeds,
+        short=not args.full,
+        ident=ident,
+        duration_s=args.duration,
+        out_dir=out,
+        realtime=args.realtime,
+        log=log,
+    )
+    path = out / "summary.json"
+    path.write_text(json.dumps(json_clean(doc), indent=2) + "\n")
+    print(format_table(doc["runs"]))
+    if doc["distribution"]:
+        print()
+        print(f"over {args.seeds} randomized seeds per scenario:")
+        print(format_distribution(doc["distribution"]))
+    print(f"wrote {path} and {len(results)} frame logs (candump) in {out}")
+    if not args.no_plots:
+        from drive.bench.plots import write_plots
+
+        first = [r.trace for r in results if r.row["seed"] == results[0].row["seed"]]
+        written = write_plots(first, doc["runs"], out / "plots")
+        print(f"plots: {out / 'plots'} ({', '.join(p.name for p in written)})")
+    collisions = sum(bool(r["collision"]) for r in doc["runs"])
+    if collisions:
+        print(f"{collisions} run(s) collided", file=sys.stderr)
+    return 0

@@ -1,0 +1,196 @@
+"""``amdrive bench scenarios``: the closed loop through daemon, virtual bus and simulated car.
+
+Runs are short (a few simulated seconds) and use a fixed planner latency of one plan period,
+so that they are deterministic on a shared machine (the bench's default, the measured solve
+time, is what ``amdrive bench scenarios`` reports).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import can
+import pytest
+
+from can_dbc.codec import Codec
+from drive.bench.actuator_id import fixed_identification
+from drive.bench.scenario_inputs import RouteInputs
+from drive.bench.scenarios import (
+    ACTUATOR_NAMES,
+    START_NS,
+    actuator_section,
+    bench_config,
+    run_lockstep,
+    run_scenario,
+)
+from drive.cli import main
+from drive.messages import GoalMsg
+from drive.sim.scenarios import SCENARIO_NAMES, build_scenario
+from drive.sim.world import WorldParams
+from drive.zenoh_inputs import parse_input
+from planner import PlannerConfig
+
+IDENT = fixed_identification()
+PLAN_PERIOD_S = 0.1
+# long enough for each scenario's event to have happened and been answered
+SHORT_S = {"occluded-overtake": 6.0, "lane-change": 5.0, "sudden-braking": 6.5, "curve": 5.0}
+
+
+# Known failures of the stack these runs found (measured, not tuned away; see the report):
+# the AM-MPC's cold first solve behind the van ends at max_iterations, and every later solve is
+# warm-started from that failed plan and ends infeasible, so amdrive never has a plan to engage
+# on; in sudden-braking the solves during the lead's braking end at max_iterations (not ok),
+# the gate falls back, the fallback horizon expires and its controlled stop (3 m/s^2) is too
+# weak. strict: a fix makes these XPASS and fail, so the marks go with the defects.
+_KNOWN = {
+    "occluded-overtake": "warm start from a failed plan: never a plan to engage on",
+    "sudden-braking": "max_iterations while the lead brakes: fallback stop at 3 m/s^2 collides",
+}
+
+
+@pytest.mark.parametrize(
+    "name",
+    [
+        pytest.param(n, marks=pytest.mark.xfail(strict=True, reason=_KNOWN[n]))
+        if n in _KNOWN
+        else n
+        for n in SCENARIO_NAMES
+    ],
+)
+def test_each_scenario_runs_to_completion_without_collision_first_order(
+    name: str, tmp_path: Path
+) -> None:
+    sc = build_scenario(name, overrides={"duration_s": SHORT_S[name]})
+    res = run_scenario(sc, "first-order", IDENT, out_dir=tmp_path, latency_s=PLAN_PERIOD_S)
+    row = res.row
+    assert res.trace.t_s[-1] == pytest.approx(SHORT_S[name], abs=0.02)  # ran to the end
+    assert row["engaged_fraction"] > 0.5  # amdrive drove, not the idle car
+    assert row["solves"] > 0.5 * SHORT_S[name] / PLAN_PERIOD_S
+    assert not row["collision"], f"{name}: min gap {row['min_gap_m']:.2f} m"
+    assert row["min_edge_gap_m"] > 0.0  # stayed on the road
+    assert (tmp_path / f"{name}-first-order-0.log").stat().st_size > 0
+
+
+def test_planner_latency_holds_plans_back_in_simulated_time(tmp_path: Path) -> None:
+    sc = build_scenario("curve", overrides={"duration_s": 1.5})
+    run = run_lockstep(
+        sc,
+        actuator_section("first-order", IDENT),
+        out_dir=tmp_path,
+        stem="latency",
+        latency_s=0.25,
+    )
+    d = run.daemon
+    # one solve in flight at a time: of every three plan ticks, two find it still running
+    assert d.counters.planner_overruns >= d.counters.plan_requests
+    first_stamp = d.solve_log[0][0]
+    current = d.core.plans.current
+    assert current is not None
+    # the plan being followed was requested at least 0.25 s before the end of the run
+    end_ns = START_NS + round(1.5e9)
+    assert current.stamp_ns <= end_ns - 250_000_000
+    assert first_stamp >= START_NS
+
+
+def test_frame_log_holds_every_frame_and_decodes_with_the_dbc(tmp_path: Path) -> None:
+    sc = build_scenario("sudden-braking", overrides={"duration_s": 2.0})
+    run = run_lockstep(
+        sc, actuator_section("linear", IDENT), out_dir=tmp_path, stem="frames", latency_s=0.1
+    )
+    codec = Codec.default()
+    counts: dict[str, int] = {}
+    stamps: list[float] = []
+    with can.LogReader(run.log_path) as reader:
+        for msg in reader:
+            # raises on a bad checksum, length or unknown ID
+            decoded = codec.decode(msg.arbitration_id, msg.data, msg.is_extended_id)
+            counts[decoded.message] = counts.get(decoded.message, 0) + 1
+            stamps.append(msg.timestamp)
+    assert sum(counts.values()) == run.frames_logged
+    assert stamps == sorted(stamps)
+    assert stamps[-1] == pytest.approx(2.0, abs=0.01)  # simulated time, not wall time
+    # both sides: every vehicle frame and every command frame, at its DBC cycle time
+    for spec in codec.specs:
+        cycle_s = spec.message.cycle_time / 1000.0
+        start_s = 0.0 if spec.message.senders == ["VEHICLE"] else 0.045  # amdrive starts later
+        expected = (2.0 - start_s) / cycle_s
+        assert counts.get(spec.name, 0) == pytest.approx(expected, rel=0.06), spec.name
+
+
+def test_actuator_sections_validate_as_planner_config() -> None:
+    for name in ACTUATOR_NAMES:
+        cfg = PlannerConfig.model_validate({"actuator": actuator_section(name, IDENT)})
+        assert cfg.actuator.model == name
+        cfg.actuator.build()
+    # the fixed tau-v curve is flat at the fixed tau
+    tau_v = PlannerConfig.model_validate(
+        {"actuator": actuator_section("tau-v", IDENT)}
+    ).actuator.build()
+    assert tau_v.tau([5.0, 15.0, 25.0]) == pytest.approx([IDENT.tau_s] * 3)  # type: ignore[attr-defined]
+    with pytest.raises(ValueError, match="unknown model"):
+        actuator_section("second-order", IDENT)
+
+
+def test_bench_config_has_the_cars_geometry_and_the_run_channel() -> None:
+    sc = build_scenario("lane-change")
+    world = WorldParams()
+    cfg = bench_config("chan-x", actuator_section("first-order", IDENT), sc, world)
+    assert cfg.bus.interface == "virtual"
+    assert cfg.bus.channel == "chan-x"
+    assert cfg.vehicle.wheelbase_m == world.vehicle.plant.lateral.wheelbase_m
+    assert cfg.planner["ego"]["circle_radius_m"] == pytest.approx(sc.ego_footprint.radius_m)
+    assert cfg.planner["actuator"] == {"model": "first-order", "tau_s": IDENT.tau_s}
+
+
+def test_route_goal_asks_for_the_desired_speed_and_passes_input_validation() -> None:
+    sc = build_scenario("curve")
+    route = RouteInputs(sc, horizon_s=5.0)
+    payload = route.goal_payload(0.0, 0.0, stamp_ns=10**18)
+    goal = parse_input("input/goal", payload, now_wall_ns=10**18, max_age_s=0.5)
+    assert isinstance(goal, GoalMsg)
+    # on the straight before the curve the desired speed is the straight speed
+    assert math.hypot(goal.x_m, goal.y_m) == pytest.approx(
+        sc.desired_speed_mps(0.0) * 5.0, rel=0.02
+    )
+    with pytest.raises(ValueError, match="horizon_s"):
+        RouteInputs(sc, horizon_s=0.0)
+
+
+def test_cli_writes_summary_json_logs_and_plots(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "out"
+    status = main(
+        [
+            "bench", "scenarios", "--scenario", "sudden-braking", "--actuator", "all",
+            "--tau-from", "fixed", "--duration", "3.5", "--out", str(out),
+        ]
+    )  # fmt: skip
+    assert status == 0
+    doc = json.loads((out / "summary.json").read_text())
+    assert [r["actuator"] for r in doc["runs"]] == list(ACTUATOR_NAMES)
+    for r in doc["runs"]:
+        for key in ("scenario", "actuator", "seed", "min_gap_m", "collision", "overshoot_pct",
+                    "solve_ms_p50", "solve_ms_p99", "settling_time_s", "rms_jerk_mps3",
+                    "rms_theta_ddot_radps2", "gate_interventions"):  # fmt: skip
+            assert key in r, key
+        assert r["scenario"] == "sudden-braking"
+        assert r["seed"] == 0
+        assert isinstance(r["collision"], bool)
+        assert r["solve_ms_p50"] > 0
+        assert Path(r["frame_log"]).exists()
+    text = capsys.readouterr().out
+    assert "min gap m" in text
+    assert "plots:" in text
+    for png in ("sudden-braking-topview.png", "sudden-braking-gap.png",
+                "sudden-braking-velocity.png", "min-gaps.png"):  # fmt: skip
+        assert (out / "plots" / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_cli_rejects_unknown_names_with_exit_2(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["bench", "scenarios", "--scenario", "highway"]) == 2
+    assert "unknown 'highway'" in capsys.readouterr().err
+    assert main(["bench", "scenarios", "--actuator", "quadratic"]) == 2
+    assert main(["bench", "scenarios", "--seeds", "0"]) == 2
