@@ -23,6 +23,7 @@ planner's convention has width ``w·√2`` (converted here).
 
 from __future__ import annotations
 
+import json
 import math
 import sys
 from collections.abc import Callable, Mapping
@@ -160,6 +161,18 @@ def identify_on_sim(
     """
     from sysid.identify import identify, read_inputs
 
+    cache = out_dir / "identification.json"
+    schedule = [list(step) for step in STEP_SCHEDULE]
+    if cache.exists():
+        try:
+            doc = json.loads(cache.read_text())
+            if doc.get("schedule") == schedule:
+                log(f"reusing {cache} (delete it to identify again)")
+                return ActuatorIdentification(
+                    tau_s=float(doc["tau_s"]), tau_v=doc["tau_v"], source=str(doc["source"])
+                )
+        except (OSError, ValueError, KeyError, TypeError):
+            pass  # unreadable: identify again
     path = step_test_log(out_dir)
     ident = identify(read_inputs([path], progress=False))
     planner_part = ident.summary.get("planner", {})
@@ -188,8 +201,32 @@ def identify_on_sim(
         f"sysid on {path.name}: {len(ident.fits)} steps fitted, {len(ident.rejected)} rejected; "
         f"planner tau {tau_s:.3f} s; {curve}"
     )
-    return ActuatorIdentification(
+    result = ActuatorIdentification(
         tau_s=tau_s,
         tau_v=tau_v,
         source=f"sysid fit of a simulated step test ({len(ident.fits)} steps, {path})",
     )
+    cache.write_text(
+        json.dumps(
+            {
+                "schedule": schedule,
+                "tau_s": tau_s,
+                "tau_v": tau_v,
+                "source": result.source,
+                "summary": _jsonable(ident.summary),
+            },
+            indent=2,
+        )
+        + "\n"
+    )
+    return result
+
+
+def _jsonable(obj: Any) -> Any:
+    if isinstance(obj, Mapping):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, float | int | str | bool) or obj is None:
+        return obj if not (isinstance(obj, float) and not math.isfinite(obj)) else None
+    return str(obj)

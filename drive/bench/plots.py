@@ -136,7 +136,6 @@ def topview(traces: Sequence[RunTrace], path: Path, *, snapshot_s: float = 2.0) 
         ax.set_ylim(float(y_all.min()) - 1.0, float(y_all.max()) + 1.0)
         ax.set_ylabel("y (m, stretched)")
     else:
-        ax.set_ylim(float(y_all.min()) - 1.0, float(y_all.max()) + 1.0)
         ax.set_aspect("equal", adjustable="datalim")
         ax.set_ylabel("y (m)")
     ax.set_xlabel("x (m)")

@@ -22,6 +22,7 @@ TABLE_COLUMNS: tuple[tuple[str, str, str], ...] = (
     ("scenario", "scenario", "{}"),
     ("actuator", "actuator", "{}"),
     ("seed", "seed", "{}"),
+    ("engaged_pct", "eng %", "{:.0f}"),
     ("min_gap_m", "min gap m", "{:.2f}"),
     ("collision", "coll", "{}"),
     ("min_edge_gap_m", "edge m", "{:.2f}"),
@@ -77,6 +78,7 @@ def run_row(
         "solve_ms_p99": percentile_ms(solve_times_s, 99),
         "solve_ms_max": max(solve_times_s) * 1e3 if solve_times_s else math.nan,
         "solves": len(solve_times_s),
+        "engaged_pct": 100.0 * float(extra.get("engaged_fraction", math.nan)),
         **m,
         **extra,
     }

@@ -59,6 +59,7 @@ WALL_EPOCH_NS = 1_800_000_000_000_000_000
 
 #: amdrive starts this long after the simulated car (every input frame has been sent twice)
 DAEMON_START_DELAY_NS = 45_000_000
+_ENGAGE_RETRY_NS = 1_000_000_000  # a press that did not take is repeated after 1 s
 _ROUTE_PERIOD_NS = 50_000_000  # localization pose and route goal at 20 Hz
 
 
@@ -175,7 +176,8 @@ class LockstepRun:
     log_path: Path
     frames_logged: int
     wall_s: float
-    engage_s: float  # when the safety driver pressed ENGAGE (NaN: never ready)
+    engage_s: float  # when the safety driver first pressed ENGAGE (NaN: never ready)
+    engage_presses: int
 
 
 def run_lockstep(
@@ -226,6 +228,8 @@ def run_lockstep(
     wall0 = time.perf_counter()
     next_route_ns = START_NS
     engaged_at_ns: int | None = None
+    next_press_ns = START_NS
+    presses = 0
     pace = _Pacer(realtime)
     try:
         daemon.start()
@@ -247,8 +251,12 @@ def run_lockstep(
                 _publish_route(daemon, world, route, clock.wall_ns(), now)
             daemon.step(now)
             tap.drain(now)
-            if engaged_at_ns is None and _ready_to_engage(daemon):
-                engaged_at_ns = now
+            if now >= next_press_ns and _ready_to_engage(daemon, now):
+                # the safety driver presses ENGAGE when amdrive is ready, and again after a
+                # while if it did not take (a refusal: the plan went stale in between)
+                next_press_ns = now + _ENGAGE_RETRY_NS
+                presses += 1
+                engaged_at_ns = now if engaged_at_ns is None else engaged_at_ns
                 ecu.press_engage(now)
     finally:
         daemon.close()
@@ -262,6 +270,7 @@ def run_lockstep(
         frames_logged=tap.log.frames,
         wall_s=time.perf_counter() - wall0,
         engage_s=math.nan if engaged_at_ns is None else (engaged_at_ns - START_NS) / 1e9,
+        engage_presses=presses,
     )
 
 
@@ -305,11 +314,20 @@ def run_scenario(
     )
 
 
-def _ready_to_engage(daemon: Any) -> bool:
-    """What the safety driver waits for before pressing ENGAGE: no latched fault in the
-    gate and a plan being followed (amdrive's "ready" lamp)."""
+def _ready_to_engage(daemon: Any, now_ns: int) -> bool:
+    """What the safety driver waits for before pressing ENGAGE: amdrive disengaged without a
+    latched fault, following a fresh plan (its "ready" lamp)."""
+    from drive.safety import SystemState
+
     core = daemon.core
-    return not core.gate.faults and core.plans.current is not None
+    stamp = core.plans.stamp_ns
+    return (
+        core.gate.state is SystemState.DISENGAGED
+        and not core.gate.faults
+        and core.plans.planner_ok
+        and stamp is not None
+        and now_ns - stamp <= daemon.cfg.safety.plan_timeout_s * 1e9
+    )
 
 
 def _horizon_s(cfg: DriveConfig) -> float:
@@ -396,6 +414,7 @@ def _result(
             "by_fault": dict(gate.by_fault),
         },
         "engage_pressed_s": run.engage_s,
+        "engage_presses": run.engage_presses,
         "latency": "measured solve time" if latency_s is None else f"fixed {latency_s} s",
         "planner_failures": daemon.counters.planner_failures,
         "planner_overruns": daemon.counters.planner_overruns,
@@ -438,10 +457,10 @@ def _solve_records(daemon: Any) -> list[tuple[int, float, str]]:
 
 #: ``duration_s`` of the default short run: each scenario's event and its aftermath
 SHORT_DURATIONS_S: dict[str, float] = {
-    "occluded-overtake": 8.0,
-    "lane-change": 8.0,
-    "sudden-braking": 7.0,
-    "curve": 10.0,
+    "occluded-overtake": 6.5,
+    "lane-change": 6.0,
+    "sudden-braking": 6.5,
+    "curve": 8.0,
 }
 
 
@@ -453,6 +472,7 @@ def bench_scenarios(
     short: bool,
     ident: ActuatorIdentification,
     duration_s: float | None = None,
+    latency_s: float | None = None,
     out_dir: Path,
     realtime: bool = False,
     log: Callable[[str], None] = lambda _m: None,
@@ -480,7 +500,9 @@ def bench_scenarios(
         )
         for sc in variants:
             for act in actuators:
-                res = run_scenario(sc, act, ident, out_dir=out_dir, realtime=realtime)
+                res = run_scenario(
+                    sc, act, ident, out_dir=out_dir, realtime=realtime, latency_s=latency_s
+                )
                 r = res.row
                 log(
                     f"{run_name(sc, act)}: min gap {r['min_gap_m']:.2f} m, collision "
@@ -504,7 +526,9 @@ def bench_scenarios(
             "tau_v": dict(ident.tau_v),
             "tau_source": ident.source,
             "latency": "a plan reaches the command path after its measured solve time "
-            "has elapsed in simulated time",
+            "has elapsed in simulated time"
+            if latency_s is None
+            else f"a plan reaches the command path {latency_s} s after its request",
         },
     }
     return results, doc

@@ -39,6 +39,13 @@ def add_subparser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser
         "--duration", type=float, default=None, help="every scenario's duration (s), overriding"
     )
     parser.add_argument(
+        "--latency",
+        type=float,
+        default=None,
+        help="a fixed planner latency in s (deterministic runs); default: each solve's "
+        "measured time, in simulated time",
+    )
+    parser.add_argument(
         "--realtime", action="store_true", help="pace the simulated clock in real time"
     )
     parser.add_argument(
@@ -75,6 +82,8 @@ def _run(args: argparse.Namespace) -> int:
     actuators = _choices(args.actuator, ACTUATOR_NAMES, "--actuator")
     if args.duration is not None and not args.duration > 0:
         raise ValueError(f"--duration: must be > 0, got {args.duration}")
+    if args.latency is not None and not args.latency >= 0:
+        raise ValueError(f"--latency: must be >= 0, got {args.latency}")
     if args.seeds < 1:
         raise ValueError(f"--seeds: must be >= 1, got {args.seeds}")
     out: Path = args.out
@@ -97,6 +106,7 @@ def _run(args: argparse.Namespace) -> int:
         short=not args.full,
         ident=ident,
         duration_s=args.duration,
+        latency_s=args.latency,
         out_dir=out,
         realtime=args.realtime,
         log=log,
