@@ -243,7 +243,15 @@ def min_gap_bars(rows: Sequence[Mapping[str, Any]], path: Path) -> Path:
             lo.append(m - min(gaps))
             hi.append(max(gaps) - m)
             xs.append(i + (j - (len(actuators) - 1) / 2) * width)
-            labels.append(f"{m:.1f}" + (f"\n(n={len(gaps)})" if len(gaps) > 1 else ""))
+            group = [r for r in rows if r["scenario"] == sc and r["actuator"] == act]
+            collided = sum(bool(r.get("collision")) for r in group)
+            idle = sum(float(r.get("engaged_pct") or 0.0) < 1.0 for r in group)
+            text = f"{m:.1f}" + (f"\n(n={len(gaps)})" if len(gaps) > 1 else "")
+            if collided:
+                text += f"\n{collided} coll." if len(group) > 1 else "\ncoll."
+            if idle:
+                text += f"\n{idle} idle" if len(group) > 1 else "\nidle"
+            labels.append(text)
         if not xs:
             continue
         bars = ax.bar(xs, med, width * 0.95, color=_colour(act), label=f"{act} model")
@@ -259,6 +267,16 @@ def min_gap_bars(rows: Sequence[Mapping[str, Any]], path: Path) -> Path:
                 fontsize=7,
             )
     ax.axhline(0.0, color="black", lw=1.0)
+    lo_y, hi_y = ax.get_ylim()
+    ax.set_ylim(lo_y - 0.15 * (hi_y - lo_y), hi_y + 0.15 * (hi_y - lo_y))
+    ax.text(
+        0.01,
+        0.01,
+        "coll.: collision (gap < 0); idle: amdrive never engaged",
+        transform=ax.transAxes,
+        fontsize=7,
+        color="#444444",
+    )
     ax.set_xticks(range(len(scenarios)))
     ax.set_xticklabels(scenarios)
     ax.set_ylabel("minimum gap, surface to surface (m)")
