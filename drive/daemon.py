@@ -2,23 +2,23 @@
 
 One :meth:`Daemon.step` at ``now_ns`` (monotonic) does, in this order:
 
-1. **receive** -- drains the frames received since the last step without blocking (from the
-   bus given to the constructor with ``recv(timeout=0)``, or from the queue the
-   :class:`drive.bus.CanLink` receive thread fills, each frame stamped on arrival), logs every
-   one, and passes it through the :class:`can_dbc.monitor.ReceptionMonitor`: only a good frame
-   (checksum, counter) of a *valid* message (on time, good streak) reaches the core, as SI
-   quantities of the mapping layer grouped by watchdog input;
-2. **plan result** -- takes a finished solve (``"process"`` mode: a non-blocking poll of the
-   :class:`drive.planner_runner.PlannerRunner`): a solved plan goes to the core stamped with
-   the state time it was planned from (the core's sampler compensates its age at every use);
-   an exception, a failure status (``max_iterations``, ``infeasible``, ``error``) or an overrun
-   goes to the core as a planner failure (fallback on the previous plan, then a stop);
-3. **command tick** when due (``control.command_rate_hz`` on an absolute grid): the core's
+1. **receive** -- takes the frames received since the last step without blocking: from the bus
+   given to the constructor (``recv(timeout=0)``, each frame stamped with ``now_ns``), or from
+   the :class:`drive.bus.CanLink` receive thread, which stamps each frame on arrival, logs it
+   and checks it there (off the command path). Every frame is logged and passed through the
+   :class:`can_dbc.monitor.ReceptionMonitor`: only a good frame (checksum, counter) of a
+   *valid* message (on time, good streak) reaches the core, as SI quantities of the mapping
+   layer grouped by watchdog input;
+2. **command tick** when due (``control.command_rate_hz`` on an absolute grid): the core's
    tick, the command quantities encoded by the mapping/codec (counters and checksums filled by
    the packer) and sent; then the tick's telemetry and safety events are queued;
-4. **planning** when due (``control.plan_rate_hz``): the core's planning request goes to the
-   planner process (never waited for: a solve can never delay a command frame), or in
-   ``"inline"`` mode is solved right here (for lock-step benches on a simulated clock).
+3. **planning**, after the frames of the step went out (so it can never delay them): a
+   finished solve is taken (``"process"`` mode: a non-blocking poll of the planner process)
+   and, at ``control.plan_rate_hz``, the core's planning request is submitted, or in
+   ``"inline"`` mode solved right here (lock-step benches on a simulated clock). See
+   :mod:`drive.daemon_planning`: a solved plan goes to the core stamped with the state time it
+   was planned from (its age is compensated at every use); an exception, a failure status or
+   an overrun goes to the core as a planner failure (fallback, then a stop).
 
 :meth:`Daemon.run` is the real-time loop: a :class:`drive.realtime.RateKeeper` at the command
 rate on the monotonic clock, ``sd_notify`` ``READY=1``/``WATCHDOG=1``/``STOPPING=1``, and on
@@ -37,14 +37,12 @@ through :meth:`Daemon.submit_input` -- the same validation and store either way.
 from __future__ import annotations
 
 import collections
-import importlib
 import logging
 import math
 import signal
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
 from types import FrameType
 from typing import Any, Literal
 
@@ -60,19 +58,28 @@ from drive.bus import BusConfig as LinkConfig
 from drive.bus import CanLink, can_filters, frame_message
 from drive.config import DriveConfig
 from drive.core import INPUT_GROUPS, DriveCore, TickOutput
-from drive.errors import ConfigError, DriveError, TelemetryError
+from drive.daemon_planning import PlanningDriver
+from drive.daemon_support import (
+    DaemonCounters,
+    ThreadClock,
+    TickRecord,
+    link_config,
+    neutral_values,
+    shutdown_event,
+)
+from drive.errors import ConfigError, TelemetryError
 from drive.framelog import FrameLog, FrameLogConfig
 from drive.messages import CanMessageStatsMsg, CanStatsMsg
 from drive.planner_adapter import planner_config
-from drive.planner_runner import PlannerProcessError, PlannerRunner
 from drive.realtime import RateKeeper
 from drive.telemetry import NullPublisher, TelemetryPublisher
-from drive.telemetry_builders import plan_msg, safety_event_msg, solver_msg
+from drive.telemetry_builders import safety_event_msg
 from drive.zenoh_inputs import InputStore
 
 log = logging.getLogger(__name__)
 
 PlannerMode = Literal["process", "inline"]
+_Groups = tuple[list[tuple[str, dict[str, float]]], int, float]
 
 #: The AM-MPC on the validated ``[planner]`` section.
 DEFAULT_PLANNER_FACTORY = "drive.planner_adapter:make_planner"
@@ -84,87 +91,6 @@ LATE_TOLERANCE_NS = 2_000_000
 MAX_FRAMES_PER_STEP = 2000
 _CAN_STATS_PERIOD_NS = 1_000_000_000
 _SENSOR_GROUPS = frozenset({"wheel_speeds", "imu", "steering"})
-
-
-@dataclass(slots=True)
-class DaemonCounters:
-    """Counts since start (the core, monitor, gate and planner runner count their own too)."""
-
-    steps: int = 0
-    rx_frames: int = 0
-    rx_to_core: int = 0
-    rx_rejected: int = 0  # bad checksum/counter/length/ID: counted by reason in the monitor
-    rx_not_valid: int = 0  # good frame of a message not (yet) valid: not given to the core
-    command_ticks: int = 0
-    late_ticks: int = 0
-    skipped_ticks: int = 0
-    tx_frames: int = 0
-    tx_failed: int = 0
-    encode_errors: int = 0
-    plan_requests: int = 0
-    plans_accepted: int = 0
-    planner_failures: int = 0
-    planner_overruns: int = 0
-    planner_deaths: int = 0
-    no_request: int = 0
-    zenoh_unavailable: int = 0
-    inputs_accepted: int = 0
-    inputs_rejected: int = 0
-    timeouts: dict[str, int] = field(default_factory=dict)
-
-
-@dataclass(frozen=True, slots=True)
-class TickRecord:
-    """One command tick, for the loop benchmark (kept only with ``record_ticks``)."""
-
-    due_ns: int
-    sent_ns: int  # monotonic, after the last command frame went out
-    sensor_rx_ns: int | None  # monotonic reception of the newest sensor frame before the tick
-    sensor_bus_ts_s: float | None  # its bus timestamp (wall, set by the sender's bus)
-    sent_wall_s: float
-    planner_ns: int  # planner work in this step before the frames went out (poll + hand-over)
-    planner_busy: bool  # the planner process was solving at send time
-    state: str
-
-
-class _ThreadClock:
-    """The input store's monotonic clock: the stamp given to submit_input, else the clock."""
-
-    def __init__(self, clock_ns: Callable[[], int]) -> None:
-        self._clock = clock_ns
-        self._local = threading.local()
-
-    def set(self, now_ns: int | None) -> None:
-        self._local.now = now_ns
-
-    def __call__(self) -> int:
-        now = getattr(self._local, "now", None)
-        return self._clock() if now is None else int(now)
-
-
-def link_config(cfg: DriveConfig) -> LinkConfig:
-    """The CanLink settings for ``[bus]`` (:class:`ConfigError` naming ``bus.<field>``)."""
-    try:
-        return LinkConfig(
-            interface=cfg.bus.interface,
-            channel=cfg.bus.channel,
-            bitrate=cfg.bus.bitrate,
-        )
-    except ValidationError as e:
-        first = e.errors()[0]
-        loc = ".".join(str(p) for p in first["loc"])
-        raise ConfigError(f"bus.{loc}: {first['msg']}") from e
-
-
-def _load_factory(factory: str) -> Callable[[Any], Any]:
-    module_name, _, attr = factory.partition(":")
-    if not module_name or not attr:
-        raise ConfigError(f"planner factory must be 'module:callable', got {factory!r}")
-    try:
-        made: Callable[[Any], Any] = getattr(importlib.import_module(module_name), attr)
-    except (ImportError, AttributeError) as e:
-        raise ConfigError(f"planner factory {factory!r}: {e}") from e
-    return made
 
 
 class Daemon:
@@ -214,7 +140,6 @@ class Daemon:
         self.cfg = cfg
         self.planner_mode: PlannerMode = planner_mode
         self.planner_config = planner_config(cfg.planner)
-        self._planner_factory = planner_factory
         self._clock = clock_ns
         self._wall = wall_clock_ns
         try:
@@ -235,14 +160,16 @@ class Daemon:
                 except CanDbcError:
                     continue  # not mapped on this car
             self._groups[spec.name] = [(g, tuple(q)) for g, q in by_group.items()]
-        self._input_clock = _ThreadClock(clock_ns)
+        self._input_clock = ThreadClock(clock_ns)
         self.inputs = InputStore(
             max_age_s=cfg.zenoh.input_max_age_s,
             wall_clock_ns=wall_clock_ns,
             mono_clock_ns=self._input_clock,
         )
         self.core = DriveCore(cfg, inputs=self.inputs)
-        self._link_config = link_config(cfg) if bus is None else None
+        # the CanLink's settings (reconnect back-off, udp_multicast port): may be replaced
+        # before start()
+        self.link_config: LinkConfig | None = link_config(cfg) if bus is None else None
         self._frame_log_config: FrameLogConfig | None = None
         if cfg.logging.frame_log_path is not None:
             try:
@@ -253,20 +180,30 @@ class Daemon:
             except ValidationError as e:
                 msg = e.errors()[0]["msg"].removeprefix("Value error, ")
                 raise ConfigError(f"logging.frame_log_path: {msg}") from e
+            suffix = self._frame_log_config.path.suffix.lower().lstrip(".")
+            if suffix != cfg.logging.frame_log_format:
+                # python-can writes the format of the file's extension: never silently another
+                raise ConfigError(
+                    f"logging.frame_log_format: {cfg.logging.frame_log_format!r} does not match "
+                    f"frame_log_path {cfg.logging.frame_log_path!r} (the extension sets the format)"
+                )
         self.counters = DaemonCounters()
         self.ticks: list[TickRecord] = []
         self._record = record_ticks
         self._bus = bus
         self._link: CanLink | None = None
-        self._rx_queue: collections.deque[tuple[can.Message, int]] = collections.deque()
+        # decoded frames from the CanLink receive thread: (groups, stamp, bus timestamp)
+        self._rx_queue: collections.deque[_Groups] = collections.deque()
         self.frame_log: FrameLog | None = None
         self.publisher: TelemetryPublisher | NullPublisher | None = publisher
         self._own_publisher = publisher is None
         self._session: Any = None
         self._zenoh_inputs: Any = None
-        self._runner: PlannerRunner | None = None
-        self._inline_planner: Any = None
-        self._restart: threading.Thread | None = None
+        self.planning = PlanningDriver(
+            self.core, self.counters, mode=planner_mode, factory=planner_factory,
+            section=dict(cfg.planner), publish=self._publish, warn=self._warn,
+            wall_clock_ns=wall_clock_ns, record=record_ticks,
+        )  # fmt: skip
         self._started = False
         self._closed = False
         self._stop = threading.Event()
@@ -280,6 +217,8 @@ class Daemon:
         self._sensor_bus_ts: float | None = None
         self._was_valid: dict[str, bool] = dict.fromkeys(self.monitor.messages, False)
         self._last_log_s: dict[str, float] = {}
+        self._prev_planner_ns = 0
+        self._prev_step_end_ns: int | None = None
 
     # ------------------------------------------------------------------ life cycle
     def start(self) -> None:
@@ -292,17 +231,13 @@ class Daemon:
         """
         if self._started:
             return
-        if self.planner_mode == "process":
-            self._runner = PlannerRunner(self._planner_factory, dict(self.cfg.planner))
-            self._runner.start()
-        else:
-            self._inline_planner = _load_factory(self._planner_factory)(dict(self.cfg.planner))
+        self.planning.start()
         if self._frame_log_config is not None:
             self.frame_log = FrameLog(self._frame_log_config)
-        if self._bus is None and self._link_config is not None:
+        if self._bus is None and self.link_config is not None:
             sent = [self.frame_log.log_sent] if self.frame_log is not None else []
             self._link = CanLink(
-                self._link_config,
+                self.link_config,
                 [self._on_link_frame],
                 filters=can_filters(self.monitor.frame_ids),
                 sent_listeners=sent,
@@ -348,10 +283,7 @@ class Daemon:
         if self._closed:
             return
         self._closed = True
-        if self._runner is not None:
-            self._runner.close()
-        if self._restart is not None:
-            self._restart.join(5.0)
+        self.planning.close()
         if self._link is not None:
             self._link.stop()
         if self.publisher is not None and self._own_publisher:
@@ -380,7 +312,12 @@ class Daemon:
     @property
     def planner_pid(self) -> int | None:
         """Process id of the planner process (``"process"`` mode)."""
-        return None if self._runner is None else self._runner.pid
+        return self.planning.pid
+
+    @property
+    def solve_times_s(self) -> list[float]:
+        """Every solve's own time (kept with ``record_ticks``)."""
+        return self.planning.solve_times_s
 
     # ------------------------------------------------------------------ inputs
     def submit_input(self, topic: str, payload: bytes, now_ns: int) -> bool:
@@ -402,12 +339,20 @@ class Daemon:
 
     # ------------------------------------------------------------------ the step
     def _on_link_frame(self, msg: can.Message) -> None:
-        # the CanLink receive thread: stamp on arrival, hand over to the loop
-        self._rx_queue.append((msg, self._clock()))
+        # the CanLink receive thread: stamp on arrival, log, check and decode here (the monitor
+        # is fed from one thread, this one), hand the quantities over to the loop
+        stamp = self._clock()
+        groups = self._decode(msg, stamp)
+        if groups:
+            self._rx_queue.append((groups, stamp, msg.timestamp))
 
     def step(self, now_ns: int) -> None:
-        """Receive, take a plan, send the command frames and plan, each when due (no blocking
-        except an ``"inline"`` solve)."""
+        """Receive, send the command frames when due, then take a plan and plan when due.
+
+        Nothing blocks except an ``"inline"`` solve. The planner's work comes after the command
+        frames of the step, so it can never delay them; a plan taken here is used from the
+        next command tick on (its age compensated).
+        """
         if not self._started:
             self.start()
         self.counters.steps += 1
@@ -416,14 +361,15 @@ class Daemon:
             self._next_plan_ns = now_ns
             self._next_stats_ns = now_ns + _CAN_STATS_PERIOD_NS
         self._receive(now_ns)
-        t0 = time.perf_counter_ns()
-        self._poll_planner(now_ns)
-        planner_ns = time.perf_counter_ns() - t0
         if now_ns >= self._next_cmd_ns:
-            self._command_tick(now_ns, planner_ns)
+            self._command_tick(now_ns)
+        t0 = time.perf_counter_ns()
+        self.planning.poll(now_ns)
         if self._next_plan_ns is not None and now_ns >= self._next_plan_ns:
             self._next_plan_ns = self._advance(self._next_plan_ns, self._plan_period_ns, now_ns)
-            self._plan(now_ns)
+            self.planning.plan(now_ns)
+        self._prev_planner_ns = time.perf_counter_ns() - t0
+        self._prev_step_end_ns = self._clock()
         if self._next_stats_ns is not None and now_ns >= self._next_stats_ns:
             self._next_stats_ns += _CAN_STATS_PERIOD_NS
             self._publish("can/stats", self.can_stats())
@@ -448,35 +394,45 @@ class Daemon:
                     return
                 if msg is None:
                     return
-                stamp = now_ns
+                groups = self._decode(msg, now_ns)
+                if groups:
+                    self._feed(groups, now_ns, msg.timestamp)
             else:
                 if not self._rx_queue:
                     return
-                msg, stamp = self._rx_queue.popleft()
-            self._take_frame(msg, stamp)
+                self._feed(*self._rx_queue.popleft())
 
-    def _take_frame(self, msg: can.Message, stamp_ns: int) -> None:
+    def _decode(self, msg: can.Message, stamp_ns: int) -> list[tuple[str, dict[str, float]]] | None:
+        """Log a received frame; its quantities by watchdog group if it is good and valid."""
         self.counters.rx_frames += 1
         if self.frame_log is not None:
             self.frame_log.on_message_received(msg)
         decoded = self.monitor.update(msg, stamp_ns)
         if decoded is None:
             self.counters.rx_rejected += 1
-            return
+            return None
         name = decoded.message
         if not self.monitor.valid(name, stamp_ns):
             self.counters.rx_not_valid += 1
-            return
+            return None
         quantities = self.mapping.inputs_from(decoded)
-        for group, names in self._groups.get(name, ()):
-            self.core.on_frame(group, {q: float(quantities[q]) for q in names}, stamp_ns)
+        return [
+            (group, {q: float(quantities[q]) for q in names})
+            for group, names in self._groups.get(name, ())
+        ]
+
+    def _feed(
+        self, groups: list[tuple[str, dict[str, float]]], stamp_ns: int, bus_ts: float
+    ) -> None:
+        for group, values in groups:
+            self.core.on_frame(group, values, stamp_ns)
             if group in _SENSOR_GROUPS:
                 self._sensor_rx_ns = stamp_ns
-                self._sensor_bus_ts = msg.timestamp
+                self._sensor_bus_ts = bus_ts
         self.counters.rx_to_core += 1
 
     # ------------------------------------------------------------------ act
-    def _command_tick(self, now_ns: int, planner_ns: int) -> None:
+    def _command_tick(self, now_ns: int) -> None:
         due = self._next_cmd_ns if self._next_cmd_ns is not None else now_ns
         nxt = self._advance(due, self._cmd_period_ns, now_ns)
         self.counters.skipped_ticks += (nxt - due) // self._cmd_period_ns - 1
@@ -496,8 +452,9 @@ class Daemon:
                     sensor_rx_ns=self._sensor_rx_ns,
                     sensor_bus_ts_s=self._sensor_bus_ts,
                     sent_wall_s=time.time(),
-                    planner_ns=planner_ns,
-                    planner_busy=self._runner is not None and self._runner.busy,
+                    planner_ns=self._prev_planner_ns,
+                    prev_step_end_ns=self._prev_step_end_ns,
+                    planner_busy=self.planning.busy,
                     state=out.commands.system_state,
                 )
             )
@@ -545,29 +502,7 @@ class Daemon:
             self.counters.tx_failed += 1
 
     def _neutral_values(self) -> dict[str, float | int | bool]:
-        steer = 0.0
-        rate = self.core.gate.steer_rate_limit_radps(0.0)
-        out = self._last_out
-        if out is not None:
-            measured = out.state.steer_wheel_angle_rad
-            steer = measured if math.isfinite(measured) else out.commands.steer_wheel_angle_cmd_rad
-            limit = self.cfg.safety.max_steer_wheel_angle_rad
-            steer = min(max(steer, -limit), limit)
-            rate = out.commands.steer_wheel_rate_limit_radps
-        return {
-            "throttle_pct": 0.0,
-            "throttle_enable": False,
-            "brake_pct": 0.0,
-            "brake_enable": False,
-            "steer_wheel_angle_cmd_rad": steer,
-            "steer_wheel_rate_limit_radps": rate,
-            "steer_enable": False,
-            "enable_request": False,
-            "system_state": SYSTEM_STATES["DISENGAGED"],
-            "speed_setpoint_mps": 0.0,
-            "accel_setpoint_mps2": 0.0,
-            "yaw_rate_setpoint_radps": 0.0,
-        }
+        return neutral_values(self.cfg, self.core.gate, self._last_out)
 
     def send_neutral(self) -> None:
         """Send one round of neutral command frames (every enable off, DISENGAGED)."""
@@ -582,104 +517,6 @@ class Daemon:
             self._was_valid[name] = valid
 
     # ------------------------------------------------------------------ plan
-    def _poll_planner(self, now_ns: int) -> None:
-        runner = self._runner
-        if runner is None:
-            if self._restart is not None and not self._restart.is_alive():
-                self._restart = None
-            return
-        try:
-            result = runner.poll(0.0)
-        except PlannerProcessError as e:
-            self._planner_died(str(e))
-            return
-        if result is None:
-            return
-        first_line = result.error.splitlines()[0] if result.error else ""
-        self._on_result(result.plan, first_line, result.stamp_ns, now_ns)
-
-    def _on_result(self, plan: Any, error: str, stamp_ns: int, now_ns: int) -> None:
-        if error or plan is None:
-            self.counters.planner_failures += 1
-            self.core.on_planner_failure(f"planner raised: {error}")
-            self._warn("planner", "planner raised: %s", error)
-            return
-        wall = self._wall()
-        if not bool(getattr(plan, "ok", False)):
-            self.counters.planner_failures += 1
-            status = getattr(plan, "status", "?")
-            self.core.on_planner_failure(f"planner status {status}")
-            self._warn("planner", "planner returned %s: %s", status, getattr(plan, "message", ""))
-        elif self.core.on_plan(plan, stamp_ns):
-            self.counters.plans_accepted += 1
-            self._publish(
-                "plan", plan_msg(plan, plan_stamp_mono_ns=stamp_ns, mono_to_wall_ns=wall - now_ns)
-            )
-        else:
-            self.counters.planner_failures += 1
-        try:
-            self._publish(
-                "solver",
-                solver_msg(plan, overruns=self.counters.planner_overruns,
-                           failures=self.counters.planner_failures, wall_ns=wall),
-            )  # fmt: skip
-        except (AttributeError, TypeError, ValueError) as e:  # a foreign plan type
-            self._warn("telemetry", "solver telemetry: %s", e)
-
-    def _plan(self, now_ns: int) -> None:
-        request, reason = self.core.planning_request(now_ns)
-        if request is None:
-            self.counters.no_request += 1
-            self.core.on_planner_failure(f"nothing to plan from: {reason}")
-            return
-        self.counters.plan_requests += 1
-        if self._inline_planner is not None:
-            try:
-                plan = self._inline_planner.plan(request)
-            except Exception as e:  # the planner's failure is a fallback, never a crash
-                self._on_result(None, f"{type(e).__name__}: {e}", request.stamp_ns, now_ns)
-                return
-            self._on_result(plan, "", request.stamp_ns, now_ns)
-            return
-        runner = self._runner
-        if runner is None:
-            self.counters.planner_failures += 1
-            self.core.on_planner_failure("planner process restarting")
-            return
-        try:
-            sent = runner.submit(request, request.stamp_ns)
-        except PlannerProcessError as e:
-            self._planner_died(str(e))
-            return
-        if not sent:
-            self.counters.planner_overruns += 1
-            self.core.on_planner_failure("planner overrun: previous solve still running")
-            self._warn("overrun", "planner overrun: the previous solve is still running")
-
-    def _planner_died(self, detail: str) -> None:
-        self.counters.planner_deaths += 1
-        self.counters.planner_failures += 1
-        self.core.on_planner_failure(f"planner process died: {detail}")
-        log.error("planner process died (%s); restarting it in the background", detail)
-        old, self._runner = self._runner, None
-        if old is not None:
-            old.close(timeout_s=0.0)
-
-        def restart() -> None:
-            runner = PlannerRunner(self._planner_factory, dict(self.cfg.planner))
-            try:
-                runner.start()
-            except DriveError as e:
-                log.error("planner restart failed: %s", e)
-                return
-            if self._closed:
-                runner.close()
-            else:
-                self._runner = runner
-
-        self._restart = threading.Thread(target=restart, name="planner-restart", daemon=True)
-        self._restart.start()
-
     # ------------------------------------------------------------------ telemetry
     def _publish(self, topic: str, message: Any) -> None:
         if self.publisher is not None:
@@ -779,7 +616,7 @@ class Daemon:
         self._publish(
             "safety/event",
             safety_event_msg(
-                _shutdown_event(self._clock(), state), mono_to_wall_ns=self._wall() - self._clock()
+                shutdown_event(self._clock(), state), mono_to_wall_ns=self._wall() - self._clock()
             ),
         )
         for k in range(NEUTRAL_ROUNDS):
@@ -787,9 +624,3 @@ class Daemon:
                 time.sleep(self._cmd_period_ns / 1e9)
             self._receive(self._clock())
             self.send_neutral()
-
-
-def _shutdown_event(now_ns: int, state: str) -> Any:
-    from drive.safety import SafetyEvent
-
-    return SafetyEvent(now_ns, "transition", state, "DISENGAGED", "shutdown")
