@@ -34,6 +34,7 @@ def _run(args: argparse.Namespace) -> int:
     import time
 
     from drive.bus import open_bus
+    from drive.sim.dbw import FaultCode
     from drive.sim.ecu import EcuEmulator
     from drive.sim.ecu_config import load_sim_config
     from drive.sim.ecu_perception import InputMessage, ZenohInputPublisher
@@ -53,18 +54,6 @@ def _run(args: argparse.Namespace) -> int:
     previous = {s: signal.signal(s, _stop) for s in (signal.SIGTERM, signal.SIGINT)}
     bus = open_bus(cfg.bus)
     try:
-        start_ns = time.monotonic_ns()
-        world = SimWorld(scenario, cfg.world, start_ns=start_ns)
-        ecu = EcuEmulator(
-            bus,
-            world,
-            monitor=cfg.monitor,
-            perception=cfg.perception,
-            driver=DriverScript(cfg.driver) if cfg.driver is not None else None,
-            engage_on_request=cfg.engage_on_request,
-        )
-        bus.set_filters(ecu.filters())
-        until = None if cfg.duration_s is None else start_ns + round(cfg.duration_s * 1e9)
         with contextlib.ExitStack() as stack:
             publish = None
             publisher = None
@@ -78,6 +67,21 @@ def _run(args: argparse.Namespace) -> int:
                 def publish(message: InputMessage) -> None:
                     publisher.publish(message)
 
+            # The world's clock starts now, when everything is open (no catch-up burst).
+            start_ns = time.monotonic_ns()
+            world = SimWorld(scenario, cfg.world, start_ns=start_ns)
+            ecu = EcuEmulator(
+                bus,
+                world,
+                monitor=cfg.monitor,
+                perception=cfg.perception,
+                driver=DriverScript(cfg.driver) if cfg.driver is not None else None,
+                engage_on_request=cfg.engage_on_request,
+            )
+            bus.set_filters(ecu.filters())
+            for fault in cfg.faults:
+                ecu.schedule_fault(fault.t_s, FaultCode[fault.code])
+            until = None if cfg.duration_s is None else start_ns + round(cfg.duration_s * 1e9)
             print(
                 f"amdrive sim: {scenario.name} (seed {scenario.seed}) on "
                 f"{cfg.bus.interface}:{cfg.bus.channel}",
