@@ -18,8 +18,9 @@ As with the planner process, one solve is in flight at a time: a planning tick t
 while a result is still held back is an overrun (counted, and a planner failure for the core,
 which falls back on the previous plan exactly as the daemon does when the process is busy).
 
-This overrides two hooks of the daemon's planning path (``_plan``, ``_poll_planner``) and
-otherwise uses the daemon unchanged: bus I/O, monitor, core, gate, encoding, inputs.
+This replaces the daemon's :class:`~drive.daemon_planning.PlanningDriver` by a subclass whose
+``plan``/``poll`` hold the result back, and otherwise uses the daemon unchanged: bus I/O,
+monitor, core, gate, encoding, inputs, and the driver's own handling of a result.
 """
 
 from __future__ import annotations
@@ -29,28 +30,25 @@ from typing import Any
 
 from drive.config import DriveConfig
 from drive.daemon import Daemon
+from drive.daemon_planning import PlanningDriver
 
 
-class LockstepDaemon(Daemon):
-    """The daemon with an inline planner whose plans arrive after their latency.
+class LatencyPlanningDriver(PlanningDriver):
+    """The daemon's inline planning, with each result held back by its latency.
 
     ``solve_log`` holds ``(request stamp ns, wall-clock solve time s, status)`` of every solve
     (``status``: the plan's, or ``"raised"``).
     """
 
-    def __init__(self, cfg: DriveConfig, *, latency_s: float | None = None, **kwargs: Any) -> None:
-        if latency_s is not None and not latency_s >= 0.0:
-            raise ValueError(f"latency_s: must be >= 0 or None, got {latency_s}")
-        super().__init__(cfg, planner_mode="inline", **kwargs)
+    def __init__(self, *args: Any, latency_s: float | None, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
         self.latency_s = latency_s
         self.solve_log: list[tuple[int, float, str]] = []
         # (release at ns, plan, error, stamp of the request)
         self._held: tuple[int, Any, str, int] | None = None
 
-    def _poll_planner(self, now_ns: int) -> None:
-        self._release(now_ns)
-
-    def _release(self, now_ns: int) -> None:
+    def poll(self, now_ns: int) -> None:
+        """Release the held result once its latency has elapsed."""
         held = self._held
         if held is None or now_ns < held[0]:
             return
@@ -58,7 +56,8 @@ class LockstepDaemon(Daemon):
         _, plan, error, stamp_ns = held
         self._on_result(plan, error, stamp_ns, now_ns)
 
-    def _plan(self, now_ns: int) -> None:
+    def plan(self, now_ns: int) -> None:
+        """Solve the core's request now; hold the result back (an overrun while held)."""
         if self._held is not None:
             self.counters.planner_overruns += 1
             self.core.on_planner_failure("planner overrun: previous solve still running")
@@ -73,7 +72,7 @@ class LockstepDaemon(Daemon):
         plan: Any = None
         error = ""
         try:
-            plan = self._inline_planner.plan(request)
+            plan = self._inline.plan(request)
         except Exception as e:  # the planner's failure is a fallback, never a crash
             error = f"{type(e).__name__}: {e}"
         solve_s = time.perf_counter() - t0
@@ -81,4 +80,32 @@ class LockstepDaemon(Daemon):
         self.solve_log.append((request.stamp_ns, solve_s, status))
         delay_s = solve_s if self.latency_s is None else self.latency_s
         self._held = (now_ns + round(delay_s * 1e9), plan, error, request.stamp_ns)
-        self._release(now_ns)
+        self.poll(now_ns)  # a zero latency releases at once
+
+
+class LockstepDaemon(Daemon):
+    """The daemon with an inline planner whose plans arrive after their latency
+    (:class:`LatencyPlanningDriver`; ``solve_log`` is its log)."""
+
+    def __init__(self, cfg: DriveConfig, *, latency_s: float | None = None, **kwargs: Any) -> None:
+        if latency_s is not None and not latency_s >= 0.0:
+            raise ValueError(f"latency_s: must be >= 0 or None, got {latency_s}")
+        super().__init__(cfg, planner_mode="inline", **kwargs)
+        base = self.planning
+        self.planning = LatencyPlanningDriver(
+            self.core,
+            self.counters,
+            latency_s=latency_s,
+            mode="inline",
+            factory=base._factory,
+            section=dict(cfg.planner),
+            publish=self._publish,
+            warn=self._warn,
+            wall_clock_ns=base._wall,
+        )
+
+    @property
+    def solve_log(self) -> list[tuple[int, float, str]]:
+        """``(request stamp ns, wall-clock solve time s, status)`` of every solve."""
+        planning = self.planning
+        return planning.solve_log if isinstance(planning, LatencyPlanningDriver) else []
