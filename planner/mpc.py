@@ -69,7 +69,8 @@ class MpcPlanner:
 
     @property
     def last_plan(self) -> Plan | None:
-        """The most recent plan (``None`` before the first tick or after :meth:`reset`)."""
+        """The most recent successful plan, the one the next tick warm-starts from (``None``
+        before the first success or after :meth:`reset`)."""
         return self._last
 
     def scene(
@@ -102,8 +103,10 @@ class MpcPlanner:
     ) -> Plan:
         """Plan from ``ego`` at time ``stamp_s`` (any monotonic clock, seconds).
 
-        Warm start: the previous plan shifted by ``stamp_s - previous stamp``, used when it is
-        finite and not older than its horizon; otherwise a straight line at the current speed.
+        Warm start: the previous successful plan shifted by ``stamp_s - previous stamp``, used
+        when it is finite and not older than its horizon; otherwise a straight line at the
+        current speed. A failed solve is never a warm start: its iterate is what failed (an
+        infeasible or unconverged guess would make every later tick fail from it too).
         The previous command (for the jerk cost) defaults to the previous plan's command now
         in force, else the current speed. Bad inputs raise (``ValueError`` subclasses); a failed
         solve is *returned* with ``ok == False`` and the reason in ``status``/``message``.
@@ -143,6 +146,7 @@ class MpcPlanner:
                 message=str(e),
             )
         plan = dataclasses.replace(plan, warm_started=guess is not None)
-        self._last = plan
-        self._last_stamp_s = stamp_s
+        if plan.ok:
+            self._last = plan
+            self._last_stamp_s = stamp_s
         return plan

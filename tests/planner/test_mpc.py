@@ -9,6 +9,7 @@ from planner_cases import EGO, GOAL_BEHIND_OBSTACLE, GOAL_CONFIG, REACHABLE_GOAL
 from planner import EgoState, MpcPlanner, Plan
 from planner.models import rollout
 from planner.mpc import shift_inputs
+from planner.problem import constant_velocity_obstacle
 
 
 def test_plan_has_the_contract_fields() -> None:
@@ -103,3 +104,31 @@ def test_receding_horizon_drives_past_the_obstacle() -> None:
         assert plan.max_violation_m <= 1e-3
         ego = _advance(planner, ego, plan)
     assert ego.x_m > 30.0  # past the obstacle at x = 25
+
+
+def test_a_failed_solve_is_never_the_next_warm_start() -> None:
+    # one OSQP iteration a QP: no step is accepted, the solve fails
+    starved = GOAL_CONFIG.model_copy(
+        update={"solver": GOAL_CONFIG.solver.model_copy(update={"osqp_max_iter": 1})}
+    )
+    planner = MpcPlanner(starved)
+    first = planner.plan(EGO, GOAL_BEHIND_OBSTACLE, [static_obstacle()], stamp_s=0.0)
+    assert not first.ok
+    assert planner.last_plan is None
+    second = planner.plan(EGO, GOAL_BEHIND_OBSTACLE, [static_obstacle()], stamp_s=0.1)
+    assert not second.warm_started
+
+
+def test_after_a_failure_the_last_good_plan_stays_the_warm_start() -> None:
+    planner = MpcPlanner(GOAL_CONFIG)
+    good = planner.plan(EGO, REACHABLE_GOAL, stamp_s=0.0)
+    assert good.ok
+    # the ego put on top of an obstacle that fills the road ahead: no feasible plan
+    wall = constant_velocity_obstacle(
+        1.0, 0.0, 0.0, 0.0, n_steps=50, dt_s=0.1, circle_offsets_m=(0.0,), radius_m=30.0
+    )
+    bad = planner.plan(EGO, REACHABLE_GOAL, [wall], stamp_s=0.1)
+    assert not bad.ok
+    assert planner.last_plan is good
+    again = planner.plan(EGO, REACHABLE_GOAL, stamp_s=0.2)
+    assert again.ok and again.warm_started
