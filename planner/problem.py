@@ -151,7 +151,7 @@ class SolverSettings(_Frozen):
     # early at visibly worse plans (the steps crawl), so accuracy comes first
     osqp_eps_abs: float = Field(1e-4, gt=0.0, allow_inf_nan=False)
     osqp_eps_rel: float = Field(1e-4, gt=0.0, allow_inf_nan=False)
-    osqp_max_iter: int = Field(1000, gt=0)
+    osqp_max_iter: int = Field(4000, gt=0)
     osqp_polishing: bool = False
     osqp_step_form: bool = False
     osqp_scaled_termination: bool = False

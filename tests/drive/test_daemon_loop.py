@@ -59,7 +59,7 @@ def test_engage_with_the_button_follow_the_lane_then_the_driver_brakes_to_a_stop
 def test_sensor_dropout_leads_to_a_controlled_stop() -> None:
     def drop(b: Bench) -> None:
         if b.now_ns == 8_000_000_000:
-            b.vehicle.drop.add("WHEEL_SPEEDS")
+            b.vehicle.drop.update(("WHEEL_SPEEDS_FRONT", "WHEEL_SPEEDS_REAR"))
 
     with Bench() as b:
         tr = b.run(14.0, each_ms=drop)
@@ -70,7 +70,8 @@ def test_sensor_dropout_leads_to_a_controlled_stop() -> None:
     # wheel_speeds times out after 50 ms: the stop starts within 50 ms + one command period
     # (+ 20 ms: the trace samples the gate every 20 ms, the ticks run 1 ms after the samples)
     assert stop is not None and stop <= 8.0 + 0.05 + 0.02 + 0.02 + 0.001
-    assert "input_stale:wheel_speeds" in faults and timeouts.get("WHEEL_SPEEDS") == 1
+    assert "input_stale:wheel_speeds" in faults
+    assert timeouts.get("WHEEL_SPEEDS_FRONT") == 1 and timeouts.get("WHEEL_SPEEDS_REAR") == 1
     assert tr.speed_mps[-1] < 0.05
     # stopped under the gate's brake ramp (3 m/s^2 from ~5 m/s), then disengaged with the fault
     assert tr.gate[-1] == "FAULT"
