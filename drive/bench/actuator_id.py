@@ -26,7 +26,7 @@ from __future__ import annotations
 import json
 import math
 import sys
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -63,10 +63,15 @@ def fixed_identification() -> ActuatorIdentification:
     )
 
 
-def commanded_speed_mps(t_s: float) -> float:
-    """The step test's ``v_c`` at ``t_s`` after the start."""
-    v = STEP_START_MPS
-    for t0, speed in STEP_SCHEDULE:
+def commanded_speed_mps(
+    t_s: float,
+    schedule: Sequence[tuple[float, float]] = STEP_SCHEDULE,
+    start_mps: float = STEP_START_MPS,
+) -> float:
+    """The step test's ``v_c`` at ``t_s`` after the start (``schedule``: ``(t_s, v)`` steps,
+    ``start_mps`` before the first)."""
+    v = start_mps
+    for t0, speed in schedule:
         if t_s >= t0:
             v = speed
     return v
@@ -76,21 +81,41 @@ class StepPlanner:
     """A planner for the step test: straight ahead from the current pose, ``v_c`` by the
     schedule, the body velocity predicted by the first-order model with :data:`FIXED_TAU_S`
     (the speed controller follows ``v_c``; the predicted ``v`` only shapes its feed-forward).
+
+    ``schedule`` is ``(t_s, v_c)`` steps after ``origin_ns`` (``None``: the first request's
+    stamp), ``start_mps`` the ``v_c`` before the first step.
     """
 
-    def __init__(self, section: Mapping[str, Any]) -> None:
+    def __init__(
+        self,
+        section: Mapping[str, Any],
+        *,
+        schedule: Sequence[tuple[float, float]] = STEP_SCHEDULE,
+        start_mps: float = STEP_START_MPS,
+        origin_ns: int | None = START_NS,
+    ) -> None:
         n = int(section.get("horizon_steps", 50))
         self.n = n
         self.dt_s = float(section.get("dt_s", 0.1))
+        self.schedule = tuple(schedule)
+        self.start_mps = float(start_mps)
+        self.origin_ns = origin_ns
 
     def plan(self, request: Any) -> Any:
         from planner import Plan
 
         n, dt = self.n, self.dt_s
         ego = request.ego
-        t0_s = (request.stamp_ns - START_NS) / 1e9
+        if self.origin_ns is None:
+            self.origin_ns = int(request.stamp_ns)
+        t0_s = (request.stamp_ns - self.origin_ns) / 1e9
         t = np.arange(n + 1, dtype=np.float64) * dt
-        v_cmd = np.array([commanded_speed_mps(t0_s + (k + 1) * dt) for k in range(n)])
+        v_cmd = np.array(
+            [
+                commanded_speed_mps(t0_s + (k + 1) * dt, self.schedule, self.start_mps)
+                for k in range(n)
+            ]
+        )
         m = math.exp(-dt / FIXED_TAU_S)
         v = np.empty(n + 1)
         v[0] = ego["v_mps"]

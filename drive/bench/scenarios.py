@@ -32,7 +32,7 @@ from __future__ import annotations
 import math
 import time
 import uuid
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -46,6 +46,7 @@ from drive.config import DriveConfig, validate_config
 from drive.framelog import FrameLog, FrameLogConfig
 from drive.sim.metrics import gap_series_m
 from drive.sim.scenarios import Scenario
+from drive.sim.vehicle import DriverEvent, DriverScript
 from drive.sim.world import SimWorld, WorldParams
 
 ACTUATOR_NAMES: tuple[str, ...] = ("linear", "first-order", "tau-v")
@@ -190,12 +191,16 @@ def run_lockstep(
     latency_s: float | None = None,
     world_params: WorldParams | None = None,
     planner_factory: str | None = None,
+    driver_events: Sequence[DriverEvent] = (),
+    stop: Callable[[Any, int], bool] | None = None,
 ) -> LockstepRun:
     """Daemon and simulated car in lock-step on one ``virtual`` channel (module docstring).
 
     ``actuator`` is the ``[planner.actuator]`` table; ``latency_s`` the planner's latency in
     simulated time (``None``: each solve's measured time, :mod:`drive.bench.lockstep`);
-    ``planner_factory`` replaces the AM-MPC (the step test).
+    ``planner_factory`` replaces the AM-MPC (the step test); ``driver_events`` are the safety
+    driver's inputs (pedals, buttons; seconds after the start) beside the ENGAGE presses;
+    ``stop(daemon, now_ns)`` ends the run early when it returns true (checked every step).
     """
     from drive.bench.lockstep import LockstepDaemon
     from drive.sim.ecu import EcuEmulator
@@ -208,6 +213,8 @@ def run_lockstep(
     log_path = out_dir / f"{stem}.log"
 
     world = SimWorld(scenario, world_params, start_ns=START_NS)
+    if driver_events:
+        world.vehicle.driver = DriverScript([*world.vehicle.driver.events, *driver_events])
     route = RouteInputs(scenario, _horizon_s(cfg))
     clock = _SimClock(START_NS)
     tap = _FrameTap(channel, log_path)
@@ -258,6 +265,8 @@ def run_lockstep(
                 presses += 1
                 engaged_at_ns = now if engaged_at_ns is None else engaged_at_ns
                 ecu.press_engage(now)
+            if stop is not None and stop(daemon, now):
+                break
     finally:
         daemon.close()
         ecu_bus.shutdown()

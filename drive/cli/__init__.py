@@ -19,7 +19,7 @@ from collections.abc import Sequence
 
 # group -> list of (module, ...). A group of None means a top-level subcommand.
 _SUBCOMMANDS: dict[str | None, list[str]] = {
-    None: ["drive.cli.run", "drive.cli.sim"],
+    None: ["drive.cli.run", "drive.cli.sim", "drive.cli.steptest"],
     "bench": [
         "drive.cli.bench_planner",
         "drive.cli.bench_can",
