@@ -48,7 +48,7 @@ class StepTestConfig(_Frozen):
     """``[steptest]``: the sequence of commanded speeds."""
 
     steps_mps: tuple[float, ...] = Field((5.0, 10.0, 15.0, 10.0, 5.0), min_length=2)
-    hold_s: float = Field(8.0, gt=0.0, allow_inf_nan=False)
+    hold_s: float = Field(12.0, gt=0.0, allow_inf_nan=False)
     lead_in_s: float = Field(5.0, ge=0.0, allow_inf_nan=False)
 
     @field_validator("steps_mps")
@@ -82,13 +82,24 @@ class SimConfig(_Frozen):
     brake_pedal_pct: float = Field(30.0, gt=0.0, le=100.0)
 
 
+class LogConfig(_Frozen):
+    """``[log]``: where the frame log (``<out_dir>/<stem>.log``) and the summary go
+    (``out_dir`` relative to the config file)."""
+
+    out_dir: Path = Path("steptest-out")
+    stem: str = Field("steptest", min_length=1, pattern=r"^[A-Za-z0-9_.-]+$")
+
+
 class StepTestFile(_Frozen):
-    """The ``--config`` file: ``[steptest]``, ``[sim]`` and where the log goes."""
+    """The ``--config`` file: ``[steptest]``, ``[sim]`` and ``[log]``."""
 
     steptest: StepTestConfig = StepTestConfig()
     sim: SimConfig = SimConfig()
-    out_dir: Path = Path("steptest-out")
-    stem: str = Field("steptest", min_length=1, pattern=r"^[A-Za-z0-9_.-]+$")
+    log: LogConfig = LogConfig()
+
+    def with_out_dir(self, out_dir: Path) -> StepTestFile:
+        """The same config writing to ``out_dir``."""
+        return self.model_copy(update={"log": self.log.model_copy(update={"out_dir": out_dir})})
 
 
 def load_steptest_config(path: Path) -> StepTestFile:
@@ -101,8 +112,8 @@ def load_steptest_config(path: Path) -> StepTestFile:
     except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as e:
         raise ConfigError(f"{path}: not a readable TOML file: {e}") from e
     cfg = validate_section(StepTestFile, data, path="", source=str(path))
-    if not cfg.out_dir.is_absolute():
-        cfg = cfg.model_copy(update={"out_dir": path.parent / cfg.out_dir})
+    if not cfg.log.out_dir.is_absolute():
+        cfg = cfg.with_out_dir(path.parent / cfg.log.out_dir)
     return cfg
 
 
@@ -194,8 +205,8 @@ def run_sim(cfg: StepTestFile, *, lockstep: bool) -> StepTestResult:
         run = run_lockstep(
             scenario,
             {"model": "first-order", "tau_s": FIXED_TAU_S},
-            out_dir=cfg.out_dir,
-            stem=cfg.stem,
+            out_dir=cfg.log.out_dir,
+            stem=cfg.log.stem,
             realtime=not lockstep,
             latency_s=0.0,
             planner_factory=PLANNER_FACTORY,

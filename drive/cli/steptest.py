@@ -1,7 +1,7 @@
 """``amdrive steptest --config FILE``: a scripted sequence of velocity steps for sysid.
 
 The daemon drives the steps of the config's ``[steptest]`` (default 5 → 10 → 15 → 10 → 5 m/s,
-8 s each) with the safety gate active and every frame logged (candump ``.log``); an override or
+12 s each) with the safety gate active and every frame logged (candump ``.log``); an override or
 a fault ends the test, says why and exits 1, the log kept. ``amdrive-sysid fit`` on the log
 writes the ``actuator.toml`` the daemon's config includes. ``--sim`` runs against the simulated
 car in this process (real time, or ``--lockstep`` on the simulated clock, faster).
@@ -32,7 +32,9 @@ def add_subparser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser
         action="store_true",
         help="with --sim: on the simulated clock, faster than real time",
     )
-    parser.add_argument("--out", type=Path, default=None, help="output folder (overrides out_dir)")
+    parser.add_argument(
+        "--out", type=Path, default=None, help="output folder (overrides log.out_dir)"
+    )
     parser.set_defaults(func=_run)
 
 
@@ -41,7 +43,7 @@ def _run(args: argparse.Namespace) -> int:
 
     cfg = StepTestFile() if args.config is None else load_steptest_config(args.config)
     if args.out is not None:
-        cfg = cfg.model_copy(update={"out_dir": args.out})
+        cfg = cfg.with_out_dir(args.out)
     if args.lockstep and not args.sim:
         raise ValueError("--lockstep: only with --sim")
     if not args.sim:
@@ -56,8 +58,8 @@ def _run(args: argparse.Namespace) -> int:
         file=sys.stderr,
     )
     result = run_sim(cfg, lockstep=args.lockstep)
-    cfg.out_dir.mkdir(parents=True, exist_ok=True)
-    summary = cfg.out_dir / f"{cfg.stem}.json"
+    cfg.log.out_dir.mkdir(parents=True, exist_ok=True)
+    summary = cfg.log.out_dir / f"{cfg.log.stem}.json"
     summary.write_text(summary_json(cfg, result))
     status = "completed" if result.completed else "ABORTED"
     print(
@@ -67,6 +69,6 @@ def _run(args: argparse.Namespace) -> int:
         file=sys.stderr,
     )
     if result.completed:
-        print(f"next: amdrive-sysid fit {result.log_path} --out {cfg.out_dir / 'sysid'}")
+        print(f"next: amdrive-sysid fit {result.log_path} --out {cfg.log.out_dir / 'sysid'}")
         return 0
     return 1

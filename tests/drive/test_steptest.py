@@ -2,7 +2,7 @@
 config errors, and the loop closed through ``amdrive-sysid fit`` into the planner config.
 
 The runs are lock-step (simulated clock, planner latency fixed at 0): deterministic. The
-default sequence (5 → 10 → 15 → 10 → 5 m/s, 8 s each) takes about 7 s of wall clock.
+default sequence (5 → 10 → 15 → 10 → 5 m/s, 12 s each) takes about 10 s of wall clock.
 """
 
 from __future__ import annotations
@@ -21,8 +21,8 @@ from drive.cli import main
 DBC = Path(__file__).resolve().parents[2] / "can_dbc" / "amdrive_vehicle.dbc"
 
 #: the first-order fit % of every step of the default sequence is above this (measured 85.0
-#: to 86.7 on this stack); the chosen (second-order) model's above CHOSEN_FIT_PCT (measured
-#: 98.5 to 98.8)
+#: to 85.9 on this stack: the closed-loop response is S-shaped, sysid chooses second order);
+#: the chosen (second-order) model's above CHOSEN_FIT_PCT (measured 98.3 to 98.6)
 FIRST_ORDER_FIT_PCT = 80.0
 CHOSEN_FIT_PCT = 95.0
 
@@ -57,11 +57,11 @@ def test_the_sequence_is_driven_and_on_the_bus(default_run: tuple[int, Path]) ->
     assert summary["completed"] is True
     levels = _levels(_setpoints(out / "steptest.log"))
     # 0 while disengaged, then the sequence, each level from its step time (first plan at
-    # about 0.05 s; lead-in 5 s + hold 8 s before the first step)
+    # about 0.05 s; lead-in 5 s + hold 12 s before the first step)
     assert [v for _, v in levels] == [0.0, 5.0, 10.0, 15.0, 10.0, 5.0]
     starts = [t for t, _ in levels[2:]]
     for k, t in enumerate(starts):
-        assert t == pytest.approx(0.05 + 13.0 + 8.0 * k, abs=0.15)
+        assert t == pytest.approx(0.05 + 17.0 + 12.0 * k, abs=0.15)
 
 
 def test_the_fit_of_the_log_is_the_daemons_actuator_config(
@@ -85,8 +85,10 @@ def test_the_fit_of_the_log_is_the_daemons_actuator_config(
         models: dict[str, Any] = step["models"]
         assert models["first_order"]["fit_pct"] > FIRST_ORDER_FIT_PCT
         assert models[step["chosen"]]["fit_pct"] > CHOSEN_FIT_PCT
+    # the planner's first-order tau: the median over the steps (measured 2.117 s: accel 3.27
+    # and 3.68 s, decel 0.95 and 0.97 s)
     tau_s = fit["summary"]["planner"]["tau_s"]
-    assert 0.3 < tau_s < 6.0
+    assert 0.9 < tau_s < 4.0
     # the two down-steps are the same response (the fit is repeatable on this stack)
     decel = [s["models"]["first_order"]["tau_s"] for s in fit["steps"] if s["direction"] == "decel"]
     assert decel[0] == pytest.approx(decel[1], rel=0.05)
@@ -141,3 +143,11 @@ def test_a_bad_config_exits_2_naming_the_field(
     err = capsys.readouterr().err
     assert err.startswith("error: ") and field in err
     assert not (tmp_path / "steptest-out").exists()
+
+
+def test_without_the_simulator_it_refuses_clearly(capsys: pytest.CaptureFixture[str]) -> None:
+    # on a car's bus the step test is not built: a clear error, never a half-run
+    assert main(["steptest"]) == 2
+    assert "run it against the simulator (--sim)" in capsys.readouterr().err
+    assert main(["steptest", "--lockstep"]) == 2
+    assert "--lockstep: only with --sim" in capsys.readouterr().err
