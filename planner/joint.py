@@ -32,13 +32,13 @@ from planner.problem import PlannerConfig
 from planner.qp import FixedQP, QpPattern, QpResult, osqp_settings
 from planner.scp import (
     Scene,
+    cold_guess,
     cost_terms,
     max_violation_m,
     merit,
     roll,
     select_slots,
     slot_coefficients,
-    straight_guess,
 )
 
 FloatArray = NDArray[np.float64]
@@ -210,13 +210,13 @@ class JointSolver:
         self.qp = JointQP(config)
 
     def solve(self, scene: Scene, guess: tuple[FloatArray, FloatArray] | None = None) -> Plan:
-        """Iterate joint QPs from ``guess = (θ̈, v_c)`` (a straight line if ``None``)."""
+        """Iterate joint QPs from ``guess = (θ̈, v_c)`` (``solver.cold_guess`` if ``None``)."""
         if scene.config != self.config:
             raise SolverError("the scene was made for another PlannerConfig than this solver")
         t_start = time.perf_counter()
         n = self.config.horizon_steps
         s = scene.config.solver
-        theta_ddot, v_cmd = straight_guess(scene) if guess is None else guess
+        theta_ddot, v_cmd = cold_guess(scene) if guess is None else guess
         traj = roll(scene, np.asarray(theta_ddot, float), np.asarray(v_cmd, float))
         j_prev = cost_terms(scene, traj)["total"]
         slack_weight = s.slack_weight

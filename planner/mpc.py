@@ -17,7 +17,7 @@ from planner.joint import JointSolver
 from planner.models import angular_maps
 from planner.plan import Plan
 from planner.problem import AnyObstacle, EgoState, Goal, PlannerConfig
-from planner.scp import Scene, make_scene, roll, straight_guess
+from planner.scp import Scene, cold_guess, make_scene, roll
 
 FloatArray = NDArray[np.float64]
 
@@ -103,7 +103,8 @@ class MpcPlanner:
         """Plan from ``ego`` at time ``stamp_s`` (any monotonic clock, seconds).
 
         Warm start: the previous plan shifted by ``stamp_s - previous stamp``, used when it is
-        finite and not older than its horizon; otherwise a straight line at the current speed.
+        finite and not older than its horizon; otherwise the cold guess (``solver.cold_guess``,
+        by default a straight line at the current speed).
         The previous command (for the jerk cost) defaults to the previous plan's command now
         in force, else the current speed. Bad inputs raise (``ValueError`` subclasses); a failed
         solve is *returned* with ``ok == False`` and the reason in ``status``/``message``.
@@ -131,7 +132,7 @@ class MpcPlanner:
             plan = self._solver.solve(scene, guess)
         except SolverError as e:
             t0 = time.perf_counter()
-            fallback = guess if guess is not None else straight_guess(scene)
+            fallback = guess if guess is not None else cold_guess(scene)
             plan = make_plan(
                 scene,
                 roll(scene, *fallback),

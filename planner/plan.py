@@ -42,7 +42,7 @@ class Plan:
     max_slack_m
         Largest collision slack of the last QP(s) (0 for IPOPT, which has none).
     warm_started
-        Whether the solve started from the previous plan (else from a straight line).
+        Whether the solve started from the previous plan (else from ``solver.cold_guess``).
     """
 
     t_s: FloatArray

@@ -135,6 +135,10 @@ class SolverSettings(_Frozen):
     """Settings of the SCP solvers (AM and joint share them, so the comparison is fair)."""
 
     max_iterations: int = Field(30, gt=0)
+    # cold start (no previous plan): "straight" = a straight line at the current speed (the
+    # brief's); "goal_arc" = the arc from the current pose through the goal, which on a curved
+    # road follows the lane (see planner.scp.goal_arc_guess)
+    cold_guess: Literal["straight", "goal_arc"] = "straight"
     cost_tolerance: float = Field(1e-3, gt=0.0, allow_inf_nan=False)
     trust_region_theta_rad: float = Field(0.2, gt=0.0, allow_inf_nan=False)
     trust_region_v_mps: float = Field(3.0, gt=0.0, allow_inf_nan=False)

@@ -30,10 +30,10 @@ from planner.plan import Plan
 from planner.problem import PlannerConfig
 from planner.scp import (
     Scene,
+    cold_guess,
     max_violation_m,
     nearest_per_group,
     roll,
-    straight_guess,
 )
 
 FloatArray = NDArray[np.float64]
@@ -231,7 +231,7 @@ class ReferenceSolver:
 
     # ------------------------------------------------------------------ solve
     def solve(self, scene: Scene, guess: tuple[FloatArray, FloatArray] | None = None) -> Plan:
-        """Solve the exact NLP from ``guess = (θ̈, v_c)`` (a straight line if ``None``)."""
+        """Solve the exact NLP from ``guess = (θ̈, v_c)`` (``solver.cold_guess`` if ``None``)."""
         if scene.config != self.config:
             raise SolverError("the scene was made for another PlannerConfig than this solver")
         t_start = time.perf_counter()
@@ -239,7 +239,7 @@ class ReferenceSolver:
         lim = scene.config.limits
         n_groups = len(scene.group_slices)
         solver, lbx, ubx, lbg, ubg = self._build(scene, n_groups)
-        theta_ddot, v_cmd = straight_guess(scene) if guess is None else guess
+        theta_ddot, v_cmd = cold_guess(scene) if guess is None else guess
         traj = roll(scene, np.asarray(theta_ddot, float), np.asarray(v_cmd, float))
         steps = np.arange(1, n + 1)
         reach = np.maximum(abs(scene.state[3]) - steps * dt * lim.yaw_accel_max_radps2, 0.0)

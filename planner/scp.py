@@ -338,6 +338,42 @@ def straight_guess(scene: Scene) -> tuple[FloatArray, FloatArray]:
     return np.zeros(scene.n_steps), np.full(scene.n_steps, v)
 
 
+def goal_arc_guess(scene: Scene) -> tuple[FloatArray, FloatArray]:
+    """Cold start along the circular arc from the current pose through the goal position.
+
+    The arc tangent to the heading through the goal (``κ = 2 Δy / (Δx² + Δy²)`` in the ego
+    frame, the pure-pursuit arc) at the current speed: its yaw rate ``κ v`` (clipped to the
+    yaw-rate and curvature bounds) is reached from ``θ̇_0`` at the largest yaw acceleration.
+    On a curved road with the goal on the lane centre ahead this follows the lane; with the
+    goal straight ahead it is the straight line.
+    """
+    lim = scene.config.limits
+    n, dt = scene.n_steps, scene.dt_s
+    _, _, th0, rate0, v0 = scene.state
+    gx, gy, _ = scene.goal  # relative to the ego (scene origin)
+    c, s = math.cos(th0), math.sin(th0)
+    ahead, left = c * gx + s * gy, -s * gx + c * gy
+    dist2 = ahead * ahead + left * left
+    kappa = 2.0 * left / dist2 if dist2 > 1e-6 else 0.0
+    kappa = min(max(kappa, -lim.curvature_max_1pm), lim.curvature_max_1pm)
+    v = min(max(v0, 0.0), lim.speed_max_mps)
+    omega = min(max(kappa * v, -lim.yaw_rate_max_radps), lim.yaw_rate_max_radps)
+    theta_ddot = np.zeros(n)
+    rate = rate0
+    for i in range(n):
+        step = min(max((omega - rate) / dt, -lim.yaw_accel_max_radps2), lim.yaw_accel_max_radps2)
+        theta_ddot[i] = step
+        rate += step * dt
+    return theta_ddot, np.full(n, v)
+
+
+def cold_guess(scene: Scene) -> tuple[FloatArray, FloatArray]:
+    """The cold-start guess chosen by ``solver.cold_guess`` (``straight`` or ``goal_arc``)."""
+    if scene.config.solver.cold_guess == "goal_arc":
+        return goal_arc_guess(scene)
+    return straight_guess(scene)
+
+
 def roll(scene: Scene, theta_ddot: FloatArray, v_cmd: FloatArray) -> Trajectory:
     """Rollout of the full model from the scene's state."""
     return rollout(scene.state, theta_ddot, v_cmd, scene.actuator, scene.dt_s)

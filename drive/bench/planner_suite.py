@@ -2,19 +2,22 @@
 
 For every scenario a closed-loop receding-horizon run of AM (warm-started) produces the
 sequence of problem instances (ego state, goal, predicted obstacles at every tick; the plant
-between ticks is the planner's own model driven by the first input). Every solver then solves
-*the same instances* twice: **cold** (each tick from a straight line at the current speed) and
+between ticks is the planner's own model driven by the first input of a good plan, and after a
+failed solve the daemon's fallback: the last good plan shifted, then a controlled stop). Every
+solver then solves *the same instances* twice: **cold** (each tick from the scene's cold guess,
+a straight line at the current speed except on the curved road, see ``Scenario.cold_guess``) and
 **warm** (each tick from its own previous plan shifted by one tick). Costs are compared on
 identical problems; IPOPT solves the exact NLP and is the reference for the cost gap.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
@@ -63,6 +66,15 @@ class Scenario:
     vehicles: tuple[Vehicle, ...] = ()
     edges: tuple[StaticCircles, ...] = ()
     curve_radius_m: float | None = None  # lane centre is a left curve of this radius
+    # cold start of every solver on this scene (``solver.cold_guess``): the straight roads use
+    # the brief's straight line at the current speed; the curved road the arc through the goal
+    # (on the lane centre), since a straight line leaves the road within the horizon
+    cold_guess: Literal["straight", "goal_arc"] = "straight"
+
+    def config(self, base: PlannerConfig) -> PlannerConfig:
+        """``base`` with this scene's cold guess."""
+        solver = base.solver.model_copy(update={"cold_guess": self.cold_guess})
+        return base.model_copy(update={"solver": solver})
 
     def goal(self, ego: EgoState, horizon_s: float) -> Goal:
         """Terminal goal: the lane centre one horizon ahead at the desired speed."""
@@ -173,6 +185,7 @@ def scenarios() -> list[Scenario]:
             0.0,
             edges=_curved_edges(80.0, 260.0),
             curve_radius_m=80.0,
+            cold_guess="goal_arc",
         ),
     ]
 
@@ -187,33 +200,76 @@ class Instance:
     stamp_s: float
 
 
-def closed_loop(scenario: Scenario, config: PlannerConfig, ticks: int) -> list[Instance]:
-    """Run AM warm in closed loop and record every tick's problem."""
+#: the daemon's fallback (``drive.config`` safety defaults): follow the last good plan shifted
+#: in time for at most this long, then a controlled stop at ``STOP_DECEL_MPS2``, steering held
+FALLBACK_HORIZON_S = 1.0
+STOP_DECEL_MPS2 = 3.0
+
+
+@dataclass
+class ClosedLoopStats:
+    """How the simulated car was driven: by fresh plans, the fallback or the controlled stop."""
+
+    planned: int = 0
+    fallback: int = 0
+    stopping: int = 0
+
+
+def closed_loop(
+    scenario: Scenario,
+    config: PlannerConfig,
+    ticks: int,
+    stats: ClosedLoopStats | None = None,
+) -> list[Instance]:
+    """Run AM warm in closed loop and record every tick's problem.
+
+    The car executes a plan only when it is ``ok``; otherwise it does what the daemon does
+    (:mod:`drive.safety`): it follows the last good plan shifted by its age for at most
+    ``FALLBACK_HORIZON_S``, then brakes at ``STOP_DECEL_MPS2`` with the steering (curvature)
+    held (the brake is the DBW kit's, not the planner's actuator model).
+    """
     planner = MpcPlanner(config, "am")
+    stats = ClosedLoopStats() if stats is None else stats
     dt = config.dt_s
     horizon_s = config.horizon_steps * dt
     ego = scenario.ego
     out = []
+    good: Plan | None = None
+    good_stamp = 0.0
     for tick in range(ticks):
         t = tick * dt
         goal = scenario.goal(ego, horizon_s)
         obstacles = scenario.obstacles(t, config)
         out.append(Instance(ego, goal, obstacles, t))
         plan = planner.plan(ego, goal, obstacles, stamp_s=t)
-        traj = rollout(
-            ego.as_tuple(),
-            plan.theta_ddot_radps2[:1],
-            plan.v_cmd_mps[:1],
-            planner.actuator,
-            dt,
-        )
-        ego = EgoState(
-            x_m=float(traj.x_m[1]),
-            y_m=float(traj.y_m[1]),
-            theta_rad=float(traj.theta_rad[1]),
-            theta_dot_radps=float(traj.theta_dot_radps[1]),
-            v_mps=max(float(traj.v_mps[1]), 0.0),
-        )
+        if plan.ok:
+            good, good_stamp = plan, t
+        age = t - good_stamp
+        if good is not None and age < FALLBACK_HORIZON_S - 1e-9:
+            stats.planned += plan.ok
+            stats.fallback += not plan.ok
+            theta_ddot, v_cmd = shift_inputs(good, age, dt)
+            traj = rollout(ego.as_tuple(), theta_ddot[:1], v_cmd[:1], planner.actuator, dt)
+            ego = EgoState(
+                x_m=float(traj.x_m[1]),
+                y_m=float(traj.y_m[1]),
+                theta_rad=float(traj.theta_rad[1]),
+                theta_dot_radps=float(traj.theta_dot_radps[1]),
+                v_mps=max(float(traj.v_mps[1]), 0.0),
+            )
+        else:
+            stats.stopping += 1
+            v_next = max(ego.v_mps - STOP_DECEL_MPS2 * dt, 0.0)
+            v_mid = 0.5 * (ego.v_mps + v_next)
+            curvature = ego.theta_dot_radps / ego.v_mps if ego.v_mps > 0.1 else 0.0
+            theta = ego.theta_rad + curvature * v_mid * dt
+            ego = EgoState(
+                x_m=ego.x_m + v_mid * dt * math.cos(theta),
+                y_m=ego.y_m + v_mid * dt * math.sin(theta),
+                theta_rad=theta,
+                theta_dot_radps=curvature * v_next,
+                v_mps=v_next,
+            )
     return out
 
 
@@ -341,12 +397,22 @@ def run_suite(
         s: {"cold": [], "warm": []} for s in ("am", "joint", "ipopt")
     }
     problems = []
-    ref = ReferenceSolver(config)
-    scene_maker = MpcPlanner(config, "am")
+    refs: dict[str, ReferenceSolver] = {}
     t0 = time.perf_counter()
     for scenario in suite:
-        instances = closed_loop(scenario, config, ticks)
-        per_problem: dict[str, Any] = {"name": scenario.name, "ticks": ticks}
+        scene_config = scenario.config(config)
+        if scenario.cold_guess not in refs:  # the NLPs it builds are reused across scenes
+            refs[scenario.cold_guess] = ReferenceSolver(scene_config)
+        ref = refs[scenario.cold_guess]
+        scene_maker = MpcPlanner(scene_config, "am")
+        driven = ClosedLoopStats()
+        instances = closed_loop(scenario, scene_config, ticks, driven)
+        per_problem: dict[str, Any] = {
+            "name": scenario.name,
+            "ticks": ticks,
+            "cold_guess": scenario.cold_guess,
+            "closed_loop": dataclasses.asdict(driven),
+        }
         for solver in ("am", "joint", "ipopt"):
             per_problem[solver] = {}
             for mode in ("cold", "warm"):
@@ -354,7 +420,7 @@ def run_suite(
                 if solver == "ipopt":
                     run = run_ipopt(ref, scene_maker, instances, warm=warm)
                 else:
-                    run = run_mpc(solver, config, instances, warm=warm)
+                    run = run_mpc(solver, scene_config, instances, warm=warm)
                 runs[solver][mode].append(run)
                 times = run.times_ms()
                 per_problem[solver][mode] = {

@@ -157,3 +157,30 @@ def test_guess_beyond_a_road_edge_is_pulled_back_towards_the_road() -> None:
     last = slots.active & (slots.step == 19)
     # every constraint at the last step points back to the road (+y), none further out
     assert np.all(slots.normal[last, 1] > 0.99)
+
+
+def test_goal_arc_cold_guess_follows_a_circular_lane() -> None:
+    """Known answer: from a pose tangent to a circle, the arc through a goal on it is the circle."""
+    from planner.scp import cold_guess, goal_arc_guess, straight_guess
+
+    radius = 80.0
+    phi = 0.75
+    config = PlannerConfig(solver={"cold_guess": "goal_arc"})
+    goal = Goal(x_m=radius * np.sin(phi), y_m=radius * (1 - np.cos(phi)), theta_rad=phi)
+    ego = EgoState(x_m=0.0, y_m=0.0, theta_rad=0.0, v_mps=10.0)
+    scene = _scene(config, goal, [], ego)
+    theta_ddot, v_cmd = cold_guess(scene)
+    assert_allclose(v_cmd, 10.0)
+    traj = roll(scene, theta_ddot, v_cmd)
+    # the yaw rate ramps at the bound to v / R and stays there; the path stays on the circle
+    assert_allclose(traj.theta_dot_radps[-1], 10.0 / radius, rtol=1e-9)
+    assert np.all(np.abs(theta_ddot) <= config.limits.yaw_accel_max_radps2 + 1e-12)
+    # (within the drift of the model's forward-Euler positions: 0.12 m outwards over 50 m)
+    off_lane = np.hypot(traj.x_m, traj.y_m - radius) - radius
+    assert np.max(np.abs(off_lane)) < 0.15
+    # a goal straight ahead gives the straight line, which is also the default cold guess
+    ahead = _scene(config, Goal(x_m=50.0, y_m=0.0), [], ego)
+    for got, want in zip(goal_arc_guess(ahead), straight_guess(ahead), strict=True):
+        assert_allclose(got, want)
+    default = _scene(GOAL_CONFIG, goal, [], ego)
+    assert_allclose(cold_guess(default)[0], 0.0)
