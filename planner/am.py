@@ -302,6 +302,14 @@ class VelocityLayer:
         guess = np.concatenate(
             (traj.v_cmd_mps, traj.v_mps[1:], traj.x_m[1:], traj.y_m[1:], np.zeros(n))
         )
+        origin = np.zeros(5 * n)
+        # Speeds are solved for relative to the previous command: the jerk cost then has no
+        # linear term (Σ((Δ²v_c)/Δt²)² does not see a constant), so OSQP's relative tolerances
+        # (eps_rel·max(‖Pz‖, ‖q‖, ‖Aᵀy‖)) scale with the speed *changes* instead of with
+        # 2·w_jerk/Δt⁴·v_prev ≈ 5000. In absolute speeds a QP stopped ~10x short of its optimum
+        # and the SCP crawled (measured: 28 velocity QPs of 8 % cost decrease each on one
+        # straight-road tick, 2 with this origin).
+        origin[self.c : self.c + 2 * n] = scene.v_cmd_prev_mps
         return self.qp.solve(
             p_vals=self.p_vals,
             q=q,
@@ -310,6 +318,7 @@ class VelocityLayer:
             upper=upper,
             x0=guess,
             p_prox=self.p_prox,
+            origin=origin,
         )
 
 

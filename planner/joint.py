@@ -195,8 +195,10 @@ class JointQP:
                 np.zeros(n),
             )
         )
+        origin = np.zeros(8 * n)
+        origin[self.c : self.c + 2 * n] = scene.v_cmd_prev_mps  # v_c and v, as AM's layer
         return self.qp.solve(
-            p_vals=self.p_vals, q=q, a_vals=vals, lower=lower, upper=upper, x0=guess
+            p_vals=self.p_vals, q=q, a_vals=vals, lower=lower, upper=upper, x0=guess, origin=origin
         )
 
 

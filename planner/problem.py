@@ -157,6 +157,8 @@ class SolverSettings(_Frozen):
     osqp_eps_rel: float = Field(1e-4, gt=0.0, allow_inf_nan=False)
     osqp_max_iter: int = Field(1000, gt=0)
     osqp_polishing: bool = False
+    # how often OSQP checks its termination criteria (OSQP's default)
+    osqp_check_termination: int = Field(25, gt=0)
     osqp_step_form: bool = False
     osqp_scaled_termination: bool = False
 

@@ -36,6 +36,8 @@ class QpResult:
     status: str
     status_val: int
     iterations: int
+    #: OSQP's ``status_polish``: 1 polished, 0 not attempted, -1 failed (kept the ADMM point)
+    polish_status: int = 0
 
     @property
     def ok(self) -> bool:
@@ -153,6 +155,7 @@ class FixedQP:
         upper: FloatArray,
         x0: FloatArray | None = None,
         p_prox: FloatArray | None = None,
+        origin: FloatArray | None = None,
     ) -> QpResult:
         """Update the data in place (or set up on first use), warm start and solve.
 
@@ -162,12 +165,19 @@ class FixedQP:
         the terminal cost's linear term, which would otherwise make them metres wide.
         ``p_prox`` (same layout as ``p_vals``) adds a proximal term ``½dᵀ P_prox d`` on the
         step only: it conditions the QP without moving its fixed point.
+        ``origin`` (when ``step_form`` is off) is a fixed point the QP is solved relative to in
+        the same way (``d = x - origin``), warm-started at ``x0 - origin``.
         """
         p_step = p_vals if p_prox is None else p_vals + p_prox
         px = p_step[self._p_order]
         ax = a_vals[self._a_order]
         step_form = x0 is not None and self._step_form
-        base = np.asarray(x0, dtype=float) if step_form else np.zeros(self.n)
+        if step_form:
+            base = np.asarray(x0, dtype=float)
+        elif origin is not None:
+            base = np.asarray(origin, dtype=float)
+        else:
+            base = np.zeros(self.n)
         a_base = np.bincount(self._a_rows, weights=a_vals * base[self._a_cols], minlength=self.m)
         pv = p_vals * base[self._p_cols]
         p_base = np.bincount(self._p_rows, weights=pv, minlength=self.n) + np.bincount(
@@ -190,7 +200,7 @@ class FixedQP:
             if step_form:
                 self._solver.warm_start(x=np.zeros(self.n))
             elif x0 is not None:
-                self._solver.warm_start(x=x0)
+                self._solver.warm_start(x=np.asarray(x0, dtype=float) - base)
             res = self._solver.solve(raise_error=False)
         except (ValueError, RuntimeError, osqp.OSQPException) as e:
             raise SolverError(f"OSQP failed: {e}") from e
@@ -198,7 +208,9 @@ class FixedQP:
         x = base + np.asarray(res.x, dtype=float)
         if status_val in _OK_STATUSES and not np.all(np.isfinite(x)):
             status_val = int(osqp.SolverStatus.OSQP_NON_CVX)
-        return QpResult(x, str(res.info.status), status_val, int(res.info.iter))
+        return QpResult(
+            x, str(res.info.status), status_val, int(res.info.iter), int(res.info.status_polish)
+        )
 
 
 def osqp_settings(scene_config: PlannerConfig) -> dict[str, Any]:
@@ -210,6 +222,7 @@ def osqp_settings(scene_config: PlannerConfig) -> dict[str, Any]:
         "eps_rel": s.osqp_eps_rel,
         "max_iter": s.osqp_max_iter,
         "polishing": s.osqp_polishing,
+        "check_termination": s.osqp_check_termination,
         "step_form": s.osqp_step_form,
         "scaled_termination": s.osqp_scaled_termination,
         "warm_starting": True,
