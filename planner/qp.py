@@ -130,6 +130,16 @@ class FixedQP:
         indptr = np.concatenate(([0], np.cumsum(np.bincount(cols, minlength=n))))
         return order, rows[order], indptr
 
+    def _p_times(self, p_vals: FloatArray, vec: FloatArray) -> FloatArray:
+        """``P @ vec`` for the symmetric ``P`` whose upper triangle is ``p_vals``."""
+        upper = np.bincount(self._p_rows, weights=p_vals * vec[self._p_cols], minlength=self.n)
+        lower = np.bincount(
+            self._p_cols[self._p_off],
+            weights=(p_vals * vec[self._p_rows])[self._p_off],
+            minlength=self.n,
+        )
+        return np.asarray(upper + lower, dtype=float)
+
     @property
     def nnz(self) -> tuple[int, int]:
         """Stored entries of ``(P, A)``."""
@@ -163,10 +173,10 @@ class FixedQP:
         ``min ½dᵀPd + (P x0 + q)ᵀd`` s.t. ``l - A x0 ≤ A d ≤ u - A x0``. OSQP's relative
         tolerances then scale with the step instead of with the positions (tens of metres) and
         the terminal cost's linear term, which would otherwise make them metres wide.
-        ``p_prox`` (same layout as ``p_vals``) adds a proximal term ``½dᵀ P_prox d`` on the
-        step only: it conditions the QP without moving its fixed point.
         ``origin`` (when ``step_form`` is off) is a fixed point the QP is solved relative to in
         the same way (``d = x - origin``), warm-started at ``x0 - origin``.
+        ``p_prox`` (same layout as ``p_vals``) adds a proximal term ``½(x - x0)ᵀ P_prox (x - x0)``
+        around the guess: it conditions the QP without moving the SCP's fixed point.
         """
         p_step = p_vals if p_prox is None else p_vals + p_prox
         px = p_step[self._p_order]
@@ -179,13 +189,9 @@ class FixedQP:
         else:
             base = np.zeros(self.n)
         a_base = np.bincount(self._a_rows, weights=a_vals * base[self._a_cols], minlength=self.m)
-        pv = p_vals * base[self._p_cols]
-        p_base = np.bincount(self._p_rows, weights=pv, minlength=self.n) + np.bincount(
-            self._p_cols[self._p_off],
-            weights=(p_vals * base[self._p_rows])[self._p_off],
-            minlength=self.n,
-        )
-        q_step = q + p_base
+        q_step = q + self._p_times(p_vals, base)
+        if p_prox is not None and x0 is not None:
+            q_step = q_step - self._p_times(p_prox, np.asarray(x0, dtype=float) - base)
         lower_step = lower - a_base
         upper_step = upper - a_base
         try:

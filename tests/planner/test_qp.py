@@ -34,3 +34,13 @@ def test_solution_does_not_depend_on_the_origin(origin: np.ndarray | None) -> No
     res = qp.solve(**data, x0=np.array([0.5, 0.5]), origin=origin)
     assert res.ok
     assert_allclose(res.x, [1.5, -0.5], atol=1e-3)
+
+
+@pytest.mark.parametrize("origin", [None, np.array([20.0, -7.0])])
+def test_proximal_term_is_centred_on_the_guess(origin: np.ndarray | None) -> None:
+    # a proximal term around the solution itself leaves the solution where it is
+    qp, data = _qp()
+    prox = np.array([50.0, 0.0, 50.0])
+    res = qp.solve(**data, x0=np.array([1.5, -0.5]), p_prox=prox, origin=origin)
+    assert res.ok
+    assert_allclose(res.x, [1.5, -0.5], atol=1e-3)
