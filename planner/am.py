@@ -40,13 +40,13 @@ from planner.qp import FixedQP, QpPattern, QpResult, osqp_settings
 from planner.scp import (
     Scene,
     bound_violation,
+    cold_guess,
     cost_terms,
     max_violation_m,
     merit,
     roll,
     select_slots,
     slot_coefficients,
-    straight_guess,
     yaw_rate_limit,
 )
 
@@ -302,6 +302,14 @@ class VelocityLayer:
         guess = np.concatenate(
             (traj.v_cmd_mps, traj.v_mps[1:], traj.x_m[1:], traj.y_m[1:], np.zeros(n))
         )
+        origin = np.zeros(5 * n)
+        # Speeds are solved for relative to the previous command: the jerk cost then has no
+        # linear term (Σ((Δ²v_c)/Δt²)² does not see a constant), so OSQP's relative tolerances
+        # (eps_rel·max(‖Pz‖, ‖q‖, ‖Aᵀy‖)) scale with the speed *changes* instead of with
+        # 2·w_jerk/Δt⁴·v_prev ≈ 5000. In absolute speeds a QP stopped ~10x short of its optimum
+        # and the SCP crawled (measured: 28 velocity QPs of 8 % cost decrease each on one
+        # straight-road tick, 2 with this origin).
+        origin[self.c : self.c + 2 * n] = scene.v_cmd_prev_mps
         return self.qp.solve(
             p_vals=self.p_vals,
             q=q,
@@ -310,6 +318,7 @@ class VelocityLayer:
             upper=upper,
             x0=guess,
             p_prox=self.p_prox,
+            origin=origin,
         )
 
 
@@ -324,13 +333,13 @@ class AmSolver:
         self.velocity = VelocityLayer(config)
 
     def solve(self, scene: Scene, guess: tuple[FloatArray, FloatArray] | None = None) -> Plan:
-        """Run Algorithm 1 from ``guess = (θ̈, v_c)`` (a straight line if ``None``)."""
+        """Run Algorithm 1 from ``guess = (θ̈, v_c)`` (``solver.cold_guess`` if ``None``)."""
         if scene.config != self.config:
             raise SolverError("the scene was made for another PlannerConfig than this solver")
         t_start = time.perf_counter()
         n = self.config.horizon_steps
         s = scene.config.solver
-        theta_ddot, v_cmd = straight_guess(scene) if guess is None else guess
+        theta_ddot, v_cmd = cold_guess(scene) if guess is None else guess
         traj = roll(scene, np.asarray(theta_ddot, float), np.asarray(v_cmd, float))
         j_vel_prev = cost_terms(scene, traj)["total"]
         slack_weight = s.slack_weight

@@ -135,6 +135,10 @@ class SolverSettings(_Frozen):
     """Settings of the SCP solvers (AM and joint share them, so the comparison is fair)."""
 
     max_iterations: int = Field(30, gt=0)
+    # cold start (no previous plan): "straight" = a straight line at the current speed (the
+    # brief's); "goal_arc" = the arc from the current pose through the goal, which on a curved
+    # road follows the lane (see planner.scp.goal_arc_guess)
+    cold_guess: Literal["straight", "goal_arc"] = "straight"
     cost_tolerance: float = Field(1e-3, gt=0.0, allow_inf_nan=False)
     trust_region_theta_rad: float = Field(0.2, gt=0.0, allow_inf_nan=False)
     trust_region_v_mps: float = Field(3.0, gt=0.0, allow_inf_nan=False)
@@ -153,6 +157,8 @@ class SolverSettings(_Frozen):
     osqp_eps_rel: float = Field(1e-4, gt=0.0, allow_inf_nan=False)
     osqp_max_iter: int = Field(4000, gt=0)
     osqp_polishing: bool = False
+    # how often OSQP checks its termination criteria (OSQP's default)
+    osqp_check_termination: int = Field(25, gt=0)
     osqp_step_form: bool = False
     osqp_scaled_termination: bool = False
 
