@@ -130,5 +130,7 @@ def test_after_a_failure_the_last_good_plan_stays_the_warm_start() -> None:
     bad = planner.plan(EGO, REACHABLE_GOAL, [wall], stamp_s=0.1)
     assert not bad.ok
     assert planner.last_plan is good
-    again = planner.plan(EGO, REACHABLE_GOAL, stamp_s=0.2)
+    # the car went on along the good plan: the next tick warm-starts from it, 0.2 s on
+    ego = _advance(planner, _advance(planner, EGO, good), good)
+    again = planner.plan(ego, REACHABLE_GOAL, stamp_s=0.2)
     assert again.ok and again.warm_started
