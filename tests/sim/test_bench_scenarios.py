@@ -39,13 +39,14 @@ SHORT_S = {"occluded-overtake": 6.0, "lane-change": 5.0, "sudden-braking": 6.5, 
 
 
 # Known failures of the stack these runs found (measured, not tuned away; see the report):
-# the AM-MPC's cold first solve behind the van ends at max_iterations, and every later solve is
-# warm-started from that failed plan and ends infeasible, so amdrive never has a plan to engage
-# on; in sudden-braking the solves during the lead's braking end at max_iterations (not ok),
-# the gate falls back, the fallback horizon expires and its controlled stop (3 m/s^2) is too
-# weak. strict: a fix makes these XPASS and fail, so the marks go with the defects.
+# the first-order MPC cannot plan hard enough braking (a_min bounds (v_c,i - v_{i-1})/dt, so
+# with the identified tau of ~2-3 s the body deceleration it may plan is ~0.2-0.3 m/s^2), its
+# solves end at max_iterations (not ok), the gate falls back, the fallback horizon expires and
+# its controlled stop (3 m/s^2) is too late. (Warm starts from failed plans, which first kept
+# occluded-overtake from ever engaging, are fixed; it still collides.) strict: a fix makes
+# these XPASS and fail, so the marks go with the defects.
 _KNOWN = {
-    "occluded-overtake": "warm start from a failed plan: never a plan to engage on",
+    "occluded-overtake": "max_iterations when the hidden car pulls out: fallback stop collides",
     "sudden-braking": "max_iterations while the lead brakes: fallback stop at 3 m/s^2 collides",
 }
 
