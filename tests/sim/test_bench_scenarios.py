@@ -46,7 +46,7 @@ SHORT_S = {"occluded-overtake": 6.0, "lane-change": 5.0, "sudden-braking": 6.5, 
 # occluded-overtake from ever engaging, are fixed; it still collides.) strict: a fix makes
 # these XPASS and fail, so the marks go with the defects.
 _KNOWN = {
-    "occluded-overtake": "max_iterations when the hidden car pulls out: fallback stop collides",
+    "occluded-overtake": "collides after the hidden car pulls out (planned braking too weak)",
     "sudden-braking": "max_iterations while the lead brakes: fallback stop at 3 m/s^2 collides",
 }
 
