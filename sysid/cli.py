@@ -231,21 +231,28 @@ def _fmt(value: float | None) -> str:
     return "-" if value is None else f"{value:.3f}"
 
 
-def _add_bench(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    p = sub.add_parser(
-        "bench",
-        help="accuracy, CI coverage, model choice, real data and speed of the identification",
-    )
-    p.add_argument("--out", type=Path, default=Path("bench-out"), help="output folder")
-    p.add_argument("--quick", action="store_true", help="small batches (a smoke run)")
-    p.add_argument("--data", type=Path, help="shared data folder (default ../shared/data)")
-    p.set_defaults(func=_run_bench)
+def add_bench_arguments(parser: argparse.ArgumentParser) -> None:
+    """The benchmark's options (shared by ``amdrive-sysid bench`` and ``amdrive bench sysid``)."""
+    parser.add_argument("--out", type=Path, default=Path("bench-out"), help="output folder")
+    parser.add_argument("--quick", action="store_true", help="small batches (a smoke run)")
+    parser.add_argument("--data", type=Path, help="shared data folder (default ../shared/data)")
+    parser.set_defaults(func=run_bench_command)
 
 
-def _run_bench(args: argparse.Namespace) -> int:
+def run_bench_command(args: argparse.Namespace) -> int:
+    """Run :func:`sysid.bench.run_bench` with the options of :func:`add_bench_arguments`."""
     from sysid.bench import run_bench
 
     return run_bench(args.out, quick=args.quick, data_dir=args.data)
+
+
+def _add_bench(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    add_bench_arguments(
+        sub.add_parser(
+            "bench",
+            help="accuracy, CI coverage, model choice, real data and speed of the identification",
+        )
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
