@@ -7,33 +7,17 @@ import math
 
 import numpy as np
 import pytest
-from numpy.typing import NDArray
+from drive_toy_car import ToyPlan
 
 from drive.plan_sampler import PlanHolder, StampedPlan, plan_problem, sample_plan
 
 N, DT = 50, 0.1
 
 
-@dataclasses.dataclass(frozen=True)
-class FakePlan:
-    """A plan with the fields of planner.Plan: constant acceleration along x, turning."""
-
-    t_s: NDArray[np.float64]
-    x_m: NDArray[np.float64]
-    y_m: NDArray[np.float64]
-    theta_rad: NDArray[np.float64]
-    theta_dot_radps: NDArray[np.float64]
-    v_mps: NDArray[np.float64]
-    theta_ddot_radps2: NDArray[np.float64]
-    v_cmd_mps: NDArray[np.float64]
-    ok: bool = True
-    status: str = "solved"
-
-
-def make_plan(v0: float = 5.0, a: float = 1.0, ok: bool = True) -> FakePlan:
+def make_plan(v0: float = 5.0, a: float = 1.0, ok: bool = True) -> ToyPlan:
     t = np.arange(N + 1) * DT
     v = v0 + a * t
-    return FakePlan(
+    return ToyPlan(
         t_s=t,
         x_m=v0 * t + 0.5 * a * t**2,
         y_m=np.zeros(N + 1),
