@@ -245,7 +245,9 @@ class VelocityLayer:
         add_recursion(a, row0=self.row_y, cur=self.y, prev=self.y, n=n)
         self.sl_y_v = a.add(self.row_y + i, self.v + i)
         self.row_acc = a.new_rows(n)
-        add_recursion(a, row0=self.row_acc, cur=self.c, prev=self.v, n=n)
+        # a_min Δt ≤ (v_c,i or v_i) - v_{i-1} ≤ a_max Δt (Limits.accel_bound)
+        bounded = self.c if config.limits.accel_bound == "command" else self.v
+        add_recursion(a, row0=self.row_acc, cur=bounded, prev=self.v, n=n)
         self.row_box = a.new_rows(nv)
         a.add(self.row_box + np.arange(nv), np.arange(nv), 1.0)
         self.row_slot, self.sl_sx, self.sl_sy, _ = add_slot_rows(

@@ -73,7 +73,9 @@ class JointQP:
         self.sl_y_v = a.add(self.row_y + i, self.v + i)
         self.sl_y_t = a.add(self.row_y + i, self.t + i)
         self.row_acc = a.new_rows(n)
-        add_recursion(a, row0=self.row_acc, cur=self.c, prev=self.v, n=n)
+        # a_min Δt ≤ (v_c,i or v_i) - v_{i-1} ≤ a_max Δt (Limits.accel_bound)
+        bounded = self.c if config.limits.accel_bound == "command" else self.v
+        add_recursion(a, row0=self.row_acc, cur=bounded, prev=self.v, n=n)
         # curvature |θ̇_i| ≤ κ v_i as  θ̇_i - κ v_i ≤ .. and -θ̇_i - κ v_i ≤ ..
         kappa = lim.curvature_max_1pm
         self.row_curv_pos = a.new_rows(n)

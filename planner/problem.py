@@ -104,7 +104,21 @@ class ActuatorConfig(_Frozen):
 
 
 class Limits(_Frozen):
-    """Bounds of the problem (the paper's values by default)."""
+    """Bounds of the problem (the paper's values by default).
+
+    ``accel_bound`` says what ``accel_min_mps2 <= a <= accel_max_mps2`` bounds:
+
+    - ``"command"`` (the paper's): ``a = (v_c,i - v_{i-1}) / Δt``, the commanded speed's step
+      from the body speed. For the first-order model the body acceleration is then bounded by
+      ``(1 - exp(-Δt/τ))`` times the limit (0.6 m/s² of a 6 m/s² limit at τ 0.93 s): the plan
+      cannot brake hard even where the car could.
+    - ``"body"``: ``a = (v_i - v_{i-1}) / Δt``, the car's own acceleration; the command may
+      then lead the body speed by what the actuator model needs to reach it.
+
+    For the linear model (``v_i = v_c,i``) the two are the same constraint.
+    """
+
+    accel_bound: Literal["command", "body"] = "command"
 
     yaw_rate_max_radps: float = Field(0.6, gt=0.0, allow_inf_nan=False)
     yaw_accel_max_radps2: float = Field(1.0, gt=0.0, allow_inf_nan=False)

@@ -100,6 +100,7 @@ class ReferenceSolver:
         cfg = self.config
         n, dt = cfg.horizon_steps, cfg.dt_s
         lim, w = cfg.limits, cfg.weights
+        body_bound = lim.accel_bound == "body"
         offsets = np.asarray(cfg.ego.circle_offsets_m, dtype=float)
         n_ego, per = len(offsets), self.circles_per_pair
         n_obs = n_groups * per
@@ -151,7 +152,7 @@ class ReferenceSolver:
             ]
             lbg += [0.0] * 5
             ubg += [0.0] * 5
-            g.append(vc[i] - pv)  # acceleration bound
+            g.append((v[i] if body_bound else vc[i]) - pv)  # Limits.accel_bound
             lbg.append(lim.accel_min_mps2 * dt)
             ubg.append(lim.accel_max_mps2 * dt)
             kappa = lim.curvature_max_1pm

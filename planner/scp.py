@@ -354,7 +354,8 @@ def bound_violation(scene: Scene, traj: Trajectory) -> float:
     lim = scene.config.limits
     dt = scene.dt_s
     v_prev = traj.v_mps[:-1]
-    accel = (traj.v_cmd_mps - v_prev) / dt
+    bounded = traj.v_cmd_mps if lim.accel_bound == "command" else traj.v_mps[1:]
+    accel = (bounded - v_prev) / dt
     rate = traj.theta_dot_radps[1:]
     # the bounds the solvers enforce, including the decay allowance for an initial yaw rate
     # above the limits (see yaw_rate_limit)
