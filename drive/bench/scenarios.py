@@ -98,12 +98,15 @@ def bench_config(
     world: WorldParams,
     *,
     aeb: bool = True,
+    accel_bound: str = "command",
 ) -> DriveConfig:
     """The daemon's config of a run: the ``virtual`` bus on ``channel``, the car's geometry
     and pedal calibration as the simulator has it (a calibrated car), the ego footprint of the
     scenario, the external pose of the bench's localization, and the run's actuator model. Zenoh
     is off: the inputs come in through :meth:`Daemon.submit_input`. ``aeb`` switches the safety
-    gate's autonomous emergency braking (``safety.aeb.enabled``; on in the product).
+    gate's autonomous emergency braking (``safety.aeb.enabled``; on in the product);
+    ``accel_bound`` is the planner's ``limits.accel_bound`` (:class:`planner.problem.Limits`:
+    ``"command"``, the paper's bound on ``v_c,i - v_{i-1}``, or ``"body"`` on ``v_i - v_{i-1}``).
 
     The calibration maps are the simulated car's (:func:`drive.bench.loop_vehicle.
     sim_calibration`), not the car defaults of ``[control]``: those are a different car's, and
@@ -122,6 +125,7 @@ def bench_config(
             "bus": {"interface": "virtual", "channel": channel},
             "planner": {
                 "actuator": dict(actuator),
+                "limits": {"accel_bound": accel_bound},
                 "ego": {
                     "circle_offsets_m": [float(o) for o in fp.offsets_m],
                     "circle_radius_m": fp.radius_m,
@@ -163,10 +167,14 @@ class RunResult:
         return str(self.row["actuator"])
 
 
-def run_name(scenario: Scenario, actuator: str, *, aeb: bool = True) -> str:
+def run_name(
+    scenario: Scenario, actuator: str, *, aeb: bool = True, accel_bound: str = "command"
+) -> str:
     """``<scenario>-<actuator>-<seed>``: the stem of the run's files (``-aeb-off`` appended for
-    a run without the gate's emergency braking)."""
-    return f"{scenario.name}-{actuator}-{scenario.seed}" + ("" if aeb else "-aeb-off")
+    a run without the gate's emergency braking, ``-body-accel`` for the planner's acceleration
+    bound on the body speed)."""
+    stem = f"{scenario.name}-{actuator}-{scenario.seed}"
+    return stem + ("" if aeb else "-aeb-off") + ("" if accel_bound == "command" else "-body-accel")
 
 
 class _FrameTap:
@@ -217,6 +225,7 @@ def run_lockstep(
     setup: Callable[[Any, Any, SimWorld], None] | None = None,
     on_step: Callable[[Any, Any, int], None] | None = None,
     aeb: bool = True,
+    accel_bound: str = "command",
 ) -> LockstepRun:
     """Daemon and simulated car in lock-step on one ``virtual`` channel (module docstring).
 
@@ -225,7 +234,8 @@ def run_lockstep(
     ``planner_factory`` replaces the AM-MPC (the step test); ``driver_events`` are the safety
     driver's inputs (pedals, buttons; seconds after the start) beside the ENGAGE presses;
     ``stop(daemon, now_ns)`` ends the run early when it returns true (checked every step);
-    ``aeb`` switches the gate's autonomous emergency braking (:func:`bench_config`).
+    ``aeb`` switches the gate's autonomous emergency braking, ``accel_bound`` is the planner's
+    acceleration bound (both :func:`bench_config`).
     Fault injection (:mod:`drive.bench.faults`): ``setup(daemon, ecu, world)`` runs once the
     daemon has started, before the first step (it may replace ``ecu.bus`` by a filter on the
     car's transmit path); ``on_step(daemon, ecu, now_ns)`` runs every step once the daemon is
@@ -237,7 +247,7 @@ def run_lockstep(
     # the safety driver presses ENGAGE once amdrive is ready (below), not on a script
     world_params = world_params or WorldParams(engage_at_s=None)
     channel = f"amdrive-bench-{uuid.uuid4().hex[:12]}"
-    cfg = bench_config(channel, actuator, scenario, world_params, aeb=aeb)
+    cfg = bench_config(channel, actuator, scenario, world_params, aeb=aeb, accel_bound=accel_bound)
     out_dir.mkdir(parents=True, exist_ok=True)
     log_path = out_dir / f"{stem}.log"
 
@@ -326,6 +336,7 @@ def run_scenario(
     latency_s: float | None = None,
     world_params: WorldParams | None = None,
     aeb: bool = True,
+    accel_bound: str = "command",
 ) -> RunResult:
     """Run one scenario with one actuator model in closed loop; write its frame log
     ``out_dir/<scenario>-<actuator>-<seed>.log``.
@@ -342,11 +353,12 @@ def run_scenario(
         scenario,
         section,
         out_dir=out_dir,
-        stem=run_name(scenario, actuator, aeb=aeb),
+        stem=run_name(scenario, actuator, aeb=aeb, accel_bound=accel_bound),
         realtime=realtime,
         latency_s=latency_s,
         world_params=world_params,
         aeb=aeb,
+        accel_bound=accel_bound,
     )
     return _result(
         scenario=scenario,
@@ -356,6 +368,7 @@ def run_scenario(
         ident=ident,
         latency_s=latency_s,
         aeb=aeb,
+        accel_bound=accel_bound,
     )
 
 
@@ -430,6 +443,7 @@ def _result(
     ident: ActuatorIdentification,
     latency_s: float | None,
     aeb: bool,
+    accel_bound: str,
 ) -> RunResult:
     daemon, world, wall_s = run.daemon, run.world, run.wall_s
     metrics = world.metrics()
@@ -448,6 +462,7 @@ def _result(
     extra = {
         "aeb": aeb,
         "aeb_interventions": gate.aeb_activations,
+        "accel_bound": accel_bound,
         "actuator_section": dict(section),
         "tau_source": ident.source if actuator != "linear" else None,
         "duration_s": scenario.duration_s,
@@ -526,6 +541,7 @@ def bench_scenarios(
     out_dir: Path,
     realtime: bool = False,
     aeb: bool = True,
+    accel_bound: str = "command",
     jobs: int = 1,
     log: Callable[[str], None] = lambda _m: None,
 ) -> tuple[list[RunResult], dict[str, Any]]:
@@ -538,7 +554,8 @@ def bench_scenarios(
     the planner: measured with it off; the product's safety with it on). ``jobs > 1`` runs that
     many runs at once in a process pool (each run is independent and deterministic for a fixed
     ``latency_s``; with the measured latency, parallel runs slow each other's solves down);
-    the rows keep the serial order.
+    the rows keep the serial order. ``accel_bound`` is the planner's acceleration bound in every
+    run (:func:`bench_config`).
     """
     from drive.bench.scenario_summary import distribution
     from drive.sim.scenarios import build_scenario, scenario_variants
@@ -557,13 +574,15 @@ def bench_scenarios(
         )
         runs += [(sc, act) for sc in variants for act in actuators]
     kwargs: dict[str, Any] = {
-        "out_dir": out_dir, "realtime": realtime, "latency_s": latency_s, "aeb": aeb
+        "out_dir": out_dir, "realtime": realtime, "latency_s": latency_s, "aeb": aeb,
+        "accel_bound": accel_bound,
     }  # fmt: skip
 
     def report(res: RunResult) -> RunResult:
         r = res.row
         log(
-            f"{run_name(res.trace.scenario, res.actuator_name, aeb=aeb)}: min gap "
+            f"{run_name(res.trace.scenario, res.actuator_name, aeb=aeb, accel_bound=accel_bound)}"
+            f": min gap "
             f"{r['min_gap_m']:.2f} m, collision {r['collision']}, overshoot "
             f"{r['overshoot_pct']:.1f} %, AEB brakes {r['aeb_interventions']}, solve p50 "
             f"{r['solve_ms_p50']:.0f} ms, {r['wall_s']:.1f} s wall"
@@ -594,6 +613,7 @@ def bench_scenarios(
             "duration_s": duration_s,
             "realtime": realtime,
             "aeb": aeb,
+            "accel_bound": accel_bound,
             "jobs": jobs,
             "step_ns": STEP_NS,
             "tau_s": ident.tau_s,

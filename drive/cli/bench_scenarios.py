@@ -64,6 +64,14 @@ def add_subparser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser
         "(the planner alone: how the paper's claims are measured)",
     )
     parser.add_argument(
+        "--accel-bound",
+        choices=("command", "body"),
+        default="command",
+        help="what the planner's acceleration limits bound: the command step v_c,i - v_{i-1} "
+        "(default, the paper's; for the first-order model it caps the planned braking at "
+        "(1 - exp(-dt/tau)) a_min) or the body speed step v_i - v_{i-1}",
+    )
+    parser.add_argument(
         "--jobs",
         type=int,
         default=1,
@@ -126,6 +134,7 @@ def _run(args: argparse.Namespace) -> int:
         out_dir=out,
         realtime=args.realtime,
         aeb=args.aeb == "on",
+        accel_bound=args.accel_bound,
         jobs=args.jobs,
         log=log,
     )

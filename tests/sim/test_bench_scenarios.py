@@ -23,6 +23,7 @@ from drive.bench.scenarios import (
     actuator_section,
     bench_config,
     run_lockstep,
+    run_name,
     run_scenario,
 )
 from drive.cli import main
@@ -162,6 +163,17 @@ def test_bench_config_has_the_cars_geometry_and_the_run_channel() -> None:
     assert cfg.vehicle.wheelbase_m == world.vehicle.plant.lateral.wheelbase_m
     assert cfg.planner["ego"]["circle_radius_m"] == pytest.approx(sc.ego_footprint.radius_m)
     assert cfg.planner["actuator"] == {"model": "first-order", "tau_s": IDENT.tau_s}
+
+
+@pytest.mark.parametrize("bound", ["command", "body"])
+def test_bench_config_carries_the_planners_acceleration_bound(bound: str) -> None:
+    sc = build_scenario("sudden-braking")
+    section = actuator_section("first-order", IDENT)
+    cfg = bench_config("chan-x", section, sc, WorldParams(), accel_bound=bound)
+    assert PlannerConfig.model_validate(cfg.planner).limits.accel_bound == bound
+    stem = run_name(sc, "first-order", aeb=False, accel_bound=bound)
+    suffix = "-body-accel" if bound == "body" else ""
+    assert stem == f"sudden-braking-first-order-0-aeb-off{suffix}"
 
 
 def test_route_goal_asks_for_the_desired_speed_and_passes_input_validation() -> None:
