@@ -39,6 +39,19 @@ def _pyplot() -> Any:
     return plt
 
 
+def _save(
+    plt: Any, fig: Any, path: Path, *, legend_axes: Sequence[Any] = (), grid: bool = True
+) -> None:
+    """Legend and grid on ``legend_axes``, then lay out, write ``path`` and free the figure."""
+    for ax in legend_axes:
+        ax.legend(loc="best", fontsize=8)
+        if grid:
+            ax.grid(True, alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def _finite_gap(row: Mapping[str, Any]) -> bool:
     gap = row.get("min_gap_m")
     return gap is not None and math.isfinite(float(gap))
@@ -142,11 +155,7 @@ def topview(traces: Sequence[RunTrace], path: Path, *, snapshot_s: float = 2.0) 
     ax.set_title(
         f"{sc.name}, seed {first.seed}: paths (outlines every {snapshot_s:g} s, x = smallest gap)"
     )
-    ax.legend(loc="best", fontsize=8)
-    ax.grid(True, alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save(plt, fig, path, legend_axes=[ax])
     return path
 
 
@@ -179,11 +188,7 @@ def gap_plot(traces: Sequence[RunTrace], path: Path) -> Path:
     ax.set_xlabel("time (s)")
     ax.set_ylabel("gap, surface to surface (m)")
     ax.set_title(f"{sc.name}, seed {traces[0].seed}: smallest gap to another vehicle")
-    ax.legend(loc="best", fontsize=8)
-    ax.grid(True, alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save(plt, fig, path, legend_axes=[ax])
     return path
 
 
@@ -215,9 +220,7 @@ def velocity_plot(traces: Sequence[RunTrace], path: Path) -> Path:
     axes[0][0].set_ylabel("speed (m/s)")
     axes[0][0].legend(loc="best", fontsize=8)
     fig.suptitle(f"{sc.name}, seed {traces[0].seed}: ego speed (simulated car)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save(plt, fig, path)
     return path
 
 
@@ -292,11 +295,8 @@ def min_gap_bars(rows: Sequence[Mapping[str, Any]], path: Path) -> Path:
         "Minimum gap to other vehicles"
         + (f" (median of up to {n_seeds} seeds, whiskers min..max)" if n_seeds > 1 else "")
     )
-    ax.legend(loc="best", fontsize=8)
     ax.grid(True, axis="y", alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save(plt, fig, path, legend_axes=[ax], grid=False)
     return path
 
 
