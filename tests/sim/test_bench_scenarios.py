@@ -45,13 +45,18 @@ SHORT_S = {"occluded-overtake": 6.0, "lane-change": 5.0, "sudden-braking": 6.5, 
 # 5.6 m, engaged 96 % of the run; on the bench5 branch the solves ended at max_iterations
 # from the start and the idle car hit the van: the planner's changes of that session move the
 # closed loop onto slightly different states), but the overtake leaves the road (edge gap
-# -1.21 m). sudden-braking, planner alone: the first-order MPC cannot
-# plan hard braking (a_min bounds (v_c,i - v_{i-1})/dt: the body deceleration it may plan is
-# (1 - exp(-dt/tau)) |a_min|, 1.2 m/s^2 at the fixed tau 0.45 s of these tests, 0.6 m/s^2 at
-# the identified 0.93 s) and the gate's fallback stop at 3 m/s^2 comes too late.
+# -1.21 m). sudden-braking, planner alone (traced tick by tick, session 3): the perception's
+# constant-velocity prediction shows the conflict inside the horizon only ~1.2 s after the lead
+# starts braking; from then on the SCP ends at max_iterations on almost every tick (collision
+# rows active while braking), the gate follows the last plan and then stops at 3 m/s^2: too
+# late. The paper's bound a_min <= (v_c,i - v_{i-1})/dt also caps the planned body
+# deceleration at (1 - exp(-dt/tau)) |a_min| (1.2 m/s^2 at the fixed tau 0.45 s of these
+# tests), but with the bound on the body speed (planner.limits.accel_bound = "body") it still
+# collides (nominal seed, tau 0.93 s: -1.22 m instead of -1.94 m).
 _KNOWN_PLANNER_ALONE: dict[str, str] = {
     "occluded-overtake": "no collision, but the overtake leaves the road (edge gap -1.2 m)",
-    "sudden-braking": "planned braking too weak, fallback stop at 3 m/s^2 collides",
+    "sudden-braking": "late conflict in the CV prediction, then max_iterations plans: "
+    "the fallback stop at 3 m/s^2 collides",
 }
 # The product (AEB on): what still collides although the gate brakes for it.
 _KNOWN_WITH_AEB: dict[str, str] = {}
