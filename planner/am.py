@@ -41,9 +41,11 @@ from planner.plan import Plan
 from planner.problem import PlannerConfig
 from planner.qp import FixedQP, QpPattern, QpResult, osqp_settings
 from planner.scp import (
+    UNAVOIDABLE_STALLS,
     Scene,
     bound_violation,
     cold_guess,
+    collision_unavoidable,
     cost_terms,
     cost_tolerance,
     max_violation_m,
@@ -51,6 +53,7 @@ from planner.scp import (
     select_slots,
     slot_coefficients,
     take_step,
+    unavoidable_message,
     yaw_rate_limit,
 )
 
@@ -382,6 +385,8 @@ class AmSolver:
         if shift_steps is not None and s.dual_warm_start:
             y_ang = self.angular.qp.shifted_dual(shift_steps)
             y_vel = self.velocity.qp.shifted_dual(shift_steps)
+        violation_prev = max_violation_m(scene, traj)
+        stalls = 0
         for _ in range(s.max_iterations):
             res = self.angular.solve(scene, traj, slack_weight, rho, y_ang)
             it_ang += 1
@@ -424,12 +429,25 @@ class AmSolver:
             j_vel = cost_terms(scene, traj)["total"]
             velocity_done = res.ok and abs(j_vel - j_vel_prev) <= cost_tolerance(s, j_vel_prev)
             j_vel_prev = j_vel
-            violated = max_violation_m(scene, traj) > s.violation_tolerance_m
-            if violated:
-                slack_weight = min(slack_weight * s.slack_growth, s.slack_weight_max)
+            violation = max_violation_m(scene, traj)
+            violated = violation > s.violation_tolerance_m
             if angular_done and velocity_done and not violated:
                 status = "solved_inaccurate" if inaccurate or failures else "solved"
                 break
+            stationary = angular_done and velocity_done
+            stalls = (
+                stalls + 1
+                if stationary and collision_unavoidable(s, violation, violation_prev, slack_weight)
+                else 0
+            )
+            if stalls >= UNAVOIDABLE_STALLS:
+                # stationary at the largest penalty with a collision left, twice in a row: more
+                # iterations do not remove it (a lead braking harder than the model can follow)
+                status, message = "infeasible", unavoidable_message(violation, slack_weight)
+                break
+            violation_prev = violation
+            if violated:
+                slack_weight = min(slack_weight * s.slack_growth, s.slack_weight_max)
         return make_plan(
             scene,
             traj,

@@ -31,13 +31,16 @@ from planner.plan import Plan
 from planner.problem import PlannerConfig
 from planner.qp import FixedQP, QpPattern, QpResult, osqp_settings
 from planner.scp import (
+    UNAVOIDABLE_STALLS,
     Scene,
     cold_guess,
+    collision_unavoidable,
     max_violation_m,
     roll,
     select_slots,
     slot_coefficients,
     take_step,
+    unavoidable_message,
 )
 
 FloatArray = NDArray[np.float64]
@@ -249,6 +252,8 @@ class JointSolver:
         dual0 = None
         if shift_steps is not None and s.dual_warm_start:
             dual0 = self.qp.qp.shifted_dual(shift_steps)
+        violation_prev = max_violation_m(scene, traj)
+        stalls = 0
         for _ in range(s.max_iterations):
             res = self.qp.solve(scene, traj, slack_weight, scale, dual0)
             dual0 = None
@@ -274,12 +279,24 @@ class JointSolver:
                 message = f"joint QP: OSQP {res.status} ({failures} unsolved QPs)"
                 scale *= s.trust_region_shrink
             done |= scale < s.trust_region_min_fraction
-            violated = max_violation_m(scene, traj) > s.violation_tolerance_m
-            if violated:
-                slack_weight = min(slack_weight * s.slack_growth, s.slack_weight_max)
+            violation = max_violation_m(scene, traj)
+            violated = violation > s.violation_tolerance_m
             if done and not violated:
                 status = "solved_inaccurate" if inaccurate or failures else "solved"
                 break
+            stationary = done
+            stalls = (
+                stalls + 1
+                if stationary and collision_unavoidable(s, violation, violation_prev, slack_weight)
+                else 0
+            )
+            if stalls >= UNAVOIDABLE_STALLS:
+                # as AM: stationary at the largest penalty with a collision left, twice in a row
+                status, message = "infeasible", unavoidable_message(violation, slack_weight)
+                break
+            violation_prev = violation
+            if violated:
+                slack_weight = min(slack_weight * s.slack_growth, s.slack_weight_max)
         return make_plan(
             scene,
             traj,

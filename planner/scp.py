@@ -466,6 +466,43 @@ class Step:
     stationary: bool
 
 
+#: a violation that shrank by less than this fraction in an iteration counts as not shrinking
+STALLED_FRACTION = 0.1
+#: stationary iterations in a row with :func:`collision_unavoidable` before an SCP gives up (one
+#: was measured too few: the joint SCP left a 2.1 m violation after one and solved the overtake)
+UNAVOIDABLE_STALLS = 2
+
+
+def collision_unavoidable(
+    settings: SolverSettings, violation_m: float, previous_m: float, slack_weight: float
+) -> bool:
+    """Whether a stationary SCP iteration made no progress on a collision it cannot remove.
+
+    Called when an iteration left a true violation and changed the cost by at most ε: the
+    slack weight is already at ``solver.slack_weight_max``, the violation is larger than the
+    QPs' back-off (``solver.collision_backoff_m``, what an inexact ADMM solve can leave and a
+    few more iterations usually remove) and it shrank by less than 10 % in this iteration.
+    After :data:`UNAVOIDABLE_STALLS` such iterations in a row the SCP stops (``infeasible``).
+    A scene with no collision-free plan (a lead braking harder than the planner's model can)
+    otherwise ran to ``solver.max_iterations`` with every QP at thousands of OSQP iterations
+    (the penalty dominates the QP: measured 225 OSQP iterations at slack weight 10, 16 850 at
+    100 on one such angular QP) and was reported as an OSQP failure.
+    """
+    return (
+        slack_weight >= settings.slack_weight_max
+        and violation_m > settings.collision_backoff_m
+        and violation_m >= (1.0 - STALLED_FRACTION) * previous_m
+    )
+
+
+def unavoidable_message(violation_m: float, slack_weight: float) -> str:
+    """The reason given for a solve stopped by :func:`collision_unavoidable`."""
+    return (
+        f"collision unavoidable near this guess: true violation {violation_m:.3f} m with the "
+        f"slack weight at its maximum ({slack_weight:g}) and the iterations stationary"
+    )
+
+
 def take_step(scene: Scene, traj: Trajectory, candidate: Trajectory, slack_weight: float) -> Step:
     """Keep ``candidate`` if the true merit (cost + slack penalty) did not grow.
 
