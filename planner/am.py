@@ -49,6 +49,7 @@ from planner.scp import (
     cost_terms,
     cost_tolerance,
     max_violation_m,
+    reachable_guess,
     roll,
     select_slots,
     slot_coefficients,
@@ -371,7 +372,7 @@ class AmSolver:
         t_start = time.perf_counter()
         n = self.config.horizon_steps
         s = scene.config.solver
-        theta_ddot, v_cmd = cold_guess(scene) if guess is None else guess
+        theta_ddot, v_cmd = reachable_guess(scene, *(cold_guess(scene) if guess is None else guess))
         traj = roll(scene, np.asarray(theta_ddot, float), np.asarray(v_cmd, float))
         j_vel_prev = cost_terms(scene, traj)["total"]
         slack_weight = s.slack_weight

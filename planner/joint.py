@@ -36,6 +36,7 @@ from planner.scp import (
     cold_guess,
     collision_unavoidable,
     max_violation_m,
+    reachable_guess,
     roll,
     select_slots,
     slot_coefficients,
@@ -242,7 +243,7 @@ class JointSolver:
         t_start = time.perf_counter()
         n = self.config.horizon_steps
         s = scene.config.solver
-        theta_ddot, v_cmd = cold_guess(scene) if guess is None else guess
+        theta_ddot, v_cmd = reachable_guess(scene, *(cold_guess(scene) if guess is None else guess))
         traj = roll(scene, np.asarray(theta_ddot, float), np.asarray(v_cmd, float))
         slack_weight = s.slack_weight
         scale = 1.0

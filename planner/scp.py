@@ -419,6 +419,34 @@ def goal_arc_guess(scene: Scene) -> tuple[FloatArray, FloatArray]:
     return theta_ddot, np.full(n, v)
 
 
+def reachable_guess(
+    scene: Scene, theta_ddot: FloatArray, v_cmd: FloatArray
+) -> tuple[FloatArray, FloatArray]:
+    """The guess with every ``v_c,i`` moved into its acceleration bound and ``[0, v_max]``.
+
+    A warm guess is the previous plan shifted, but the measured speed ``v_0`` moved meanwhile:
+    its first commands can break ``a_min Δt <= (v_c,i or v_i) - v_{i-1} <= a_max Δt``. The
+    joint SCP's trust region on ``v_c`` is centred on the guess, so once it has shrunk a QP
+    around such a guess is infeasible (measured: 0.12 m/s outside at a trust region of 1/128).
+    The commands are clipped forward along the actuator model, so a guess that keeps its bounds
+    is returned unchanged. Both solvers start from this guess (the comparison stays fair).
+    """
+    lim, dt = scene.config.limits, scene.dt_s
+    lo_a, hi_a = lim.accel_min_mps2 * dt, lim.accel_max_mps2 * dt
+    body = lim.accel_bound == "body"
+    v_cmd = np.array(v_cmd, dtype=float)
+    v_prev = float(scene.state[4])
+    for i in range(v_cmd.size):
+        m = float(scene.actuator.decay(np.array([v_prev]), dt)[0])
+        # "body": v_i = m v_{i-1} + (1 - m) v_c,i, so the bound on v_c,i is 1/(1 - m) wider
+        gain = 1.0 / max(1.0 - m, 1e-9) if body else 1.0
+        lo = min(max(v_prev + gain * lo_a, 0.0), lim.speed_max_mps)
+        hi = max(min(v_prev + gain * hi_a, lim.speed_max_mps), lo)
+        v_cmd[i] = min(max(v_cmd[i], lo), hi)
+        v_prev = m * v_prev + (1.0 - m) * v_cmd[i]
+    return np.asarray(theta_ddot, dtype=float), v_cmd
+
+
 def cold_guess(scene: Scene) -> tuple[FloatArray, FloatArray]:
     """The cold-start guess chosen by ``solver.cold_guess`` (``straight`` or ``goal_arc``)."""
     if scene.config.solver.cold_guess == "goal_arc":
