@@ -100,7 +100,7 @@ def _run(args: argparse.Namespace) -> int:
                 driver=DriverScript(cfg.driver) if cfg.driver is not None else None,
                 engage_on_request=cfg.engage_on_request,
             )
-            bus.set_filters(ecu.filters())
+            ecu.install_filters()  # the kernel's filters on socketcan; else the kit's own
             for fault in cfg.faults:
                 ecu.schedule_fault(fault.t_s, FaultCode[fault.code])
             until = None if cfg.duration_s is None else start_ns + round(cfg.duration_s * 1e9)

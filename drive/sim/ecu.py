@@ -3,14 +3,20 @@
 :class:`EcuEmulator` wraps a :class:`~drive.sim.world.SimWorld` (the car, its DBW kit, the
 traffic, perception and the ground truth) and a python-can bus:
 
-- **receive**: every frame from the bus goes through a :class:`~can_dbc.monitor.ReceptionMonitor`
-  over the mapping's command messages (checksum, length, rolling counter, as the DBW kit's
-  parser does). A command frame the kit consumes reaches
-  :meth:`~drive.sim.vehicle.SimulatedVehicle.receive` with ``valid=True`` and its command
-  quantities, or ``valid=False`` (bad checksum, repeated or skipped counter, wrong length); the
-  rejections are counted per message (:attr:`EcuEmulator.rejected`, and by reason in the
-  monitor's error counts). The kit's own command timeout is the kit's (``dbw.cmd_timeout_s``):
-  when command frames stop, it disengages and brakes the car.
+- **receive**: the kit's acceptance filter (a CAN controller's hardware filter) passes only
+  the IDs of the mapping's command messages; every other frame is dropped before any decoding
+  and counted (:attr:`EcuStats.rx_filtered`). On ``socketcan`` the kernel does that first
+  (:meth:`EcuEmulator.install_filters`); python-can's own filtering is not used on buses that
+  filter in Python (``udp_multicast``, ``virtual``): their ``recv(timeout=0)`` returns None at
+  the first frame it filters out, which ended a drain there -- under foreign traffic the
+  commands queued up behind it and the kit's command timeout fired. Each frame passed goes
+  through a :class:`~can_dbc.monitor.ReceptionMonitor` over the mapping's command messages
+  (checksum, length, rolling counter, as the DBW kit's parser does). A command frame the kit
+  consumes reaches :meth:`~drive.sim.vehicle.SimulatedVehicle.receive` with ``valid=True``
+  and its command quantities, or ``valid=False`` (bad checksum, repeated or skipped counter,
+  wrong length); the rejections are counted per message (:attr:`EcuEmulator.rejected`, and
+  by reason in the monitor's error counts). The kit's own command timeout is the kit's
+  (``dbw.cmd_timeout_s``): when command frames stop, it disengages and brakes the car.
 - **send**: every vehicle message of the mapping goes out at its DBC ``GenMsgCycleTime`` on an
   absolute schedule (staggered 1 ms apart within the cycle, as separate ECUs are), its
   quantities sampled from the car at the due time (sensor noise drawn then) and encoded by the
@@ -68,7 +74,8 @@ MAX_REALTIME_STEP_NS = 50_000_000  # the most world time one real-time step adva
 class EcuStats:
     """What the emulator did (read from any thread)."""
 
-    rx_frames: int = 0
+    rx_frames: int = 0  # frames the acceptance filter passed (command IDs)
+    rx_filtered: int = 0  # foreign frames the acceptance filter dropped
     tx_frames: dict[str, int] = field(default_factory=dict)
     tx_errors: int = 0
     object_lists: int = 0
@@ -136,6 +143,7 @@ class EcuEmulator:
         )
         self._faults: list[tuple[int, FaultCode]] = []
         self._world_start_ns = world.now_ns - round(world.t_s(world.now_ns) * 1e9)
+        self._accept = frozenset(self.monitor.frame_ids)
         self.rejected = dict.fromkeys(self.commands.messages, 0)
         self.stats = EcuStats(tx_frames=dict.fromkeys(self.encoder.messages, 0))
         self._inputs: deque[InputMessage] = deque(maxlen=1000)
@@ -150,6 +158,21 @@ class EcuEmulator:
     def filters(self) -> list[can.typechecking.CanFilter]:
         """python-can filters passing only the command messages."""
         return can_filters(self.frame_ids)
+
+    def install_filters(self) -> bool:
+        """Set :meth:`filters` on the bus if its interface filters natively; True if it did.
+
+        ``socketcan`` filters in the kernel (and hardware interfaces in their controller): the
+        foreign frames never reach Python. An interface without that (``udp_multicast``,
+        ``virtual``) would filter inside ``recv``, whose ``recv(timeout=0)`` returns None at
+        the first frame it drops -- a drain would stop there with the commands still queued
+        behind it. There the emulator's own acceptance filter drops them instead (each frame's
+        ID looked up in a set, before any decoding).
+        """
+        if type(self.bus)._apply_filters is can.BusABC._apply_filters:
+            return False  # python-can's hook for kernel/hardware filtering is not implemented
+        self.bus.set_filters(self.filters())
+        return True
 
     @property
     def skipped_slots(self) -> dict[str, int]:
@@ -202,6 +225,9 @@ class EcuEmulator:
                 raise SimError(f"the bus failed: {e}") from e
             if msg is None:
                 return
+            if (msg.arbitration_id, msg.is_extended_id) not in self._accept:
+                self.stats.rx_filtered += 1  # the acceptance filter: before any decoding
+                continue
             self.stats.rx_frames += 1
             self._take(msg, now_ns)
 
@@ -329,6 +355,7 @@ class EcuEmulator:
             "tx_frames": dict(self.stats.tx_frames),
             "tx_errors": self.stats.tx_errors,
             "rx_frames": self.stats.rx_frames,
+            "rx_filtered": self.stats.rx_filtered,
             "rejected": dict(self.rejected),
             "rx_errors": self.monitor.errors.as_dict(),
             "kit_invalid_frames": dict(self.world.vehicle.dbw.invalid_frames),

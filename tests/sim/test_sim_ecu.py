@@ -207,11 +207,13 @@ def test_bad_checksum_and_stale_counter_are_rejected_and_counted(
     assert ecu.rejected["THROTTLE_CMD"] == 3
     assert ecu.monitor.errors.wrong_dlc == 1
     assert kit.invalid_frames["THROTTLE_CMD"] == 3
-    # a 29-bit frame with the same number is another message, not a throttle command
+    # a 29-bit frame with the same number is another message, not a throttle command: the
+    # kit's acceptance filter drops it before its parser
     daemon_bus.send(can.Message(arbitration_id=good.frame_id, data=good.data, is_extended_id=True))
     t = _step_past(ecu, t)
     assert ecu.rejected["THROTTLE_CMD"] == 3
-    assert ecu.monitor.errors.unknown_id == 1
+    assert ecu.stats.rx_filtered == 1
+    assert ecu.monitor.errors.unknown_id == 0
     assert sum(v for k, v in ecu.rejected.items() if k != "THROTTLE_CMD") == 0
 
 
@@ -437,3 +439,39 @@ def test_a_scheduled_fault_shows_in_dbw_status_and_stops_the_car(
     assert all(code == 0 for k, code in codes if k < 1000)
     assert [code for k, code in codes if k > 1000] == [4] * len([k for k, _ in codes if k > 1000])
     assert ecu.world.vehicle.dbw_output.command.brake_pct > 0.0
+
+
+def test_a_foreign_flood_does_not_delay_the_commands(
+    buses: tuple[can.BusABC, can.BusABC],
+) -> None:
+    # 4 foreign frames every ms (4000/s, more than the 3650/s that fill 500 kbit/s beside the
+    # DBC's traffic) on a bus whose interface filters in Python, set up as `amdrive sim` does
+    from drive.bench.busload_flood import plan_flood
+
+    ecu_bus, daemon_bus = buses
+    codec = Codec.default()
+    ecu = EcuEmulator(ecu_bus, _world())
+    assert ecu.install_filters() is False  # virtual: no kernel filter, the kit's own instead
+    commander = Commander(daemon_bus, codec)
+    _, pool = plan_flood()
+    sent = foreign = 0
+    late_ms: list[int] = []
+    for k in range(1, 3001):
+        for _ in range(4):
+            daemon_bus.send(pool[foreign % len(pool)])
+            foreign += 1
+        if k % 20 == 0:
+            commander.send()
+            sent += 5
+            if k == 1500:
+                commander.throttle_pct = 12.5
+        ecu.step(k * MS)
+        _drain(daemon_bus)
+        if ecu.stats.rx_frames < sent:
+            late_ms.append(k)  # a command frame still queued behind foreign ones
+    assert late_ms == []
+    assert ecu.stats.rx_frames == sent == 5 * 150
+    assert ecu.stats.rx_filtered == foreign == 4 * 3000
+    assert ecu.monitor.errors.good == sent  # nothing foreign reached the parser
+    assert ecu.world.vehicle.mode is DbwMode.ENABLED
+    assert ecu.world.vehicle.dbw_output.command.throttle_pct == pytest.approx(12.5)
