@@ -37,6 +37,7 @@ from pydantic import (
 )
 
 from drive.errors import ConfigError
+from drive.realtime import RealtimeConfig
 from drive.steptest_config import StepTestConfig
 
 ENV_PREFIX = "AMDRIVE__"
@@ -330,6 +331,8 @@ class DriveConfig(_Section):
     safety: SafetyConfig = Field(default_factory=SafetyConfig)
     zenoh: ZenohConfig = Field(default_factory=ZenohConfig)
     logging: LoggingConfig = Field(default_factory=LoggingConfig)
+    # the control loop at SCHED_FIFO, pinned (opt-in; drive/realtime.py)
+    realtime: RealtimeConfig = Field(default_factory=RealtimeConfig)
     # the velocity steps of ``amdrive steptest`` (drive/steptest_config.py); ignored by run
     steptest: StepTestConfig | None = None
 

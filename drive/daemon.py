@@ -73,7 +73,7 @@ from drive.errors import ConfigError, TelemetryError
 from drive.framelog import FrameLog, FrameLogConfig
 from drive.messages import CanMessageStatsMsg, CanStatsMsg
 from drive.planner_adapter import planner_config
-from drive.realtime import RateKeeper
+from drive.realtime import RateKeeper, RealtimeOutcome, config_realtime, set_fifo
 from drive.telemetry import NullPublisher, TelemetryPublisher
 from drive.telemetry_builders import safety_event_msg
 from drive.zenoh_inputs import InputStore
@@ -223,6 +223,10 @@ class Daemon:
         self._last_log_s: dict[str, float] = {}
         self._prev_planner_ns = 0
         self._prev_step_end_ns: int | None = None
+        self._realtime: RealtimeOutcome | None = None  # what [realtime] got from the OS
+        self._planner_fifo: bool | None = None  # [realtime] planner_priority granted
+        if cfg.realtime.enabled and cfg.realtime.planner_priority is not None:
+            self.planning.on_started = self._planner_realtime
 
     # ------------------------------------------------------------------ life cycle
     def start(self) -> None:
@@ -236,6 +240,9 @@ class Daemon:
         if self._started:
             return
         self.planning.start()
+        # after the planner process (it stays SCHED_OTHER), before the threads started below:
+        # they inherit it, so no thread holding the GIL is preempted by ordinary processes
+        self._enter_realtime()
         if self._frame_log_config is not None:
             self.frame_log = FrameLog(self._frame_log_config)
         if self._bus is None and self.link_config is not None:
@@ -615,6 +622,40 @@ class Daemon:
         log.info("counters at exit: %s", json.dumps(self.exit_summary(), sort_keys=True))
         return 0
 
+    def _enter_realtime(self) -> None:
+        """``[realtime]``: this thread (the control loop's) and the ones it starts from now on
+        (CAN receive, Zenoh) pinned and at SCHED_FIFO; the planner process is already running.
+        A planner process restarted after a crash inherits both: it drops the policy
+        (:func:`drive.realtime.leave_realtime`), the pinning stays.
+        """
+        rt = self.cfg.realtime
+        if not rt.enabled:
+            return
+        outcome = config_realtime(rt)
+        self._realtime = outcome
+        self.counters.realtime_refused += len(outcome.refused)
+        for reason in outcome.refused:
+            log.warning("realtime: %s; the control loop runs on without it", reason)
+        if outcome.fifo or outcome.pinned:
+            log.info(
+                "realtime: control loop %s%s",
+                f"at SCHED_FIFO {rt.priority}" if outcome.fifo else "at normal priority",
+                f", on CPUs {list(rt.cpus)}" if outcome.pinned else "",
+            )
+
+    def _planner_realtime(self, pid: int) -> None:
+        """``[realtime] planner_priority``: a (re)started planner process at SCHED_FIFO."""
+        priority = self.cfg.realtime.planner_priority
+        if priority is None:
+            return
+        reason = set_fifo(pid, priority)
+        self._planner_fifo = reason is None
+        if reason is None:
+            log.info("realtime: planner process %d at SCHED_FIFO %d", pid, priority)
+        else:
+            self.counters.realtime_refused += 1
+            log.warning("realtime: planner process %s; it runs on without", reason)
+
     def exit_summary(self) -> dict[str, Any]:
         """JSON-ready counts: the daemon's counters, the monitor's, the frames logged."""
         return {
@@ -623,6 +664,9 @@ class Daemon:
             "received": {n: self.monitor.message_errors(n).good for n in self.monitor.messages},
             "frames_logged": None if self.frame_log is None else self.frame_log.frames,
             "telemetry": None if self.publisher is None else self.publisher.stats().model_dump(),
+            "realtime": None
+            if self._realtime is None
+            else {**self._realtime.as_json(), "planner_fifo": self._planner_fifo},
         }
 
     def shutdown(self) -> None:

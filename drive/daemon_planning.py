@@ -60,14 +60,22 @@ class PlanningDriver:
         self._inline: Any = None
         self._restart: threading.Thread | None = None
         self._closed = False
+        # called with the pid of every planner process once it is ready (start and restarts)
+        self.on_started: Callable[[int], None] | None = None
 
     def start(self) -> None:
         """Spawn the planner process (or build the inline planner)."""
         if self.mode == "process":
             self._runner = PlannerRunner(self._factory, dict(self._section))
             self._runner.start()
+            self._started(self._runner)
         else:
             self._inline = load_factory(self._factory)(dict(self._section))
+
+    def _started(self, runner: PlannerRunner) -> None:
+        pid = runner.pid
+        if self.on_started is not None and pid is not None:
+            self.on_started(pid)
 
     def close(self) -> None:
         """Stop the planner process (and a restart in progress)."""
@@ -185,6 +193,7 @@ class PlanningDriver:
             if self._closed:
                 runner.close()
             else:
+                self._started(runner)
                 self._runner = runner
 
         self._restart = threading.Thread(target=restart, name="planner-restart", daemon=True)

@@ -42,6 +42,7 @@ class DaemonCounters:
     planner_deaths: int = 0
     no_request: int = 0
     zenoh_unavailable: int = 0
+    realtime_refused: int = 0  # [realtime] calls the OS refused (warned at start)
     inputs_accepted: int = 0
     inputs_rejected: int = 0
     timeouts: dict[str, int] = field(default_factory=dict)

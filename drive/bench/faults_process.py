@@ -61,6 +61,7 @@ from drive.framelog import rotated_files
 NEUTRAL_ROUNDS = 5  # drive.daemon.NEUTRAL_ROUNDS (not imported: no daemon in this process)
 COMMAND_PERIOD_S = 0.02
 JITTER_TARGET_MS = 2.0
+REALTIME_PRIORITY = 50  # deploy/car.toml [realtime]
 RESTART_SEC_S = 2.0  # deploy/amdrive.service RestartSec
 _ENGAGED = 1.0  # SYSTEM_STATE value of ENGAGED
 _COMMAND_IDS = frozenset({0x100, 0x101, 0x102, 0x110, 0x111})
@@ -123,11 +124,19 @@ def sim_config(bus: dict[str, Any], *, daemon_zenoh: int, sim_zenoh: int) -> dic
 
 
 def daemon_config(
-    bus: dict[str, Any], *, zenoh_port: int, log_path: Path, flush_s: float, max_bytes: int
+    bus: dict[str, Any],
+    *,
+    zenoh_port: int,
+    log_path: Path,
+    flush_s: float,
+    max_bytes: int,
+    realtime: bool = True,
 ) -> dict[str, Any]:
     """``amdrive run``'s config: the simulated car calibrated as a bench engineer would
     (:func:`drive.bench.loop_vehicle.bench_config`: pedal maps, geometry, the IMU's yaw-rate
-    bias), the scenario's ego footprint, the bus and Zenoh of this campaign, a text frame log."""
+    bias), the scenario's ego footprint, the bus and Zenoh of this campaign, a text frame log,
+    and ``[realtime]`` as ``deploy/car.toml`` has it (SCHED_FIFO 50, no pinning) unless
+    ``realtime`` is false."""
     from drive.bench.actuator_id import fixed_identification
     from drive.bench.loop_vehicle import bench_config
     from drive.sim.scenarios import build_scenario
@@ -151,6 +160,7 @@ def daemon_config(
         "multicast_scouting": False,
         "external_pose": True,  # the simulator publishes its localization pose
     }
+    data["realtime"] = {"enabled": realtime, "priority": REALTIME_PRIORITY}
     data["logging"] = {
         "level": "INFO",
         "frame_log_path": str(log_path),
@@ -175,8 +185,9 @@ class _Daemon:
 class ProcessCampaign:
     """The three phases of the module docstring; :meth:`run` returns the outcome rows."""
 
-    def __init__(self, out_dir: Path, *, quick: bool) -> None:
+    def __init__(self, out_dir: Path, *, quick: bool, realtime: bool = True) -> None:
         self.out = out_dir
+        self.realtime = realtime
         self.out.mkdir(parents=True, exist_ok=True)
         self.timing = Timing.of(quick)
         self.net = _Net.fresh()
@@ -209,7 +220,7 @@ class ProcessCampaign:
         max_bytes = 64 * 1024 if name == "daemon1" else 64 * 1024 * 1024
         data = daemon_config(
             udp_bus(self.net), zenoh_port=self.net.daemon_zenoh, log_path=log_path,
-            flush_s=self.timing.flush_s, max_bytes=max_bytes,
+            flush_s=self.timing.flush_s, max_bytes=max_bytes, realtime=self.realtime,
         )  # fmt: skip
         config.write_text(toml_text(data))
         return _Daemon(self._child(name, "run", "--config", str(config)), log_path, config)
@@ -465,6 +476,15 @@ class ProcessCampaign:
         quiet_j = period_jitter([s for s in beats if quiet[0] <= s <= quiet[1]], COMMAND_PERIOD_S)
         load_j = period_jitter([s for s in beats if load[0] <= s <= load[1]], COMMAND_PERIOD_S)
         p99 = load_j.get("lateness_ms_p99", math.nan)
+        rt = summary.get("realtime")
+        if not self.realtime:
+            rt_text = "no RT priority ([realtime] off)"
+        elif not rt:
+            rt_text = "[realtime] on, the daemon reported nothing"
+        elif rt.get("fifo"):
+            rt_text = f"control loop at SCHED_FIFO {REALTIME_PRIORITY}"
+        else:
+            rt_text = f"SCHED_FIFO refused: {'; '.join(rt.get('refused', []))}"
         self.rows.append(
             FaultOutcome(
                 "bus-load",
@@ -478,9 +498,10 @@ class ProcessCampaign:
                     "load": load_j,
                     "quiet": quiet_j,
                     "late_ticks": summary.get("counters", {}).get("late_ticks"),
+                    "realtime": rt,
                 },
                 detail="heartbeat send stamps of the daemon's log (wall clock after send); "
-                "no RT priority; shared 2-core machine",
+                f"{rt_text}; shared 2-core machine",
             )
         )
 
@@ -736,7 +757,7 @@ def refusals(stderr: str) -> dict[str, int]:
 _GROUPS = ("process", "bus-load", "logs")
 
 
-def run_process_faults(out_dir: Path, *, quick: bool) -> list[FaultOutcome]:
+def run_process_faults(out_dir: Path, *, quick: bool, realtime: bool = True) -> list[FaultOutcome]:
     """The ``process``, ``bus-load`` and ``logs`` fault rows, with real processes.
 
     Parameters
@@ -746,8 +767,10 @@ def run_process_faults(out_dir: Path, *, quick: bool) -> list[FaultOutcome]:
         ``process_faults.json`` go.
     quick
         Short windows (about a minute in all on a quiet machine) instead of the full ones.
+    realtime
+        The daemons' ``[realtime]`` on, as deployed (false: measure without it).
     """
-    return ProcessCampaign(out_dir, quick=quick).run()
+    return ProcessCampaign(out_dir, quick=quick, realtime=realtime).run()
 
 
 def _print(rows: list[FaultOutcome], write: Callable[[str], object] = print) -> None:
@@ -762,8 +785,11 @@ if __name__ == "__main__":
     parser.add_argument("--out", type=Path, default=Path("bench-out/process-faults"))
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--no-zenoh", action="store_true", help="without the zenoh process rows")
+    parser.add_argument(
+        "--no-rt", action="store_true", help="the daemons without [realtime] (SCHED_FIFO)"
+    )
     args = parser.parse_args()
-    _print(run_process_faults(args.out, quick=args.quick))
+    _print(run_process_faults(args.out, quick=args.quick, realtime=not args.no_rt))
     if not args.no_zenoh:
         from drive.bench.faults_zenoh import run_zenoh_faults
 
