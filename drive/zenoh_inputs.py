@@ -14,12 +14,17 @@ every use.
 
 :func:`parse_input` is the pure validation; :class:`ZenohInputs` subscribes with
 ``handlers.RingChannel`` (a slow consumer never starves the link) drained by its own thread.
+Nothing ends that thread but :meth:`ZenohInputs.close`: an unexpected exception while taking a
+topic's samples (a defect, or the session failing under it) drops what was being handled,
+counts it as rejected with reason ``error`` (published in ``inputs/stats``), is logged with its
+traceback at most every :data:`ERROR_LOG_INTERVAL_S`, and the thread goes on.
 """
 
 from __future__ import annotations
 
 import json
 import logging
+import math
 import threading
 import time
 from collections.abc import Callable
@@ -33,7 +38,11 @@ from drive.messages import INPUT_TOPICS, InputStatsMsg, key
 
 log = logging.getLogger(__name__)
 
-REJECT_REASONS = ("malformed", "invalid", "stale", "future")
+REJECT_REASONS = ("malformed", "invalid", "stale", "future")  # of parse_input
+#: What the store counts per topic: parse_input's reasons and ``error`` (the input thread's
+#: handling of a sample raised unexpectedly).
+COUNTED_REASONS = (*REJECT_REASONS, "error")
+ERROR_LOG_INTERVAL_S = 5.0
 #: The largest payload parsed: 128 obstacles of 200 points at full float precision and
 #: indented fit in about 4 MB; anything larger is refused before parsing (parsing holds the
 #: GIL ~10-20 ms per MB, measured on a shared machine).
@@ -150,7 +159,7 @@ class InputStore:
         self._lock = threading.Lock()
         self._latest: dict[str, Received] = {}
         self.accepted = dict.fromkeys(INPUT_TOPICS, 0)
-        self.rejected = {t: dict.fromkeys(REJECT_REASONS, 0) for t in INPUT_TOPICS}
+        self.rejected = {t: dict.fromkeys(COUNTED_REASONS, 0) for t in INPUT_TOPICS}
         self._last_log = 0.0
 
     def offer(self, topic: str, payload: bytes) -> bool:
@@ -178,6 +187,12 @@ class InputStore:
             self._latest[topic] = Received(msg, now_mono - age_ns)
             self.accepted[topic] += 1
         return True
+
+    def count_error(self, topic: str) -> None:
+        """Count a message of ``topic`` lost to an unexpected error (reason ``error``)."""
+        with self._lock:
+            if topic in self.rejected:
+                self.rejected[topic]["error"] += 1
 
     def latest(self, topic: str) -> Received | None:
         """The latest accepted message of a topic (``None`` before the first)."""
@@ -225,6 +240,8 @@ class ZenohInputs:
         self.store = store
         self._poll_s = poll_s
         self._stop = threading.Event()
+        self.errors = 0  # unexpected exceptions the input thread survived
+        self._last_error_log = -math.inf
         try:
             self._subscribers = {
                 topic: session.declare_subscriber(
@@ -258,10 +275,29 @@ class ZenohInputs:
         while not self._stop.is_set():
             got = False
             for topic, sub in self._subscribers.items():
-                sample = sub.try_recv()
-                while sample is not None:
-                    got = True
-                    self.store.offer(topic, sample.payload.to_bytes())
-                    sample = sub.try_recv()
+                try:
+                    got = self._drain(topic, sub) or got
+                except Exception as e:  # the thread must outlive any defect: count, log, go on
+                    self._failed(topic, e)
             if not got:
                 self._stop.wait(self._poll_s)
+
+    def _drain(self, topic: str, sub: Any) -> bool:
+        got = False
+        sample = sub.try_recv()
+        while sample is not None:
+            got = True
+            self.store.offer(topic, sample.payload.to_bytes())
+            sample = sub.try_recv()
+        return got
+
+    def _failed(self, topic: str, error: Exception) -> None:
+        self.errors += 1
+        self.store.count_error(topic)
+        now = time.monotonic()
+        if now - self._last_error_log >= ERROR_LOG_INTERVAL_S:
+            self._last_error_log = now
+            log.error(
+                "zenoh input %s: unexpected %s (%d so far; the input thread goes on): %s",
+                topic, type(error).__name__, self.errors, error, exc_info=error,
+            )  # fmt: skip

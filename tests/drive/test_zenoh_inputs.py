@@ -100,7 +100,9 @@ def test_store_keeps_the_latest_with_its_monotonic_stamp_and_counts() -> None:
     assert store.latest("input/goal") is got  # the rejected ones changed nothing
     stats = store.stats()
     assert stats.accepted["input/goal"] == 1
-    assert stats.rejected["input/goal"] == {"malformed": 1, "invalid": 1, "stale": 1, "future": 0}
+    assert stats.rejected["input/goal"] == {
+        "malformed": 1, "invalid": 1, "stale": 1, "future": 0, "error": 0
+    }  # fmt: skip
 
 
 def test_inputs_arrive_over_zenoh_and_bad_ones_are_counted() -> None:
@@ -156,3 +158,50 @@ def test_a_payload_over_the_size_limit_is_rejected_unparsed() -> None:
     with pytest.raises(InputRejected, match="bytes, at most") as e:
         parse("input/obstacles", huge)
     assert e.value.reason == "malformed"
+
+
+class _DefectiveStore(InputStore):
+    """A real store with a defect: a goal at x_m 13 raises what validation never does."""
+
+    def offer(self, topic: str, payload: bytes) -> bool:
+        if topic == "input/goal" and json.loads(payload).get("x_m") == 13.0:
+            raise RuntimeError("a defect in the input path")
+        return super().offer(topic, payload)
+
+
+def test_an_unexpected_exception_is_counted_and_the_input_thread_goes_on(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    import logging
+    import time
+
+    port = free_port()
+    store = _DefectiveStore(max_age_s=5.0)
+    with peer(port) as car, peer(free_port(), connect=port) as perception:
+        inputs = ZenohInputs(car, "car1", store)
+        pub = perception.declare_publisher(key("car1", "input/goal"))
+        try:
+            with caplog.at_level(logging.ERROR, logger="drive.zenoh_inputs"):
+
+                def failed_twice() -> bool:
+                    pub.put(goal(stamp_ns=time.time_ns(), x_m=13.0))
+                    time.sleep(0.02)
+                    return inputs.errors >= 2
+
+                assert wait_for(failed_twice)
+
+                def good_after() -> bool:  # the same thread still takes the next messages
+                    pub.put(goal(stamp_ns=time.time_ns(), x_m=7.0))
+                    time.sleep(0.02)
+                    return store.latest("input/goal") is not None
+
+                assert wait_for(good_after)
+            assert inputs._thread.is_alive()
+        finally:
+            pub.undeclare()
+            inputs.close()
+    assert store.rejected["input/goal"]["error"] == inputs.errors >= 2
+    latest = store.latest("input/goal")
+    assert latest is not None and latest.message.x_m == 7.0  # type: ignore[attr-defined]
+    logged = [r for r in caplog.records if "unexpected RuntimeError" in r.getMessage()]
+    assert len(logged) == 1 and logged[0].exc_info is not None  # rate-limited: once in 5 s
