@@ -292,11 +292,13 @@ def schema_files() -> dict[str, str]:
 
 
 def write_schemas(folder: Path) -> list[Path]:
-    """Write every schema into ``folder``; return the files written."""
+    """Write every schema into ``folder`` (each atomically); return the files written."""
+    from sysid.files import write_atomic
+
     folder.mkdir(parents=True, exist_ok=True)
     written = []
     for name, text in schema_files().items():
         path = folder / name
-        path.write_text(text)
+        write_atomic(path, text)
         written.append(path)
     return written

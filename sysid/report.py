@@ -1,8 +1,8 @@
 """Outputs of an identification: ``fit.json``, ``actuator.toml`` and PNG figures.
 
 Everything is rendered in memory first and then written file by file through a temporary file
-in the output folder and an atomic rename, so a failure never leaves a half-written file (and
-a failure before writing leaves the folder untouched).
+in the output folder and an atomic rename (:func:`sysid.files.write_atomic`), so a failure
+never leaves a half-written file (and a failure before writing leaves the folder untouched).
 """
 
 from __future__ import annotations
@@ -10,8 +10,6 @@ from __future__ import annotations
 import io
 import json
 import math
-import os
-import tempfile
 from collections.abc import Mapping, Sequence
 from datetime import UTC, datetime
 from pathlib import Path
@@ -20,6 +18,7 @@ from typing import Any, Literal
 import numpy as np
 
 from sysid.errors import OutputError
+from sysid.files import write_atomic
 from sysid.fit import StepFit
 from sysid.models import MODELS
 from sysid.steps import StepWindow
@@ -246,21 +245,4 @@ def write_outputs(out_dir: Path, files: Mapping[str, bytes]) -> None:
     except OSError as e:
         raise OutputError(f"{out_dir}: cannot create output folder: {e.strerror or e}") from e
     for name, content in files.items():
-        target = out_dir / name
-        fd, tmp = -1, ""
-        try:
-            fd, tmp = tempfile.mkstemp(prefix=f".{name}.", suffix=".tmp", dir=out_dir)
-            with os.fdopen(fd, "wb") as f:
-                fd = -1
-                f.write(content)
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, target)
-            tmp = ""
-        except OSError as e:
-            raise OutputError(f"{target}: cannot write: {e.strerror or e}") from e
-        finally:
-            if fd >= 0:
-                os.close(fd)
-            if tmp:
-                Path(tmp).unlink(missing_ok=True)
+        write_atomic(out_dir / name, content)

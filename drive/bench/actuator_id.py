@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 
 from drive.bench.scenarios import START_NS, ActuatorIdentification
+from sysid.files import write_atomic
 
 #: The step test: a staircase of 1 m/s steps up from 8 to 16 m/s (the scenarios' speeds) and
 #: back down, each held :data:`STEP_HOLD_S`. Small steps because that is the regime the MPC
@@ -240,7 +241,8 @@ def identify_on_sim(
         tau_v=tau_v,
         source=f"sysid fit of a simulated step test ({len(ident.fits)} steps, {path})",
     )
-    cache.write_text(
+    write_atomic(
+        cache,
         json.dumps(
             {
                 "schedule": schedule,
@@ -251,7 +253,7 @@ def identify_on_sim(
             },
             indent=2,
         )
-        + "\n"
+        + "\n",
     )
     return result
 

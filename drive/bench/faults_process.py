@@ -57,6 +57,7 @@ from drive.bench.process_harness import (
     wait_until,
 )
 from drive.framelog import rotated_files
+from sysid.files import write_atomic
 
 NEUTRAL_ROUNDS = 5  # drive.daemon.NEUTRAL_ROUNDS (not imported: no daemon in this process)
 COMMAND_PERIOD_S = 0.02
@@ -344,9 +345,7 @@ class ProcessCampaign:
             indent=2,
             default=str,
         )
-        tmp = self.out / f".{name}.tmp"
-        tmp.write_text(text)
-        os.replace(tmp, self.out / name)
+        write_atomic(self.out / name, text)
 
     def _not_run(self, group: str, why: str) -> FaultOutcome:
         return FaultOutcome(group, "(all)", "run", f"not run: {why}", False)

@@ -61,7 +61,9 @@ def _run(args: argparse.Namespace) -> int:
             os.sched_setaffinity(0, previous)
     args.out.mkdir(parents=True, exist_ok=True)
     path = args.out / "can.json"
-    path.write_text(json.dumps(result, indent=2) + "\n")
+    from sysid.files import write_atomic
+
+    write_atomic(path, json.dumps(result, indent=2) + "\n")
     _print(result)
     print(f"wrote {path}")
     return 0

@@ -60,9 +60,9 @@ def _run(args: argparse.Namespace) -> int:
     rows, doc = run_campaign(args.out, groups=args.group, quick=args.quick, log=progress)
     print(format_table(rows))
     path = args.out / "faults.json"
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(doc, indent=2, allow_nan=False) + "\n")
-    tmp.replace(path)  # never a half-written faults.json
+    from sysid.files import write_atomic
+
+    write_atomic(path, json.dumps(doc, indent=2, allow_nan=False) + "\n")
     print(
         f"\n{doc['passed']} passed, {doc['failed']} failed ({doc['not_run']} not run) in "
         f"{doc['wall_s']:.0f} s wall; wrote {path}"

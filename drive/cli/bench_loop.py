@@ -348,7 +348,9 @@ def _run(args: argparse.Namespace) -> int:
     )  # fmt: skip
     args.out.mkdir(parents=True, exist_ok=True)
     path = args.out / "loop.json"
-    path.write_text(json.dumps(result, indent=2) + "\n")
+    from sysid.files import write_atomic
+
+    write_atomic(path, json.dumps(result, indent=2) + "\n")
     _print(result)
     print(f"wrote {path}")
     return 0

@@ -39,7 +39,9 @@ def _run(args: argparse.Namespace) -> int:
     doc["quick"] = bool(args.quick)
     args.out.mkdir(parents=True, exist_ok=True)
     path = args.out / "planner.json"
-    path.write_text(json.dumps(doc, indent=2, allow_nan=True) + "\n")
+    from sysid.files import write_atomic
+
+    write_atomic(path, json.dumps(doc, indent=2, allow_nan=True) + "\n")
     print(format_table(doc))
     print(f"wrote {path}")
     return 0

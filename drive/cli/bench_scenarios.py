@@ -130,7 +130,9 @@ def _run(args: argparse.Namespace) -> int:
         log=log,
     )
     path = out / "summary.json"
-    path.write_text(json.dumps(json_clean(doc), indent=2) + "\n")
+    from sysid.files import write_atomic
+
+    write_atomic(path, json.dumps(json_clean(doc), indent=2) + "\n")
     print(format_table(doc["runs"]))
     if doc["distribution"]:
         print()

@@ -192,6 +192,8 @@ def _run(args: argparse.Namespace) -> int:
     print(f"publish: dropped {results['publish']['dropped']} of {args.ticks}")
     args.out.mkdir(parents=True, exist_ok=True)
     path = args.out / "bench-tick.json"
-    path.write_text(json.dumps(report, indent=2) + "\n")
+    from sysid.files import write_atomic
+
+    write_atomic(path, json.dumps(report, indent=2) + "\n")
     print(f"wrote {path}")
     return 0

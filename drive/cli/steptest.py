@@ -123,7 +123,9 @@ def _run(args: argparse.Namespace) -> int:
     else:
         result = run_steptest(cfg, out_dir)
     summary = out_dir / SUMMARY_NAME
-    summary.write_text(summary_json(cfg, result))
+    from sysid.files import write_atomic
+
+    write_atomic(summary, summary_json(cfg, result))  # never a half-written summary
     if result.steps:
         print(steps_table(result.steps), file=sys.stderr)
     status = "completed" if result.completed else "ABORTED"

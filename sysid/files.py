@@ -1,0 +1,48 @@
+"""Files written whole or not at all: a temporary file beside the target, fsync, rename.
+
+:func:`write_atomic` is the one writer of every output file of ``sysid`` (``fit.json``,
+``actuator.toml``, figures) and of ``drive``'s benches and step test (``drive`` may import
+``sysid``; ``sysid`` imports nothing of ``drive``): a crash, a kill or a full disk while writing
+leaves the previous file or none, never half of one.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+from sysid.errors import OutputError
+
+
+def write_atomic(path: str | os.PathLike[str], content: bytes | str) -> Path:
+    """Write ``content`` (``str`` as UTF-8) to ``path`` atomically; return the path.
+
+    The folder must exist. The temporary file (``.<name>.*.tmp`` in the same folder, so the
+    rename stays on one file system) is flushed to the disk before it replaces ``path``.
+
+    Raises
+    ------
+    OutputError
+        The file cannot be written; no partial file and no temporary file is left.
+    """
+    target = Path(path)
+    data = content.encode("utf-8") if isinstance(content, str) else content
+    fd, tmp = -1, ""
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
+        with os.fdopen(fd, "wb") as f:
+            fd = -1
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, target)
+        tmp = ""
+    except OSError as e:
+        raise OutputError(f"{target}: cannot write: {e.strerror or e}") from e
+    finally:
+        if fd >= 0:
+            os.close(fd)
+        if tmp:
+            Path(tmp).unlink(missing_ok=True)
+    return target
