@@ -232,3 +232,41 @@ def test_every_fault_has_a_unique_name_and_a_known_group() -> None:
     assert len(set(names)) == len(names)
     assert {f.group for f in faults} == set(GROUPS)
     assert set(QUICK) <= set(names)
+
+
+def test_the_reacting_rear_driver_brakes_after_the_reaction_time_and_only_the_rear_car() -> None:
+    from drive.bench.faults.catalogue import (
+        REAR_DECEL_MPS2,
+        REAR_REACTION_S,
+        _rear_driver_reacts,
+    )
+    from drive.sim.scenarios import build_scenario
+
+    scripted = build_scenario("lane-change")
+    reacting = _rear_driver_reacts(scripted, brake_lights_s=5.0)
+    assert [v.s0_m < 0 for v in scripted.traffic] == [True]  # the one rear car
+    before, after = scripted.traffic_model(), reacting.traffic_model()
+    t_react = 5.0 + REAR_REACTION_S
+    # the same car until the reaction, then braking at REAR_DECEL_MPS2 to a stop
+    for t in (0.0, 5.0, t_react):
+        assert after.states(t)[0].speed_mps == pytest.approx(before.states(t)[0].speed_mps)
+    v0 = before.states(t_react)[0].speed_mps
+    assert after.states(t_react + 1.0)[0].speed_mps == pytest.approx(v0 - REAR_DECEL_MPS2)
+    assert after.states(t_react + v0 / REAR_DECEL_MPS2 + 0.1)[0].speed_mps == 0.0
+    assert build_scenario("lane-change").traffic == scripted.traffic  # the row's own is kept
+
+
+def test_a_perception_outage_withholds_the_obstacle_lists_and_the_car_stops(
+    tmp_path: Path,
+) -> None:
+    from drive.bench.faults.catalogue import OUTAGE_S, catalogue
+    from drive.bench.faults.runner import run_fault
+
+    spec = next(f for f in catalogue() if "perception outage" in f.fault)
+    row = run_fault(spec, tmp_path)
+    # every obstacle list of the outage withheld (the simulator's perception runs at 10 Hz),
+    # the route goal and pose still in; nothing to plan from -> fallback -> controlled stop
+    assert row.counters["obstacle_lists_withheld"] == round(OUTAGE_S * 10)
+    assert row.counters["gate_stops"] == 1 and row.counters["planner_failures"] > 0
+    assert "FALLBACK -> STOPPING" in row.detail
+    assert row.frames_lost == 0 and row.counters["command_limit_violations"] == 0

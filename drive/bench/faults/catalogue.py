@@ -26,10 +26,19 @@ Where the expectation is a decision, ``why`` says it (it goes into the row's det
   recovers (on the boundary; the row's detail gives the time spent in FALLBACK). Ten solves
   that overrun (0.35 s each) leave 3.5 s of late plans: fallback, then a controlled stop.
   Once recovers on the next good plan; permanently stops.
+- a perception outage (the simulator's obstacle lists withheld for :data:`OUTAGE_S`) while the
+  lead brakes hard 0.5 s into it: the obstacle input goes stale, the gate falls back and
+  stops the car; the lead's braking is never seen, so the outcome is what the stale-input
+  stop alone does against it (no collision is the expectation);
+- the brake override during the lane change collides with the scenario's scripted rear car,
+  which never reacts to the ego's braking (that row is kept as it is). A second row, clearly
+  named, gives the rear car a human driver (:func:`_rear_driver_reacts`: brake-light reaction
+  :data:`REAR_REACTION_S`, then :data:`REAR_DECEL_MPS2` to a stop) to show the handover itself.
 """
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 from collections.abc import Callable
@@ -58,6 +67,8 @@ from drive.bench.faults.runner import (
     Injection,
     LockstepFault,
 )
+from drive.sim.scenarios import Scenario
+from drive.sim.traffic import SpeedEvent
 from drive.sim.vehicle import DriverEvent
 
 GROUPS: tuple[str, ...] = ("sensor", "corrupt", "planner", "zenoh", "override")
@@ -430,7 +441,31 @@ def _zenoh_faults() -> list[LockstepFault]:
                                        "theta_rad": math.pi}).encode()),
         ]  # fmt: skip
 
+    outage = [
+        LockstepFault(
+            group="zenoh",
+            fault=f"lead brakes hard during a perception outage (no obstacles for "
+            f"{OUTAGE_S:.0f} s)",
+            expected=STOP,
+            scenario="sudden-braking",
+            # the lead brakes 0.5 s into the outage, 6 m/s^2 to a standstill
+            overrides={
+                **FOLLOW,
+                "brake_time_s": INJECT_S + 0.5,
+                "brake_decel_mps2": 6.0,
+                "lead_final_speed_mps": 0.0,
+            },
+            inject_s=INJECT_S,
+            window_s=OUTAGE_S,
+            observe_s=_STOP_OBSERVE_S,
+            build=_perception_outage,
+            needs=("obstacle_lists_withheld",),
+            why="the obstacle list goes stale (zenoh.input_max_age_s): fallback, then the "
+            "controlled stop, with the lead's braking unseen; the route goal and pose still come",
+        )
+    ]
     return [
+        *outage,
         LockstepFault(
             fault="obstacle flood (a stuck publisher, 20 lists per ms)",
             build=submitting(flood),
@@ -457,6 +492,23 @@ def _zenoh_faults() -> list[LockstepFault]:
             **common,
         ),
     ]
+
+
+OUTAGE_S = 3.0
+
+
+def _perception_outage(ctx: FaultContext) -> Injection:
+    """The simulator's obstacle lists never reach the daemon for :data:`OUTAGE_S`."""
+    end_ns = _ns(ctx, OUTAGE_S)
+    withheld = {"obstacle_lists_withheld": 0}
+
+    def drop(topic: str, now_ns: int) -> bool:
+        if topic == "input/obstacles" and ctx.inject_ns <= now_ns < end_ns:
+            withheld["obstacle_lists_withheld"] += 1
+            return True
+        return False
+
+    return Injection(drop_input=drop, evidence=lambda: dict(withheld))
 
 
 # ------------------------------------------------------------------------------ overrides
@@ -486,6 +538,25 @@ OVERRIDES: tuple[tuple[str, dict[str, Any]], ...] = (
 )
 
 
+#: The reacting rear driver: brake-light reaction time and braking (Green 2000, "How long does
+#: it take to stop?": about 0.7 s expected, 1.25 s unexpected, 1.5 s surprised).
+REAR_REACTION_S = 1.0
+REAR_DECEL_MPS2 = 6.0
+
+
+def _rear_driver_reacts(scenario: Scenario, *, brake_lights_s: float) -> Scenario:
+    """The scenario with every traffic vehicle behind the ego braking to a stop
+    :data:`REAR_REACTION_S` after ``brake_lights_s`` at :data:`REAR_DECEL_MPS2`."""
+    reaction = SpeedEvent(
+        t_s=brake_lights_s + REAR_REACTION_S, target_speed_mps=0.0, accel_mps2=REAR_DECEL_MPS2
+    )
+    traffic = tuple(
+        v.model_copy(update={"speed_events": (*v.speed_events, reaction)}) if v.s0_m < 0 else v
+        for v in scenario.traffic
+    )
+    return scenario.model_copy(update={"traffic": traffic})
+
+
 def _override_faults() -> list[LockstepFault]:
     out = []
     for phase, scenario, overrides, t_s in PHASES:
@@ -507,6 +578,29 @@ def _override_faults() -> list[LockstepFault]:
                     else "",
                 )
             )
+    # the same brake override during the lane change, but the rear car's driver reacts (the
+    # row above keeps the scenario's scripted rear car, which does not): the handover itself
+    lane_t = next(t for phase, _, _, t in PHASES if phase == "lane change")
+    out.append(
+        LockstepFault(
+            group="override",
+            fault="brake during lane change, the rear car's driver reacts",
+            expected=DISENGAGE,
+            scenario="lane-change",
+            overrides={},
+            inject_s=lane_t,
+            window_s=0.8,
+            observe_s=4.0,  # until the rear car has stopped closing in
+            driver=(
+                DriverEvent(t_s=lane_t, brake_pedal_pct=30.0),
+                DriverEvent(t_s=lane_t + 0.6),
+            ),
+            traffic=functools.partial(_rear_driver_reacts, brake_lights_s=lane_t),
+            why=f"reaction model: the rear driver brakes {REAR_REACTION_S:.1f} s after the "
+            f"ego's brake lights, at {REAR_DECEL_MPS2:.0f} m/s^2, to a stop (a surprised "
+            "driver's brake-light reaction time, firm braking below an emergency stop)",
+        )
+    )
     # after an override and its release, a new ENGAGE press (the bench's safety driver presses
     # once amdrive is ready again) must engage again
     out.append(

@@ -48,7 +48,7 @@ from drive.bench.faults.inject import (
     TransmitFilter,
 )
 from drive.sim.metrics import gap_series_m
-from drive.sim.scenarios import build_scenario
+from drive.sim.scenarios import Scenario, build_scenario
 from drive.sim.vehicle import DriverEvent
 from drive.sim.world import SimWorld
 
@@ -76,6 +76,9 @@ class Injection:
     overrun: PlannerOverrun | None = None
     # called every step: (daemon, now_ns) -> None, e.g. Zenoh messages into submit_input
     each_step: Callable[[Any, int], None] | None = None
+    # the simulator's input messages that never reach the daemon: (topic, now_ns) -> drop?
+    # (a perception outage; the builder counts them in its evidence)
+    drop_input: Callable[[str, int], bool] | None = None
     # what the injector did, read after the run: name -> count
     evidence: Callable[[], dict[str, Any]] = lambda: {}
 
@@ -114,6 +117,8 @@ class LockstepFault:
     window_s: float = math.inf
     needs: tuple[str, ...] = ()
     why: str = ""  # why this expectation (where it is a decision)
+    # the scenario's traffic changed for this fault only (e.g. a rear car that reacts)
+    traffic: Callable[[Scenario], Scenario] | None = None
 
 
 def run_fault(spec: LockstepFault, out_dir: Path) -> FaultOutcome:
@@ -123,6 +128,8 @@ def run_fault(spec: LockstepFault, out_dir: Path) -> FaultOutcome:
 
     duration_s = spec.inject_s + spec.observe_s
     scenario = build_scenario(spec.scenario, overrides={**spec.overrides, "duration_s": duration_s})
+    if spec.traffic is not None:
+        scenario = spec.traffic(scenario)
     codec = Codec.default()
     inject_ns = START_NS + round(spec.inject_s * 1e9)
     states: list[tuple[int, str]] = []
@@ -133,6 +140,9 @@ def run_fault(spec: LockstepFault, out_dir: Path) -> FaultOutcome:
         inj = spec.build(ctx)
         holder["inj"] = inj
         holder["world"] = world
+        if inj.drop_input is not None:
+            take, drop = ecu.take_inputs, inj.drop_input
+            ecu.take_inputs = lambda: [m for m in take() if not drop(m.topic, world.now_ns)]
         if inj.rules:
             holder["filter"] = TransmitFilter(ecu.bus, inj.rules, lambda: world.now_ns)
             ecu.bus = holder["filter"]
