@@ -63,7 +63,6 @@ NEUTRAL_ROUNDS = 5  # drive.daemon.NEUTRAL_ROUNDS (not imported: no daemon in th
 COMMAND_PERIOD_S = 0.02
 JITTER_TARGET_MS = 2.0
 REALTIME_PRIORITY = 50  # deploy/car.toml [realtime] priority
-PLANNER_PRIORITY = 40  # deploy/car.toml [realtime] planner_priority
 RESTART_SEC_S = 2.0  # deploy/amdrive.service RestartSec
 _ENGAGED = 1.0  # SYSTEM_STATE value of ENGAGED
 _COMMAND_IDS = frozenset({0x100, 0x101, 0x102, 0x110, 0x111})
@@ -137,7 +136,7 @@ def daemon_config(
     """``amdrive run``'s config: the simulated car calibrated as a bench engineer would
     (:func:`drive.bench.loop_vehicle.bench_config`: pedal maps, geometry, the IMU's yaw-rate
     bias), the scenario's ego footprint, the bus and Zenoh of this campaign, a text frame log,
-    and ``[realtime]`` as ``deploy/car.toml`` has it (loop SCHED_FIFO 50, planner 40, no
+    and ``[realtime]`` as ``deploy/car.toml`` has it (SCHED_FIFO 50, the planner not, no
     pinning) unless ``realtime`` is false."""
     from drive.bench.actuator_id import fixed_identification
     from drive.bench.loop_vehicle import bench_config
@@ -162,11 +161,7 @@ def daemon_config(
         "multicast_scouting": False,
         "external_pose": True,  # the simulator publishes its localization pose
     }
-    data["realtime"] = {
-        "enabled": realtime,
-        "priority": REALTIME_PRIORITY,
-        "planner_priority": PLANNER_PRIORITY,
-    }
+    data["realtime"] = {"enabled": realtime, "priority": REALTIME_PRIORITY}
     data["logging"] = {
         "level": "INFO",
         "frame_log_path": str(log_path),
@@ -487,7 +482,7 @@ class ProcessCampaign:
             rt_text = "[realtime] on, the daemon reported nothing"
         elif rt.get("fifo"):
             rt_text = f"control loop at SCHED_FIFO {REALTIME_PRIORITY}" + (
-                f", planner {PLANNER_PRIORITY}" if rt.get("planner_fifo") else ", planner not"
+                ", planner too" if rt.get("planner_fifo") else ", planner not"
             )
         else:
             rt_text = f"SCHED_FIFO refused: {'; '.join(rt.get('refused', []))}"

@@ -93,11 +93,11 @@ def test_realtime_is_opt_in_and_the_car_config_turns_it_on() -> None:
     assert (out.fifo, out.pinned, out.refused) == (False, False, ())
     car = load_config(Path(__file__).parents[2] / "deploy" / "car.toml", env={})
     assert car.realtime.enabled and car.realtime.priority == 50
-    assert car.realtime.planner_priority == 40
+    assert car.realtime.planner_priority is None  # measured: it starves what feeds the planner
     # the process campaign's daemons run as deployed
     from drive.bench import faults_process as fp
 
-    assert (fp.REALTIME_PRIORITY, fp.PLANNER_PRIORITY) == (50, 40)
+    assert fp.REALTIME_PRIORITY == car.realtime.priority
 
 
 def test_a_refusal_is_a_reason_not_an_exception() -> None:
