@@ -34,7 +34,14 @@ from drive.estimator import StateEstimator, VehicleState
 from drive.messages import GoalMsg, ObstaclesMsg, PoseMsg
 from drive.plan_sampler import PlanHolder, StampedPlan
 from drive.planner_adapter import planner_config
-from drive.safety import GateCommands, GateInputs, SafetyEvent, SafetyGate, SystemState
+from drive.safety import (
+    PERCEPTION_INPUT,
+    GateCommands,
+    GateInputs,
+    SafetyEvent,
+    SafetyGate,
+    SystemState,
+)
 from drive.telemetry_builders import obstacle_arrays, safety_state_msg, state_msg
 from drive.zenoh_inputs import InputStore
 
@@ -244,9 +251,12 @@ class DriveCore:
         aeb = None
         if self.gate.state in (SystemState.ENGAGED, SystemState.FALLBACK, SystemState.STOPPING):
             aeb = self.aeb_check(state, now_ns)
+        stamps: dict[str, int | None] = dict(self._stamps)
+        if self.inputs is not None and (seen := self.inputs.latest("input/obstacles")) is not None:
+            stamps[PERCEPTION_INPUT] = seen.stamp_mono_ns
         commands, events = self.gate.update(
             GateInputs(
-                input_stamps_ns=dict(self._stamps),
+                input_stamps_ns=stamps,
                 speed_mps=state.speed_mps,
                 steer_wheel_angle_rad=v.get("steer_wheel_angle_rad", math.nan),
                 brake_pressed=bool(v.get("brake_pressed", 0.0)),

@@ -36,6 +36,9 @@ Transitions:
 - A required input older than its timeout, a non-finite input or request, a DBW fault or command
   timeout, or the DBW kit not enabled after engaging (and not reporting a driver override) →
   fault latched → STOPPING.
+- Obstacles received once and then older than ``safety.perception_timeout_s`` → fault
+  ``input_stale:obstacles`` → STOPPING at once (no plan-following fallback: the plan was made
+  from what can no longer be seen; a lead braking during the outage would be met blind).
 - Plan older than ``safety.plan_timeout_s`` or a failed solve → FALLBACK; fresh plan → ENGAGED;
   fallback longer than the horizon → fault ``planner_timeout`` → STOPPING.
 - Autonomous emergency braking (``safety.aeb``, the check of :mod:`drive.aeb` in
@@ -93,6 +96,8 @@ log = logging.getLogger(__name__)
 _LAT_LIMIT_MIN_SPEED_MPS = 1.0
 
 
+#: the ``GateInputs.input_stamps_ns`` key of the newest obstacle list (``perception_timeout_s``)
+PERCEPTION_INPUT = "obstacles"
 _ACTIVE = frozenset({SystemState.ENGAGED, SystemState.FALLBACK, SystemState.STOPPING})
 
 
@@ -358,6 +363,11 @@ class SafetyGate:
                 found[f"input_stale:{name}"] = "never received"
             elif now_ns - stamp > timeout_s * 1e9:
                 found[f"input_stale:{name}"] = f"age {(now_ns - stamp) / 1e9:.3f} s"
+        # perception: stale only once it has been received (a clear test track has none)
+        seen = inputs.input_stamps_ns.get(PERCEPTION_INPUT)
+        limit_s = self._cfg.perception_timeout_s
+        if seen is not None and limit_s is not None and now_ns - seen > limit_s * 1e9:
+            found[f"input_stale:{PERCEPTION_INPUT}"] = f"age {(now_ns - seen) / 1e9:.3f} s"
         if not _finite(inputs.speed_mps, inputs.steer_wheel_angle_rad):
             found["nonfinite_input"] = (
                 f"speed {inputs.speed_mps}, steer {inputs.steer_wheel_angle_rad}"

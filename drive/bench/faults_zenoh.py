@@ -9,10 +9,10 @@ the daemon closes, nothing is published) and the next ``SIGUSR2`` opens a new on
 (:class:`drive.sim.zenoh_link.ZenohLink`). On one car, in this order:
 
 1. **peer gone while engaged**: the daemon's inputs go stale (obstacles older than
-   ``zenoh.input_max_age_s``: nothing to plan from) -> FALLBACK on the last plan -> after
-   ``safety.fallback_horizon_s`` the fault ``planner_timeout`` -> controlled stop, no collision.
-   Measured from the simulator's own stamp of the close (``CLOCK_MONOTONIC``): to the first
-   FALLBACK heartbeat, to the first STOPPING one, to the car's true standstill.
+   ``safety.perception_timeout_s``) -> fault ``input_stale:obstacles`` -> controlled stop at
+   once (no plan-following fallback: what the plan avoided is no longer seen), no collision.
+   Measured from the simulator's own stamp of the close (``CLOCK_MONOTONIC``): to a FALLBACK
+   heartbeat if one came first (a late plan), to the first STOPPING one, to true standstill.
 2. **peer back**: the same daemon process (no restart) must not engage by itself, then engage on
    a new ENGAGE press (which needs a fresh plan, so fresh inputs over the new session) and drive.
    Then a **blip**: the peer gone for 200 ms, less than the inputs take to go stale, and back:
@@ -403,9 +403,8 @@ class ZenohCampaign(ProcessCampaign):
         )
         ok = (
             truth is not None
-            and fallback is not None
             and stopping is not None
-            and fallback <= stopping
+            and (fallback is None or fallback <= stopping)
             and math.isfinite(t_still)
             and not collision
             and not re_engaged_down
@@ -417,9 +416,10 @@ class ZenohCampaign(ProcessCampaign):
             FaultOutcome(
                 "zenoh",
                 "Zenoh peer gone while engaged (the simulator's session closed)",
-                "inputs stale -> FALLBACK -> controlled stop (planner_timeout), no collision, "
+                "obstacles stale -> controlled stop (input_stale:obstacles), no collision, "
                 "no re-engagement while gone",
-                f"FALLBACK {t_fb:.2f} s after the session closed, STOPPING {t_stop:.2f} s, "
+                f"FALLBACK {t_fb:.2f} s (nan: none) after the session closed, STOPPING "
+                f"{t_stop:.2f} s, "
                 f"standstill {t_still:.2f} s from {notes.get('speed_at_gone_mps', math.nan):.1f} "
                 f"m/s; {'COLLISION' if collision else 'no collision'}, min gap {gap:.1f} m; "
                 f"{zenoh.get('withheld', 0)} messages withheld",
@@ -438,10 +438,10 @@ class ZenohCampaign(ProcessCampaign):
                     "sim_zenoh": zenoh,
                     "sim_world_lag_max_s": (truth or {}).get("world_lag_max_s", math.nan),
                 },
-                detail="stale detection = the first FALLBACK heartbeat on the bus (obstacles "
-                "older than zenoh.input_max_age_s 0.5 s: no planning request; the last plan is "
-                "followed for safety.fallback_horizon_s 1 s, then the controlled stop at 3 m/s^2)"
-                "; times from the simulator's CLOCK_MONOTONIC stamp of the close; AEB has no "
+                detail="obstacles older than safety.perception_timeout_s 0.5 s latch "
+                "input_stale:obstacles: the controlled stop at 3 m/s^2 at once (a FALLBACK "
+                "first only if a plan was late before that); times from the simulator's "
+                "CLOCK_MONOTONIC stamp of the close; AEB has no "
                 "obstacles while they are stale",
             ),
         )

@@ -38,7 +38,11 @@ def test_peer_gone_the_stale_inputs_stop_the_car_without_a_collision(
     row = rows["Zenoh peer gone while engaged"]
     c = row.counters
     assert row.passed, row
-    assert 0.0 <= c["gone_to_fallback_s"] < c["gone_to_stopping_s"] < c["gone_to_standstill_s"]
+    # the stale obstacles stop the car at once (safety.perception_timeout_s): a FALLBACK first
+    # only if a plan was late before that
+    fallback = c["gone_to_fallback_s"]
+    assert math.isnan(fallback) or 0.0 <= fallback < c["gone_to_stopping_s"]
+    assert 0.0 <= c["gone_to_stopping_s"] < c["gone_to_standstill_s"]
     assert row.min_gap_m > 0.0 and not c["re_engaged_while_gone"]
     assert c["obstacles_accepted_while_gone"] == 0  # the daemon got nothing meanwhile
     assert c["sim_zenoh"]["withheld"] > 0 and len(c["sim_zenoh"]["outages"]) == 2

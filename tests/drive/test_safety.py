@@ -570,3 +570,40 @@ def test_a_kit_that_never_enables_after_engaging_is_still_a_fault() -> None:
     d.run(int(CFG.dbw_enable_timeout_s / (PERIOD_NS / 1e9)) + 5, override_steer=True,
           dbw_enabled=False)  # fmt: skip
     assert "dbw_not_enabled" in d.gate.faults
+
+
+# ---------------------------------------------------------------- perception
+def _with_obstacles(now_ns: int, seen_ns: int | None) -> dict[str, int | None]:
+    stamps: dict[str, int | None] = dict.fromkeys(INPUTS, now_ns)
+    if seen_ns is not None:
+        stamps["obstacles"] = seen_ns
+    return stamps
+
+
+def test_obstacles_gone_stale_start_the_controlled_stop_at_once_without_fallback() -> None:
+    # found by the fault campaign: a lead braking during a 3 s perception outage was hit while
+    # the gate followed the last plan for the 1 s fallback horizon before stopping
+    d = engaged()
+    seen = d.now
+    limit_ns = int(CFG.perception_timeout_s * 1e9)  # type: ignore[operator]
+    while d.now + PERIOD_NS - seen <= limit_ns:
+        d.tick(input_stamps_ns=_with_obstacles(d.now + PERIOD_NS, seen))
+        assert d.gate.state is SystemState.ENGAGED  # plans still fresh: nothing else is wrong
+    cmd = d.tick(input_stamps_ns=_with_obstacles(d.now + PERIOD_NS, seen))
+    assert d.gate.state is SystemState.STOPPING
+    assert "input_stale:obstacles" in d.gate.faults
+    assert d.gate.counters.fallbacks == 0
+    assert cmd.throttle_pct == 0.0 and cmd.brake_enable
+
+
+def test_obstacles_never_received_or_the_check_off_do_not_stop() -> None:
+    d = engaged()
+    d.run(100)  # no perception on a clear test track: plans are still followed
+    assert d.gate.state is SystemState.ENGAGED
+    off = Drive(CFG.model_copy(update={"perception_timeout_s": None}))
+    off.engage()
+    seen = off.now
+    for _ in range(100):
+        off.tick(input_stamps_ns=_with_obstacles(off.now + PERIOD_NS, seen))
+    assert off.gate.state is SystemState.ENGAGED
+    assert not off.gate.faults

@@ -460,8 +460,9 @@ def _zenoh_faults() -> list[LockstepFault]:
             observe_s=_STOP_OBSERVE_S,
             build=_perception_outage,
             needs=("obstacle_lists_withheld",),
-            why="the obstacle list goes stale (zenoh.input_max_age_s): fallback, then the "
-            "controlled stop, with the lead's braking unseen; the route goal and pose still come",
+            why="the obstacle list goes stale (safety.perception_timeout_s 0.5 s): the controlled "
+            "stop at once (no plan-following fallback), with the lead's braking unseen; the "
+            "route goal and pose still come",
         )
     ]
     return [
