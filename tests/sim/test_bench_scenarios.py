@@ -49,10 +49,10 @@ SHORT_S = {"occluded-overtake": 6.0, "lane-change": 5.0, "sudden-braking": 6.5, 
 # constant-velocity prediction shows the conflict inside the horizon only ~1.2 s after the lead
 # starts braking; from then on the SCP fails on almost every tick (the scene is infeasible for
 # the model: "infeasible: collision unavoidable"), the gate follows the last plan and then
-# stops at 3 m/s^2: too late. The paper's bound a_min <= (v_c,i - v_{i-1})/dt also caps the planned body
-# deceleration at (1 - exp(-dt/tau)) |a_min| (1.2 m/s^2 at the fixed tau 0.45 s of these
-# tests), but with the bound on the body speed (planner.limits.accel_bound = "body") it still
-# collides (nominal seed, tau 0.93 s: -1.22 m instead of -1.94 m).
+# stops at 3 m/s^2: too late. The paper's bound a_min <= (v_c,i - v_{i-1})/dt also caps the
+# planned body deceleration at (1 - exp(-dt/tau)) |a_min| (1.2 m/s^2 at the fixed tau 0.45 s
+# of these tests), but with the bound on the body speed (planner.limits.accel_bound = "body")
+# it still collides (nominal seed, tau 0.93 s: -1.22 m instead of -1.94 m).
 _KNOWN_PLANNER_ALONE: dict[str, str] = {
     "occluded-overtake": "no collision, but the overtake leaves the road (edge gap -1.2 m)",
     "sudden-braking": "late conflict in the CV prediction, then failed plans: "
