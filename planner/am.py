@@ -41,11 +41,10 @@ from planner.plan import Plan
 from planner.problem import PlannerConfig
 from planner.qp import FixedQP, QpPattern, QpResult, osqp_settings
 from planner.scp import (
-    UNAVOIDABLE_STALLS,
     Scene,
+    SlackSchedule,
     bound_violation,
     cold_guess,
-    collision_unavoidable,
     cost_terms,
     cost_tolerance,
     max_violation_m,
@@ -54,7 +53,6 @@ from planner.scp import (
     select_slots,
     slot_coefficients,
     take_step,
-    unavoidable_message,
     yaw_rate_limit,
 )
 
@@ -375,7 +373,6 @@ class AmSolver:
         theta_ddot, v_cmd = reachable_guess(scene, *(cold_guess(scene) if guess is None else guess))
         traj = roll(scene, np.asarray(theta_ddot, float), np.asarray(v_cmd, float))
         j_vel_prev = cost_terms(scene, traj)["total"]
-        slack_weight = s.slack_weight
         rho_max = s.trust_region_theta_rad
         rho_min = rho_max * s.trust_region_min_fraction
         rho = rho_max
@@ -388,10 +385,9 @@ class AmSolver:
         if shift_steps is not None and s.dual_warm_start:
             y_ang = self.angular.qp.shifted_dual(shift_steps)
             y_vel = self.velocity.qp.shifted_dual(shift_steps)
-        violation_prev = max_violation_m(scene, traj)
-        stalls = 0
+        schedule = SlackSchedule(s, violation_prev_m=max_violation_m(scene, traj))
         for _ in range(s.max_iterations):
-            res = self.angular.solve(scene, traj, slack_weight, rho, y_ang)
+            res = self.angular.solve(scene, traj, schedule.weight, rho, y_ang)
             it_ang += 1
             if res.infeasible:
                 status, message = "infeasible", f"angular layer: OSQP {res.status}"
@@ -402,7 +398,9 @@ class AmSolver:
                 slack = float(res.x[self.angular.s :].max(initial=0.0))
                 # positions are only linearized in θ: keep the step if the true merit did not
                 # grow, else halve the trust region
-                step = take_step(scene, traj, roll(scene, res.x[:n], traj.v_cmd_mps), slack_weight)
+                step = take_step(
+                    scene, traj, roll(scene, res.x[:n], traj.v_cmd_mps), schedule.weight
+                )
                 traj, angular_done = step.traj, step.stationary
                 if step.accepted:
                     rho = min(rho / s.trust_region_shrink, rho_max)
@@ -414,7 +412,7 @@ class AmSolver:
                 message = f"angular layer: OSQP {res.status} ({failures} unsolved QPs)"
                 rho *= s.trust_region_shrink
             angular_done |= rho < rho_min
-            res = self.velocity.solve(scene, traj, slack_weight, y_vel)
+            res = self.velocity.solve(scene, traj, schedule.weight, y_vel)
             y_ang = y_vel = None  # later iterations continue from the QPs' own duals
             it_vel += 1
             if res.infeasible:
@@ -437,20 +435,10 @@ class AmSolver:
             if angular_done and velocity_done and not violated:
                 status = "solved_inaccurate" if inaccurate or failures else "solved"
                 break
-            stationary = angular_done and velocity_done
-            stalls = (
-                stalls + 1
-                if stationary and collision_unavoidable(s, violation, violation_prev, slack_weight)
-                else 0
-            )
-            if stalls >= UNAVOIDABLE_STALLS:
-                # stationary at the largest penalty with a collision left, twice in a row: more
-                # iterations do not remove it (a lead braking harder than the model can follow)
-                status, message = "infeasible", unavoidable_message(violation, slack_weight)
+            stop = schedule.after(stationary=angular_done and velocity_done, violation_m=violation)
+            if stop is not None:
+                status, message = "infeasible", stop
                 break
-            violation_prev = violation
-            if violated:
-                slack_weight = min(slack_weight * s.slack_growth, s.slack_weight_max)
         return make_plan(
             scene,
             traj,

@@ -31,17 +31,15 @@ from planner.plan import Plan
 from planner.problem import PlannerConfig
 from planner.qp import FixedQP, QpPattern, QpResult, osqp_settings
 from planner.scp import (
-    UNAVOIDABLE_STALLS,
     Scene,
+    SlackSchedule,
     cold_guess,
-    collision_unavoidable,
     max_violation_m,
     reachable_guess,
     roll,
     select_slots,
     slot_coefficients,
     take_step,
-    unavoidable_message,
 )
 
 FloatArray = NDArray[np.float64]
@@ -245,7 +243,6 @@ class JointSolver:
         s = scene.config.solver
         theta_ddot, v_cmd = reachable_guess(scene, *(cold_guess(scene) if guess is None else guess))
         traj = roll(scene, np.asarray(theta_ddot, float), np.asarray(v_cmd, float))
-        slack_weight = s.slack_weight
         scale = 1.0
         status, message = "max_iterations", ""
         inaccurate = False
@@ -255,10 +252,9 @@ class JointSolver:
         dual0 = None
         if shift_steps is not None and s.dual_warm_start:
             dual0 = self.qp.qp.shifted_dual(shift_steps)
-        violation_prev = max_violation_m(scene, traj)
-        stalls = 0
+        schedule = SlackSchedule(s, violation_prev_m=max_violation_m(scene, traj))
         for _ in range(s.max_iterations):
-            res = self.qp.solve(scene, traj, slack_weight, scale, dual0)
+            res = self.qp.solve(scene, traj, schedule.weight, scale, dual0)
             dual0 = None
             iterations += 1
             if res.infeasible:
@@ -270,7 +266,7 @@ class JointSolver:
                 slack = float(res.x[self.qp.s :].max(initial=0.0))
                 # the same step acceptance as AM's layers, on both trust regions
                 candidate = roll(scene, res.x[:n], res.x[3 * n : 4 * n])
-                step = take_step(scene, traj, candidate, slack_weight)
+                step = take_step(scene, traj, candidate, schedule.weight)
                 traj, done = step.traj, step.stationary
                 if step.accepted:
                     scale = min(scale / s.trust_region_shrink, 1.0)
@@ -287,19 +283,10 @@ class JointSolver:
             if done and not violated:
                 status = "solved_inaccurate" if inaccurate or failures else "solved"
                 break
-            stationary = done
-            stalls = (
-                stalls + 1
-                if stationary and collision_unavoidable(s, violation, violation_prev, slack_weight)
-                else 0
-            )
-            if stalls >= UNAVOIDABLE_STALLS:
-                # as AM: stationary at the largest penalty with a collision left, twice in a row
-                status, message = "infeasible", unavoidable_message(violation, slack_weight)
+            stop = schedule.after(stationary=done, violation_m=violation)
+            if stop is not None:
+                status, message = "infeasible", stop
                 break
-            violation_prev = violation
-            if violated:
-                slack_weight = min(slack_weight * s.slack_growth, s.slack_weight_max)
         return make_plan(
             scene,
             traj,

@@ -532,6 +532,41 @@ def unavoidable_message(violation_m: float, slack_weight: float) -> str:
     )
 
 
+@dataclass
+class SlackSchedule:
+    """The outer loop's slack weight and its stop for an unavoidable collision (AM and joint).
+
+    After each SCP iteration :meth:`after` grows the weight by ``solver.slack_growth`` (up to
+    ``solver.slack_weight_max``) while a true collision constraint is violated, and returns the
+    ``infeasible`` message once :func:`collision_unavoidable` held for
+    :data:`UNAVOIDABLE_STALLS` stationary iterations in a row.
+    """
+
+    settings: SolverSettings
+    violation_prev_m: float
+    weight: float = field(init=False)
+    stalls: int = 0
+
+    def __post_init__(self) -> None:
+        self.weight = self.settings.slack_weight
+
+    def after(self, *, stationary: bool, violation_m: float) -> str | None:
+        """``None``: go on; else the reason to stop as ``infeasible``."""
+        s = self.settings
+        stalled = stationary and collision_unavoidable(
+            s, violation_m, self.violation_prev_m, self.weight
+        )
+        self.stalls = self.stalls + 1 if stalled else 0
+        if self.stalls >= UNAVOIDABLE_STALLS:
+            # stationary at the largest penalty with a collision left, twice in a row: more
+            # iterations do not remove it (a lead braking harder than the model can follow)
+            return unavoidable_message(violation_m, self.weight)
+        self.violation_prev_m = violation_m
+        if violation_m > s.violation_tolerance_m:
+            self.weight = min(self.weight * s.slack_growth, s.slack_weight_max)
+        return None
+
+
 def take_step(scene: Scene, traj: Trajectory, candidate: Trajectory, slack_weight: float) -> Step:
     """Keep ``candidate`` if the true merit (cost + slack penalty) did not grow.
 
