@@ -238,9 +238,10 @@ class SafetyConfig(_Section):
     # every required input and the age after which it is stale
     input_timeouts_s: dict[str, PositiveFloat] = Field(default_factory=_default_timeouts)
     # obstacles (input/obstacles), once received, older than this latch input_stale:obstacles:
-    # a controlled stop at once — the plan was made from what is no longer seen, so it is not
-    # followed for the fallback horizon (None: perception loss is only a planner failure)
-    perception_timeout_s: PositiveFloat | None = 0.5
+    # the controlled stop — a plan made from what is no longer seen is not followed for the whole
+    # fallback horizon (None: perception loss is only a planner failure). 1 s, not the inputs'
+    # 0.5 s: a Zenoh peer that reconnects (measured ~0.5 s) must not stop the car
+    perception_timeout_s: PositiveFloat | None = 1.0
     # a plan older than this (or a failed solve) starts the fallback on the previous plan
     plan_timeout_s: PositiveFloat = 0.25
     fallback_horizon_s: PositiveFloat = 1.0

@@ -37,8 +37,8 @@ Transitions:
   timeout, or the DBW kit not enabled after engaging (and not reporting a driver override) →
   fault latched → STOPPING.
 - Obstacles received once and then older than ``safety.perception_timeout_s`` → fault
-  ``input_stale:obstacles`` → STOPPING at once (no plan-following fallback: the plan was made
-  from what can no longer be seen; a lead braking during the outage would be met blind).
+  ``input_stale:obstacles`` → STOPPING (the plan was made from what can no longer be seen: it
+  is not followed for the whole fallback horizon; a lead braking during the outage was hit).
 - Plan older than ``safety.plan_timeout_s`` or a failed solve → FALLBACK; fresh plan → ENGAGED;
   fallback longer than the horizon → fault ``planner_timeout`` → STOPPING.
 - Autonomous emergency braking (``safety.aeb``, the check of :mod:`drive.aeb` in

@@ -9,8 +9,8 @@ the daemon closes, nothing is published) and the next ``SIGUSR2`` opens a new on
 (:class:`drive.sim.zenoh_link.ZenohLink`). On one car, in this order:
 
 1. **peer gone while engaged**: the daemon's inputs go stale (obstacles older than
-   ``safety.perception_timeout_s``) -> fault ``input_stale:obstacles`` -> controlled stop at
-   once (no plan-following fallback: what the plan avoided is no longer seen), no collision.
+   ``zenoh.input_max_age_s``: no planning request) -> FALLBACK on the last plan -> at
+   ``safety.perception_timeout_s`` the fault ``input_stale:obstacles`` -> controlled stop.
    Measured from the simulator's own stamp of the close (``CLOCK_MONOTONIC``): to a FALLBACK
    heartbeat if one came first (a late plan), to the first STOPPING one, to true standstill.
 2. **peer back**: the same daemon process (no restart) must not engage by itself, then engage on
@@ -416,7 +416,8 @@ class ZenohCampaign(ProcessCampaign):
             FaultOutcome(
                 "zenoh",
                 "Zenoh peer gone while engaged (the simulator's session closed)",
-                "obstacles stale -> controlled stop (input_stale:obstacles), no collision, "
+                "obstacles stale -> FALLBACK -> controlled stop (input_stale:obstacles), no "
+                "collision, "
                 "no re-engagement while gone",
                 f"FALLBACK {t_fb:.2f} s (nan: none) after the session closed, STOPPING "
                 f"{t_stop:.2f} s, "
@@ -438,9 +439,9 @@ class ZenohCampaign(ProcessCampaign):
                     "sim_zenoh": zenoh,
                     "sim_world_lag_max_s": (truth or {}).get("world_lag_max_s", math.nan),
                 },
-                detail="obstacles older than safety.perception_timeout_s 0.5 s latch "
-                "input_stale:obstacles: the controlled stop at 3 m/s^2 at once (a FALLBACK "
-                "first only if a plan was late before that); times from the simulator's "
+                detail="obstacles older than zenoh.input_max_age_s 0.5 s: no planning request, "
+                "FALLBACK; older than safety.perception_timeout_s 1 s: input_stale:obstacles, "
+                "the controlled stop at 3 m/s^2; times from the simulator's "
                 "CLOCK_MONOTONIC stamp of the close; AEB has no "
                 "obstacles while they are stale",
             ),

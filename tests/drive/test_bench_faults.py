@@ -265,11 +265,12 @@ def test_a_perception_outage_withholds_the_obstacle_lists_and_the_car_stops(
     spec = next(f for f in catalogue() if "perception outage" in f.fault)
     row = run_fault(spec, tmp_path)
     # every obstacle list of the outage withheld (the simulator's perception runs at 10 Hz),
-    # the route goal and pose still in; the stale obstacles stop the car at once (no fallback
-    # on the last plan: with it the lead's unseen braking was hit, min gap -0.33 m)
+    # the route goal and pose still in; nothing to plan from -> fallback -> the stale obstacles
+    # stop the car at safety.perception_timeout_s (after the whole 1 s fallback horizon, 1.5 s
+    # blind, the lead's unseen braking was hit: min gap -0.33 m)
     assert row.counters["obstacle_lists_withheld"] == round(OUTAGE_S * 10)
     assert row.counters["gate_stops"] == 1
     assert row.counters["gate_faults"] == {"input_stale:obstacles": 1}
-    assert row.detail.startswith("states ENGAGED -> STOPPING")
+    assert "FALLBACK -> STOPPING" in row.detail
     assert row.passed and row.min_gap_m > 0.0
     assert row.frames_lost == 0 and row.counters["command_limit_violations"] == 0

@@ -200,10 +200,12 @@ def test_obstacles_from_the_inputs_are_avoided_and_losing_them_stops_the_car() -
     assert set(driving) <= {"ENGAGED", "FALLBACK"}
     assert driving.count("FALLBACK") <= 0.05 * len(driving)
     assert counters.plans_accepted >= 80
-    # perception went silent at 9 s: stale after safety.perception_timeout_s 0.5 s (simulated
-    # clock), nothing planned blind, the controlled stop at once (no fallback on the old plan)
+    # perception went silent at 9 s: stale after zenoh.input_max_age_s 0.5 s (simulated clock),
+    # nothing planned blind, fallback on the last plan; at safety.perception_timeout_s 1 s the
+    # controlled stop (not after the whole 1 s fallback horizon)
     assert no_request.get("obstacles stale", 0) > 0
+    fallback = tr.first("FALLBACK", after_s=9.0)
+    assert fallback is not None and 9.5 <= fallback <= 9.7
     stop = tr.first("STOPPING", after_s=9.0)
-    assert stop is not None and 9.5 <= stop <= 9.7
-    assert tr.first("FALLBACK", after_s=9.4) is None or tr.first("FALLBACK", after_s=9.4) > stop
+    assert stop is not None and 10.0 <= stop <= 10.2
     assert "input_stale:obstacles" in b.daemon.core.gate.faults

@@ -38,8 +38,8 @@ def test_peer_gone_the_stale_inputs_stop_the_car_without_a_collision(
     row = rows["Zenoh peer gone while engaged"]
     c = row.counters
     assert row.passed, row
-    # the stale obstacles stop the car at once (safety.perception_timeout_s): a FALLBACK first
-    # only if a plan was late before that
+    # stale obstacles: no planning request (FALLBACK), then the stop at
+    # safety.perception_timeout_s
     fallback = c["gone_to_fallback_s"]
     assert math.isnan(fallback) or 0.0 <= fallback < c["gone_to_stopping_s"]
     assert 0.0 <= c["gone_to_stopping_s"] < c["gone_to_standstill_s"]

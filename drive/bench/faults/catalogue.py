@@ -460,9 +460,9 @@ def _zenoh_faults() -> list[LockstepFault]:
             observe_s=_STOP_OBSERVE_S,
             build=_perception_outage,
             needs=("obstacle_lists_withheld",),
-            why="the obstacle list goes stale (safety.perception_timeout_s 0.5 s): the controlled "
-            "stop at once (no plan-following fallback), with the lead's braking unseen; the "
-            "route goal and pose still come",
+            why="no planning request once the obstacle list is older than zenoh.input_max_age_s "
+            "(0.5 s): fallback on the last plan; at safety.perception_timeout_s (1 s) the "
+            "controlled stop, with the lead's braking unseen; the route goal and pose still come",
         )
     ]
     return [
