@@ -201,6 +201,15 @@ class ProcessCampaign:
         self.record: dict[str, Any] = {"net": vars(self.net), "timing": vars(self.timing)}
 
     # ------------------------------------------------------------------ plumbing
+    def _teardown(self) -> None:
+        """Stop every child (newest first), the bus observer and the bench's own bus."""
+        for child in reversed(self.children):
+            child.stop()
+        if self.observer is not None:
+            self.observer.close()
+        if self.bus is not None:
+            self.bus.shutdown()
+
     def _child(self, name: str, *args: str) -> Child:
         child = Child.amdrive(name, self.out, *args)
         self.children.append(child)
@@ -326,12 +335,7 @@ class ProcessCampaign:
                     self._phase_restart(killed)
             truth = self._stop_sim()
         finally:
-            for child in reversed(self.children):
-                child.stop()
-            if self.observer is not None:
-                self.observer.close()
-            if self.bus is not None:
-                self.bus.shutdown()
+            self._teardown()
         if killed is not None:
             self._sigkill_row(killed, truth)
         self._write_rows("process_faults.json")

@@ -166,12 +166,7 @@ class ZenohCampaign(ProcessCampaign):
             self._port_taken()
             truth = self._stop_sim()
         finally:
-            for child in reversed(self.children):
-                child.stop()
-            if self.observer is not None:
-                self.observer.close()
-            if self.bus is not None:
-                self.bus.shutdown()
+            self._teardown()
         if "gone_ns" in notes:
             self._gone_rows(notes, truth)
         self._write_rows("zenoh_faults.json")
