@@ -452,7 +452,7 @@ def format_table(doc: dict[str, Any]) -> str:
     """A plain-text table of the per-solver summary."""
     head = (
         f"{'solver':<7}{'cold p50':>10}{'cold p99':>10}{'warm p50':>10}{'warm p99':>10}"
-        f"{'it cold':>9}{'it warm':>9}{'gap %':>8}{'viol m':>10}{'ok':>9}"
+        f"{'it cold':>9}{'it warm':>9}{'gap %':>8}{'viol ok m':>11}{'viol all m':>12}{'ok':>9}"
     )
     lines = [head, "-" * len(head)]
     for name, s in doc["solvers"].items():
@@ -462,7 +462,11 @@ def format_table(doc: dict[str, Any]) -> str:
             f"{name:<7}{s['cold']['p50_ms']:>10.2f}{s['cold']['p99_ms']:>10.2f}"
             f"{s['warm']['p50_ms']:>10.2f}{s['warm']['p99_ms']:>10.2f}"
             f"{s['iterations_mean_cold']:>9.2f}{s['iterations_mean_warm']:>9.2f}"
-            f"{s['cost_gap_pct']:>8.2f}{s['max_violation_m']:>10.4f}{f'{ok}/{total}':>9}"
+            f"{s['cost_gap_pct']:>8.2f}{s['max_violation_ok_m']:>11.4f}{s['max_violation_m']:>12.4f}"
+            f"{f'{ok}/{total}':>9}"
         )
-    lines.append("times in ms; gap = warm cost vs IPOPT warm on the same instances")
+    lines.append(
+        "times in ms; gap = warm cost vs IPOPT warm on the same instances; viol = largest"
+        " collision penetration of the solved plans (ok) and of every returned plan (all)"
+    )
     return "\n".join(lines)

@@ -9,11 +9,14 @@ Checked: engaged and moving, no collision (the simulator's ground truth), every 
 bus decodes with the DBC with good checksums, the kit rejected no command frame, both exit 0.
 
 Inside the qemu guest (TCG, no KVM) Python runs many times slower than on the host: waits are
-bounded generously; what is asserted is behaviour, never timing. There (one emulated CPU for
-the simulator's 1 kHz loop, the daemon, its planner process and the recording socket) the
-daemon's planner process did not start within its 60 s start timeout (run 2026-12-14, guest
-of ``tests.vcan_guest``, -smp 1, TCG): the test is an expected failure in that guest only; on
-a host with vcan (or a KVM guest) it must pass.
+bounded generously; what is asserted is behaviour, never timing. There the test is an expected
+failure, for reasons measured, not guessed: with one emulated CPU (run 2026-12-14) the
+daemon's planner process did not start within its 60 s start timeout; with two
+(``python -m tests.vcan_guest run --cpus 2``, multi-threaded TCG, run 2026-12-21) everything
+starts, but the simulator's 1 kHz world runs at ~6 % of real time (its input messages were
+72 s old at one moment and 238 s old 176 s later: the world advanced ~10 s) and the daemon
+rightly rejects them as stale, so it never has a goal to engage on (80 presses). On a host
+with vcan (or a KVM guest) it must pass.
 """
 
 from __future__ import annotations
@@ -37,8 +40,8 @@ ENGAGED = 1.0
 @pytest.mark.vcan
 @pytest.mark.xfail(
     os.environ.get("AMDRIVE_VCAN_IN_GUEST") == "1",
-    reason="TCG guest with one emulated CPU: the planner process does not start within 60 s, "
-    "the real-time closed loop cannot keep the DBW kit's 200 ms timeout",
+    reason="TCG guest: the simulated world runs at ~6 % of real time (2 vCPUs; with 1 the "
+    "planner process does not start within 60 s), the daemon rejects its stale inputs",
     strict=False,
 )
 def test_simulator_and_daemon_as_two_processes_on_vcan_drive_without_collision(

@@ -9,7 +9,7 @@ import sys
 from pathlib import Path
 
 from .errors import VcanGuestError
-from .guest import DEFAULT_TIMEOUT_S, run_pytest
+from .guest import DEFAULT_CPUS, DEFAULT_TIMEOUT_S, run_pytest
 from .kernel import default_cache_dir, prepare
 
 
@@ -21,6 +21,9 @@ def main(argv: list[str] | None = None) -> int:
     prep.add_argument("--package", help="versioned kernel package (default: linux-image-amd64's)")
     run = sub.add_parser("run", help="run pytest in the guest; exit with its status")
     run.add_argument("--timeout", type=float, default=DEFAULT_TIMEOUT_S, metavar="SECONDS")
+    run.add_argument(
+        "--cpus", type=int, default=DEFAULT_CPUS, help="guest vCPUs (default %(default)s)"
+    )
     run.add_argument("--json", type=Path, help="also write the timings here (JSON)")
     run.add_argument("pytest_args", nargs=argparse.REMAINDER, help="arguments for pytest")
     args = parser.parse_args(argv)
@@ -33,7 +36,9 @@ def main(argv: list[str] | None = None) -> int:
         pytest_args = args.pytest_args
         if pytest_args[:1] == ["--"]:
             pytest_args = pytest_args[1:]
-        result = run_pytest(pytest_args, kernel=prepare(cache), timeout_s=args.timeout)
+        result = run_pytest(
+            pytest_args, kernel=prepare(cache), timeout_s=args.timeout, cpus=args.cpus
+        )
     except VcanGuestError as e:
         print(f"error: {e}", file=sys.stderr)
         return 1
@@ -47,6 +52,7 @@ def main(argv: list[str] | None = None) -> int:
             "total_s": round(result.total_s, 2),
             "load_average_1min": round(os.getloadavg()[0], 2),
             "cpus": os.cpu_count(),
+            "guest_cpus": args.cpus,
         }
         args.json.write_text(json.dumps(timings, indent=2) + "\n")
     print(

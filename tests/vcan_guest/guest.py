@@ -43,6 +43,10 @@ QEMU_CPU = "max"
 #: (the two-process scenario alone ~4.5 min), so 600 s left too little margin
 DEFAULT_TIMEOUT_S = 1200.0
 DEFAULT_MEMORY_MIB = 1024
+#: vCPUs (``-smp``). Two (multi-threaded TCG, a host thread each) did not make the real-time
+#: two-process scenario possible (run 2026-12-21: the simulated world ran at ~6 % of real
+#: time, see tests/sim/test_two_processes_vcan.py) and the vcan selection is proven with one.
+DEFAULT_CPUS = 1
 
 # Host variables the guest's pytest sees; the rest of the host environment stays out.
 _PASSED_ENV = (
@@ -95,6 +99,7 @@ def run_pytest(
     cwd: Path | None = None,
     timeout_s: float = DEFAULT_TIMEOUT_S,
     memory_mib: int = DEFAULT_MEMORY_MIB,
+    cpus: int = DEFAULT_CPUS,
     runs_dir: Path | None = None,
     keep_runs: int = 5,
 ) -> GuestResult:
@@ -112,6 +117,8 @@ def run_pytest(
         Wall-clock limit for the whole run; on expiry qemu is killed and an error raised.
     memory_mib
         Guest RAM; the overlay's writes live in it.
+    cpus
+        Guest vCPUs (``-smp``).
     runs_dir
         Where the run folder goes; default ``<cache>/runs``.
     keep_runs
@@ -139,8 +146,9 @@ def run_pytest(
         run_dir, pytest_args, cwd=cwd, junit=junit, stream=stream, timeout_s=guest_timeout_s
     )
 
+    accel = "tcg,thread=multi" if cpus > 1 else "tcg"
     cmd = [
-        QEMU, "-accel", "tcg", "-cpu", QEMU_CPU, "-smp", "1", "-m", str(memory_mib),
+        QEMU, "-accel", accel, "-cpu", QEMU_CPU, "-smp", str(cpus), "-m", str(memory_mib),
         "-nodefaults", "-no-user-config", "-display", "none", "-no-reboot",
         "-kernel", str(kernel.vmlinuz), "-initrd", str(kernel.initramfs),
         "-append", "console=ttyS0 panic=-1 quiet loglevel=3 rdinit=/init",
