@@ -431,6 +431,10 @@ def run_suite(
                     "ok": sum(p.ok for p in run.plans),
                     "max_violation_m": max(p.max_violation_m for p in run.plans),
                 }
+        for solver in ("am", "joint"):  # the gap per scene (the aggregate is the overtake's)
+            for mode in ("cold", "warm"):
+                ref_plans = runs["ipopt"][mode][-1].plans
+                per_problem[solver][mode].update(_gap(runs[solver][mode][-1].plans, ref_plans))
         problems.append(per_problem)
         log(f"  {scenario.name}: done ({time.perf_counter() - t0:.0f} s)")
     return {
@@ -469,4 +473,22 @@ def format_table(doc: dict[str, Any]) -> str:
         "times in ms; gap = warm cost vs IPOPT warm on the same instances; viol = largest"
         " collision penetration of the solved plans (ok) and of every returned plan (all)"
     )
+    return "\n".join(lines)
+
+
+def format_scenes(doc: dict[str, Any]) -> str:
+    """Warm-started p50 (ms), plans solved and cost gap vs IPOPT (%) per scene."""
+    solvers = ("am", "joint", "ipopt")
+    head = f"{'scene (warm)':<20}" + "".join(f"{s + ' p50':>11}{s + ' ok':>9}" for s in solvers)
+    head += f"{'am gap %':>10}{'joint gap %':>13}"
+    lines = [head, "-" * len(head)]
+    for prob in doc["problems"]:
+        row = f"{prob['name']:<20}"
+        for s in solvers:
+            warm = prob[s]["warm"]
+            solved = f"{warm['ok']}/{prob['ticks']}"
+            row += f"{warm['p50_ms']:>11.2f}{solved:>9}"
+        gaps = (prob["am"]["warm"]["cost_gap_pct"], prob["joint"]["warm"]["cost_gap_pct"])
+        lines.append(row + f"{gaps[0]:>10.1f}{gaps[1]:>13.1f}")
+    lines.append("gap = summed cost vs IPOPT on the ticks both solved")
     return "\n".join(lines)

@@ -28,7 +28,7 @@ def add_subparser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser
 def _run(args: argparse.Namespace) -> int:
     for var in _THREAD_VARS:
         os.environ.setdefault(var, "1")
-    from drive.bench.planner_suite import format_table, run_suite
+    from drive.bench.planner_suite import format_scenes, format_table, run_suite
 
     ticks = args.ticks if args.ticks is not None else (8 if args.quick else 50)
     if ticks < 2:
@@ -42,6 +42,8 @@ def _run(args: argparse.Namespace) -> int:
     from sysid.files import write_atomic
 
     write_atomic(path, json.dumps(doc, indent=2, allow_nan=True) + "\n")
+    print(format_scenes(doc))
+    print()
     print(format_table(doc))
     print(f"wrote {path}")
     return 0
