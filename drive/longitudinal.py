@@ -15,31 +15,43 @@ first-order actuator the planner models and the identification tool measures (ta
 
 from __future__ import annotations
 
+import bisect
 import math
 from dataclasses import dataclass
-
-import numpy as np
-from scipy.interpolate import RegularGridInterpolator
 
 from drive.config import CalibrationMap, ControlConfig
 
 
 class PedalMap:
-    """A calibration map: pedal % at (speed, acceleration), bilinear, clipped to the grid."""
+    """A calibration map: pedal % at (speed, acceleration), bilinear, clipped to the grid.
+
+    Evaluated once or twice every command tick: plain-Python bilinear interpolation on the
+    validated, strictly increasing grid (scipy's ``RegularGridInterpolator`` gave the same
+    values in ~0.3 ms a call, a sixth of the daemon's command path).
+    """
 
     def __init__(self, table: CalibrationMap) -> None:
-        self._speeds = np.asarray(table.speeds_mps, dtype=float)
-        self._accels = np.asarray(table.accels_mps2, dtype=float)
-        self._interp = RegularGridInterpolator(
-            (self._speeds, self._accels), np.asarray(table.pedal_pct, dtype=float)
-        )
-        self.max_accel_mps2 = float(self._accels[-1])
+        self._speeds = tuple(float(v) for v in table.speeds_mps)
+        self._accels = tuple(float(a) for a in table.accels_mps2)
+        self._pedal = tuple(tuple(float(p) for p in row) for row in table.pedal_pct)
+        self.max_accel_mps2 = self._accels[-1]
+
+    @staticmethod
+    def _cell(grid: tuple[float, ...], x: float) -> tuple[int, float]:
+        """Index ``i`` of the cell ``[grid[i], grid[i+1]]`` holding ``x`` and the weight of
+        ``grid[i+1]`` (``x`` clipped to the grid; the config validates >= 2 increasing points)."""
+        x = min(max(x, grid[0]), grid[-1])
+        i = min(bisect.bisect_right(grid, x) - 1, len(grid) - 2)
+        return i, (x - grid[i]) / (grid[i + 1] - grid[i])
 
     def __call__(self, speed_mps: float, accel_mps2: float) -> float:
         """Pedal % for a speed and an acceleration (both clipped to the table's range)."""
-        v = min(max(speed_mps, self._speeds[0]), self._speeds[-1])
-        a = min(max(accel_mps2, self._accels[0]), self._accels[-1])
-        return float(self._interp((v, a)))
+        i, wv = self._cell(self._speeds, float(speed_mps))
+        j, wa = self._cell(self._accels, float(accel_mps2))
+        row, above = self._pedal[i], self._pedal[i + 1]
+        low = row[j] + wa * (row[j + 1] - row[j])
+        high = above[j] + wa * (above[j + 1] - above[j])
+        return low + wv * (high - low)
 
 
 @dataclass(frozen=True, slots=True)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import enum
 from collections.abc import Mapping
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field, fields
 
 from drive.aeb import AebVerdict
 
@@ -82,7 +82,11 @@ class GateCommands:
 
     def as_quantities(self) -> dict[str, float | bool | str]:
         """The commands as a ``{quantity: value}`` mapping for the DBC mapping layer."""
-        return asdict(self)
+        # every field is a scalar: no deep copy (``dataclasses.asdict`` took ~0.2 ms a tick)
+        return {name: getattr(self, name) for name in _COMMAND_FIELDS}
+
+
+_COMMAND_FIELDS = tuple(f.name for f in fields(GateCommands))
 
 
 @dataclass(frozen=True, slots=True)

@@ -125,3 +125,21 @@ def test_no_integration_outside_the_band() -> None:
     for _ in range(100):
         out = c.update(10.3, 10.0, 0.02)  # error 0.3: integrates
     assert out.integral_mps2 == pytest.approx(0.5 * 0.3 * 2.0)
+
+
+@settings(max_examples=300, deadline=None, derandomize=True)
+@given(
+    speed=st.floats(-5.0, 40.0, allow_nan=False),
+    accel=st.floats(-8.0, 6.0, allow_nan=False),
+)
+def test_pedal_map_equals_scipy_bilinear_interpolation(speed: float, accel: float) -> None:
+    from scipy.interpolate import RegularGridInterpolator
+
+    for table in (CTRL.throttle_map, CTRL.brake_map):
+        ref = RegularGridInterpolator(
+            (np.asarray(table.speeds_mps), np.asarray(table.accels_mps2)),
+            np.asarray(table.pedal_pct, dtype=float),
+        )
+        v = float(np.clip(speed, table.speeds_mps[0], table.speeds_mps[-1]))
+        a = float(np.clip(accel, table.accels_mps2[0], table.accels_mps2[-1]))
+        assert PedalMap(table)(speed, accel) == pytest.approx(float(ref((v, a))), abs=1e-9)
