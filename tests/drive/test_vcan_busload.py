@@ -5,18 +5,16 @@ The flood is can-utils' ``cangen`` (C, so it keeps its rate inside the emulated 
 Python sender could not), one foreign ID in bursts paced for more than the frame rate which
 fills 500 kbit/s together with the DBC traffic (:func:`drive.bench.busload_flood.plan_flood`);
 vcan has no bitrate, so the rate it reaches is read from the interface's own ``tx_packets``
-counter and asserted. The
-vehicle's frames (IMU, its own rolling counter and checksum) come from a python-can sender and
-are received by amdrive's own path: :class:`drive.bus.CanLink` with the kernel filters of
-:func:`drive.bus.can_filters` feeding a :class:`can_dbc.monitor.ReceptionMonitor`, whose
-counter check would see any frame missed.
+counter and asserted. The vehicle's frames (IMU, its own rolling counter and checksum) come
+from a python-can sender and are received by amdrive's own path: :class:`drive.bus.CanLink`
+with the kernel filters of :func:`drive.bus.can_filters` feeding a
+:class:`can_dbc.monitor.ReceptionMonitor`, whose counter check would see any frame missed.
 """
 
 from __future__ import annotations
 
 import shutil
 import subprocess
-import threading
 import time
 from pathlib import Path
 
@@ -26,6 +24,7 @@ import pytest
 from can_dbc.codec import Codec
 from can_dbc.monitor import ReceptionMonitor
 from drive.bench.busload_flood import plan_flood
+from drive.bench.process_harness import wait_until
 from drive.bus import BusConfig, CanLink, can_filters, frame_message
 
 pytestmark = pytest.mark.vcan
@@ -54,12 +53,10 @@ def test_kernel_filter_keeps_every_vehicle_frame_under_a_foreign_flood(vcan_chan
     codec = Codec.default()
     monitor = ReceptionMonitor(codec)
     received: list[int] = []
-    lock = threading.Lock()
 
     def on_frame(msg: can.Message) -> None:
         decoded = monitor.update(msg, time.monotonic_ns())
-        with lock:
-            received.append(-1 if decoded is None else int(decoded.counter or 0))
+        received.append(-1 if decoded is None else int(decoded.counter or 0))
 
     cfg = BusConfig(interface="socketcan", channel=vcan_channel, recv_timeout_s=0.05)
     link = CanLink(cfg, [on_frame], filters=can_filters(monitor.frame_ids))
@@ -81,12 +78,7 @@ def test_kernel_filter_keeps_every_vehicle_frame_under_a_foreign_flood(vcan_chan
         for _ in range(VEHICLE_FRAMES):
             sender.send(frame_message(codec.encode("IMU", IMU)))
             time.sleep(0.002)
-        deadline = time.monotonic() + 30.0
-        while time.monotonic() < deadline:
-            with lock:
-                if len(received) >= VEHICLE_FRAMES:
-                    break
-            time.sleep(0.05)
+        wait_until(lambda: len(received) >= VEHICLE_FRAMES, 30.0, poll_s=0.05)
         elapsed_s = time.monotonic() - t0
         foreign_fps = (_tx_packets(vcan_channel) - tx0 - VEHICLE_FRAMES) / elapsed_s
     finally:

@@ -127,11 +127,13 @@ def run_pytest(
     Raises
     ------
     VcanGuestError
-        qemu is missing, the guest failed to boot, or the run timed out.
+        qemu is missing, ``cpus`` < 1, the guest failed to boot, or the run timed out.
     """
     missing = qemu_missing_reason()
     if missing is not None:
         raise VcanGuestError(missing)
+    if cpus < 1:
+        raise VcanGuestError(f"cpus: must be >= 1, got {cpus}")
     kernel = kernel or prepare()
     cwd = (cwd or Path.cwd()).resolve()
     runs = runs_dir or kernel.folder.parent / "runs"
