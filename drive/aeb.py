@@ -11,8 +11,16 @@ imminent when, before the ego would be stopped, an ego circle comes within
 far short; moved *along the path* (not as a rigid circle ahead of the car), so a tight swerve
 the plan makes around an obstacle does not sweep the margin into it.
 
-The predicted path is the plan being followed (from the ego's current position on), extended
-straight beyond its end; without a plan it is the arc of the current speed and yaw rate. An
+Two predicted paths are checked, as Autoware's AEB checks its MPC trajectory and its IMU path:
+the plan being followed (from the ego's current position on, extended straight beyond its end)
+and the arc of the current speed and yaw rate; a contact on either is imminent. The plan's path
+alone is not enough: it is where the car goes only while the plan is followed, and a car that
+lags its plan, or a gate that gives up a stale plan and stops with the steering held, goes
+along the arc (bench, sudden braking, seed 30: the last plan swerved round the braking lead, the
+planner then failed, the gate followed the swerve for the fallback second and stopped with the
+steering held into the lead; the plan's path said "clear" to the contact). The price is a
+check that also fires when a plan swerves round an obstacle later than braking could still
+avoid it: a plan that close to an obstacle is one the car must not rely on. An
 obstacle moving our way is assumed to brake at ``obstacle_decel_mps2`` from now (RSS's
 assumption about the car in front; its prediction is usually constant velocity). Only
 obstacles ahead count (the circle's centre in front of the ego's reference point, along the
@@ -123,11 +131,13 @@ class EmergencyBrakeCheck:
         """Check the ego at a pose and speed against ``obstacles`` (on :attr:`t_grid_s`).
 
         ``plan_xy_m`` is the plan's path ahead of the ego, ``(P, 2)`` (the ego's position is
-        prepended), or ``None`` for the constant-yaw-rate path. Non-finite ego values give a
-        verdict that is not imminent (the gate faults on them anyway).
+        prepended), or ``None``. The arc of the current speed and yaw rate is always checked;
+        the plan's path as well when one is given, and a contact on either is imminent (the
+        verdict names the path with the earlier contact). Non-finite ego values give a verdict
+        that is not imminent (the gate faults on them anyway).
 
         ``braking=False`` checks the hypothesis "constant speed over the whole horizon"
-        instead: whether the path is clear at all, the release test of an emergency braking
+        instead: whether the paths are clear at all, the release test of an emergency braking
         under way (under the braking hypothesis the check clears while the car brakes harder
         than it assumes, which would release the brake only to trigger again).
         """
@@ -141,26 +151,51 @@ class EmergencyBrakeCheck:
         if not obstacles or (braking and v0 < cfg.min_speed_mps):
             return AebVerdict(False, None, math.inf, stop_m, "none", len(obstacles))
         reach_m = float(travel[-1]) + cfg.longitudinal_margin_m + float(self._ego_offsets.max())
-        if plan_xy_m is not None and len(plan_xy_m) > 0:
-            path, kind = np.vstack([[x_m, y_m], np.asarray(plan_xy_m, dtype=float)]), "plan"
-        else:
-            yaw = yaw_rate_radps if math.isfinite(yaw_rate_radps) else 0.0
-            path, kind = (
-                _arc(x_m, y_m, theta_rad, speed_mps=v0, yaw_rate_radps=yaw, length_m=reach_m),
+        yaw = yaw_rate_radps if math.isfinite(yaw_rate_radps) else 0.0
+        paths = [
+            (
                 "constant_yaw_rate",
+                _arc(x_m, y_m, theta_rad, speed_mps=v0, yaw_rate_radps=yaw, length_m=reach_m),
             )
-        # the ego a margin further along its path: it stops that far short
-        ex, ey, eth = _along(path, travel + cfg.longitudinal_margin_m, theta_rad)
+        ]
+        if plan_xy_m is not None and len(plan_xy_m) > 0:
+            paths.insert(0, ("plan", np.vstack([[x_m, y_m], np.asarray(plan_xy_m, dtype=float)])))
         # only the steps while the ego still moves (after that braking has done what it can)
         n = len(self.t_grid_s)
         if braking:
             k_stop = cfg.response_time_s + v0 / cfg.decel_mps2 + cfg.time_step_s
             n = int(np.searchsorted(self.t_grid_s, k_stop, side="right"))
-        ex, ey, eth = ex[:n], ey[:n], eth[:n]
-        cos_e, sin_e = np.cos(eth), np.sin(eth)
-        cx = ex[:, None] + self._ego_offsets[None, :] * cos_e[:, None]  # (n, E)
-        cy = ey[:, None] + self._ego_offsets[None, :] * sin_e[:, None]
-        # every obstacle circle that is ahead of the ego now and within its reach: (n, C)
+        circles = self._obstacle_circles(x_m, y_m, theta_rad, obstacles, n=n, reach_m=reach_m)
+        kind = paths[0][0]
+        if circles is None:
+            return AebVerdict(False, None, math.inf, stop_m, kind, len(obstacles))
+        first: tuple[int, int, str] | None = None
+        for path_kind, path in paths:
+            # the ego a margin further along its path: it stops that far short
+            ex, ey, eth = _along(path, travel + cfg.longitudinal_margin_m, theta_rad)
+            contact = self._first_contact(ex[:n], ey[:n], eth[:n], circles)
+            if contact is not None and (first is None or contact[0] < first[0]):
+                first = (*contact, path_kind)
+        if first is None:
+            return AebVerdict(False, None, math.inf, stop_m, kind, len(obstacles))
+        k, owner, path_kind = first
+        obstacle = obstacles[owner].id
+        return AebVerdict(
+            True, obstacle, float(self.t_grid_s[k]), stop_m, path_kind, len(obstacles)
+        )
+
+    def _obstacle_circles(
+        self,
+        x_m: float,
+        y_m: float,
+        theta_rad: float,
+        obstacles: Sequence[AebObstacle],
+        *,
+        n: int,
+        reach_m: float,
+    ) -> tuple[FloatArray, FloatArray, FloatArray, list[int]] | None:
+        """Every obstacle circle ahead of the ego now and within its reach, over the first
+        ``n`` steps: x and y ``(n, C)``, radii ``(C,)`` and each circle's obstacle index."""
         c0, s0 = math.cos(theta_rad), math.sin(theta_rad)
         reach_m += self._ego_radius + float(np.abs(self._ego_offsets).max())
         xs: list[FloatArray] = []
@@ -182,22 +217,33 @@ class EmergencyBrakeCheck:
                 radii.append(np.full(int(use.sum()), ob.radius_m))
                 owner.extend([index] * int(use.sum()))
         if not xs:
-            return AebVerdict(False, None, math.inf, stop_m, kind, len(obstacles))
-        ox_all, oy_all = np.hstack(xs), np.hstack(ys)
-        r_all = np.concatenate(radii)
+            return None
+        return np.hstack(xs), np.hstack(ys), np.concatenate(radii), owner
+
+    def _first_contact(
+        self,
+        ex: FloatArray,
+        ey: FloatArray,
+        eth: FloatArray,
+        circles: tuple[FloatArray, FloatArray, FloatArray, list[int]],
+    ) -> tuple[int, int] | None:
+        """The first step at which an ego circle (reference point at ``ex``, ``ey``, heading
+        ``eth``) touches an obstacle circle still ahead of it, and that circle's obstacle."""
+        ox_all, oy_all, r_all, owner = circles
+        cos_e, sin_e = np.cos(eth), np.sin(eth)
+        cx = ex[:, None] + self._ego_offsets[None, :] * cos_e[:, None]  # (n, E)
+        cy = ey[:, None] + self._ego_offsets[None, :] * sin_e[:, None]
         dist = np.hypot(ox_all[:, None, :] - cx[:, :, None], oy_all[:, None, :] - cy[:, :, None])
-        touch = dist - self._ego_radius - r_all[None, None, :] < cfg.lateral_margin_m  # (n, E, C)
+        touch = dist - self._ego_radius - r_all[None, None, :] < self.cfg.lateral_margin_m
         # and still ahead of the ego's reference point at that time, along its heading
         ahead = (ox_all - ex[:, None]) * cos_e[:, None] + (oy_all - ey[:, None]) * sin_e[
             :, None
         ] > 0.0
         hit = touch.any(axis=1) & ahead  # (n, C)
         if not hit.any():
-            return AebVerdict(False, None, math.inf, stop_m, kind, len(obstacles))
-        steps = hit.any(axis=1)
-        k = int(np.argmax(steps))
-        first = obstacles[owner[int(np.argmax(hit[k]))]].id
-        return AebVerdict(True, first, float(self.t_grid_s[k]), stop_m, kind, len(obstacles))
+            return None
+        k = int(np.argmax(hit.any(axis=1)))
+        return k, owner[int(np.argmax(hit[k]))]
 
     def _braking_obstacle(
         self, ob: AebObstacle, ego_theta_rad: float

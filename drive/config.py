@@ -27,6 +27,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Annotated, Any, Literal, TypeVar
 
+import numpy as np
 from pydantic import (
     BaseModel,
     ConfigDict,
@@ -198,14 +199,15 @@ class EstimatorConfig(_Section):
 
 class AebConfig(_Section):
     """Autonomous emergency braking in the safety gate (:mod:`drive.aeb`), independent of the
-    planner: every command tick the ego's predicted path (the plan being followed, else constant
-    speed and yaw rate) is checked against the validated obstacle inputs under the hypothesis
-    "brake at ``decel_mps2`` after ``response_time_s``"; when even that would touch an obstacle
-    ahead (within the margins), the gate brakes at ``decel_mps2`` until standstill, or until the
-    check has been clear for ``release_clear_s``."""
+    planner: every command tick the ego's predicted paths (the plan being followed, and the arc
+    of constant speed and yaw rate) are checked against the validated obstacle inputs under the
+    hypothesis "brake at ``decel_mps2`` after ``response_time_s``"; when even that would touch
+    an obstacle ahead (within the margins), the gate brakes at ``safety.max_brake_pct`` (which
+    the brake map must say gives at least ``decel_mps2``) until standstill, or until the check
+    has been clear for ``release_clear_s``."""
 
     enabled: bool = True
-    # the emergency deceleration, through the brake calibration map
+    # the deceleration the check assumes; the brake map must reach it below max_brake_pct
     decel_mps2: Annotated[float, Field(gt=0.0, le=10.0, allow_inf_nan=False)] = 6.0
     # ego keeps its speed this long before the braking bites (gate ramp, brake dead time, lag)
     response_time_s: Annotated[float, Field(ge=0.0, le=2.0, allow_inf_nan=False)] = 0.4
@@ -340,6 +342,29 @@ class DriveConfig(_Section):
     realtime: RealtimeConfig = Field(default_factory=RealtimeConfig)
     # the velocity steps of ``amdrive steptest`` (drive/steptest_config.py); ignored by run
     steptest: StepTestConfig | None = None
+
+    @model_validator(mode="after")
+    def _check_aeb_brake(self) -> DriveConfig:
+        # the AEB check assumes aeb.decel_mps2 while the gate brakes at max_brake_pct: the
+        # brake map must say that pedal is enough at every speed
+        aeb, brake_map = self.safety.aeb, self.control.brake_map
+        if aeb.enabled:
+            decels = brake_map.accels_mps2
+            if aeb.decel_mps2 > decels[-1]:
+                raise ValueError(
+                    f"safety.aeb.decel_mps2 ({aeb.decel_mps2:g} m/s^2) is beyond "
+                    f"control.brake_map (up to {decels[-1]:g} m/s^2)"
+                )
+            for speed, row in zip(brake_map.speeds_mps, brake_map.pedal_pct, strict=True):
+                pedal = float(np.interp(aeb.decel_mps2, decels, row))
+                if pedal > self.safety.max_brake_pct:
+                    raise ValueError(
+                        f"safety.aeb.decel_mps2 ({aeb.decel_mps2:g} m/s^2) needs {pedal:.0f} % "
+                        f"brake at {speed:g} m/s by control.brake_map, above "
+                        f"safety.max_brake_pct ({self.safety.max_brake_pct:g} %), the pedal "
+                        "emergency braking presses"
+                    )
+        return self
 
     @property
     def vehicle_id(self) -> str:

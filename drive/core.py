@@ -286,9 +286,10 @@ class DriveCore:
 
     def aeb_check(self, state: VehicleState, now_ns: int) -> AebVerdict | None:
         """The emergency-braking check of ``now_ns`` (:mod:`drive.aeb`): the ego on the path of
-        the plan being followed (else its constant yaw rate) against the validated obstacles;
-        ``None`` when AEB is off or there is no fresh obstacle input. While the gate's AEB is
-        braking, the check is whether the path is clear at constant speed (its release)."""
+        the plan being followed and on its constant-yaw-rate arc against the validated
+        obstacles; ``None`` when AEB is off or there is no fresh obstacle input. While the
+        gate's AEB is braking, the check is whether the paths are clear at constant speed (its
+        release)."""
         if self.aeb is None:
             return None
         got = self._latest_input("input/obstacles", now_ns)

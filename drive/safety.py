@@ -43,9 +43,10 @@ Transitions:
   fallback longer than the horizon → fault ``planner_timeout`` → STOPPING.
 - Autonomous emergency braking (``safety.aeb``, the check of :mod:`drive.aeb` in
   ``GateInputs.aeb``): while active (ENGAGED, FALLBACK or a controlled stop) and faster than
-  ``aeb.min_speed_mps``, an imminent collision → STOPPING with the brake at the pedal for
-  ``aeb.decel_mps2`` (the brake map; pressed at ``safety.brake_rate_pct_per_s``, not the
-  controlled stop's gentle ramp), throttle zero, the lateral controller still steering. It is
+  ``aeb.min_speed_mps``, an imminent collision → STOPPING with the brake at
+  ``safety.max_brake_pct`` (full authority, pressed at ``safety.brake_rate_pct_per_s``, not the
+  controlled stop's gentle ramp; the check assumes ``aeb.decel_mps2``, which the brake map must
+  reach below that pedal), throttle zero, the lateral controller still steering. It is
   held until standstill (then disengaged, reason ``aeb_stop_complete``: the driver takes over),
   or until the check has been clear for ``aeb.release_clear_s`` (while braking the daemon
   checks whether the path is clear at constant speed, not under braking; then back to ENGAGED on a
@@ -462,10 +463,10 @@ class SafetyGate:
         stop_s = 1.5 * v0 / cfg.aeb.decel_mps2 + cfg.standstill_hold_s + 1.0
         self._stop_deadline_ns = now_ns + int(stop_s * 1e9)
         self._standstill_since_ns = None
-        target = self._brake_for_decel(v0, cfg.aeb.decel_mps2)
-        if not math.isfinite(target):
-            target = cfg.max_brake_pct
-        self._stop_brake_target_pct = min(max(target, 0.0), cfg.max_brake_pct)
+        # full authority: the check assumes aeb.decel_mps2, which the brake map reaches below
+        # this pedal (validated with the config); a car that brakes harder than the map says
+        # gains the difference, a lead that brakes harder than assumed eats into it
+        self._stop_brake_target_pct = cfg.max_brake_pct
         detail = (
             f"{verdict.obstacle_id} in {verdict.time_to_collision_s:.2f} s on the "
             f"{verdict.path} path, stopping distance {verdict.stopping_distance_m:.1f} m"

@@ -67,6 +67,7 @@ class Plant:
     theta: float = 0.05
     v: float = 0.0
     steer_rad: float = 0.0
+    yaw_rate: float = 0.0
 
     def step(self, throttle: float, brake: float, steer_cmd: float, dt: float) -> None:
         accel = 0.09 * throttle - 0.12 * brake - 0.2 * (self.v > 0.05) - 0.01 * self.v

@@ -7,11 +7,13 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
-from drive_toy_car import Plant, lane_plan
+from drive_toy_car import Plant, ToyPlan, lane_plan
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -21,6 +23,8 @@ from drive.core import DriveCore
 from drive.errors import ConfigError
 from drive.safety import ActuatorRequest, SystemState
 from drive.zenoh_inputs import InputStore
+
+DATA = Path(__file__).resolve().parents[1] / "data"
 
 AEB = AebConfig()
 EGO_OFFSETS = (-1.0, 1.0, 3.0)
@@ -94,22 +98,73 @@ def test_a_slower_car_ahead_triggers_later_than_a_stopped_one() -> None:
     assert slower < stopped
 
 
-def test_the_plan_path_is_used_when_given_and_the_yaw_rate_arc_otherwise() -> None:
+def test_both_the_plan_path_and_the_yaw_rate_arc_are_checked() -> None:
     c = check()
-    ahead = car(c, 22.0, 0.0)
-    # the plan swerves into the left lane: the car straight ahead is not on its path
     s = np.linspace(1.0, 60.0, 60)
     swerve = np.column_stack([s, np.clip((s - 2.0) * 0.6, 0.0, 4.0)])
-    v = verdict(c, [ahead], plan_xy_m=swerve)
-    assert not v.imminent and v.path == "plan"
-    # a plan straight ahead hits it
-    straight = np.column_stack([s, np.zeros_like(s)])
-    assert verdict(c, [ahead], plan_xy_m=straight).imminent
-    # no plan, turning left at 0.25 rad/s: the arc leaves the lane before reaching the car
-    v = verdict(c, [car(c, 30.0, 0.0)], yaw_rate_radps=0.25 * 15.0 / 15.0 * 1.5)
+    # the plan swerves into the left lane around the car the ego is heading at: the arc (where
+    # the car goes if the plan stops being followed) runs into it
+    v = verdict(c, [car(c, 22.0, 0.0)], plan_xy_m=swerve)
+    assert v.imminent and v.path == "constant_yaw_rate" and v.obstacle_id == "car"
+    # a car in the left lane: the arc passes it, the swerve runs into it
+    left = car(c, 22.0, 4.0)
+    assert not verdict(c, [left]).imminent
+    v = verdict(c, [left], plan_xy_m=swerve)
+    assert v.imminent and v.path == "plan"
+    # no plan, turning left at 0.375 rad/s: the arc leaves the lane before reaching the car
+    v = verdict(c, [car(c, 30.0, 0.0)], yaw_rate_radps=0.375)
     assert not v.imminent and v.path == "constant_yaw_rate"
-    # the same car with no yaw rate is hit
-    assert verdict(c, [car(c, 30.0, 0.0)]).imminent
+    assert verdict(c, [car(c, 30.0, 0.0)]).imminent  # the same car with no yaw rate is hit
+    # both clear: clear (the verdict names the plan)
+    straight = np.column_stack([s, np.zeros_like(s)])
+    v = verdict(c, [car(c, 25.0, 3.5)], plan_xy_m=straight)
+    assert not v.imminent and v.path == "plan"
+    # both hit: the earlier contact is reported
+    v = verdict(c, [car(c, 40.0, 0.0), car(c, 18.0, 4.0)], plan_xy_m=swerve)
+    assert v.imminent and v.path == "plan"
+
+
+def test_the_scene_of_a_missed_emergency_the_car_leaving_a_stale_plan() -> None:
+    """Bench, sudden braking, seed 30, AEB on (``amdrive bench scenarios --scenario
+    sudden-braking --seeds 100 --latency 0.1``): 4.31 s, the planner failing since 4.09 s, the
+    gate following its last plan (a swerve into the left lane around the braking lead) for the
+    rest of the fallback second before a controlled stop with the steering held. The car is
+    0.1 m left of the lane centre at 14.5 m/s, the lead 27 m ahead at 6 m/s and braking. The
+    check along the plan alone said "clear" to the contact at 6.13 s (-0.48 m); the arc says
+    brake now (in the run: stopped 4.2 m short)."""
+    d = np.load(DATA / "aeb" / "sudden_braking_seed30.npz")
+    c = EmergencyBrakeCheck(
+        AebConfig(),
+        ego_circle_offsets_m=tuple(d["ego_circle_offsets_m"]),
+        ego_circle_radius_m=float(d["ego_circle_radius_m"]),
+    )
+    assert len(c.t_grid_s) == len(d["lead_x_m"])
+    lead = AebObstacle(
+        "lead",
+        d["lead_x_m"],
+        d["lead_y_m"],
+        d["lead_theta_rad"],
+        tuple(d["lead_circle_offsets_m"]),
+        float(d["lead_radius_m"]),
+    )
+    v = c.check(
+        x_m=float(d["x_m"]),
+        y_m=float(d["y_m"]),
+        theta_rad=float(d["theta_rad"]),
+        speed_mps=float(d["speed_mps"]),
+        yaw_rate_radps=float(d["yaw_rate_radps"]),
+        plan_xy_m=d["plan_xy_m"],
+        obstacles=[lead],
+    )
+    assert v.imminent and v.path == "constant_yaw_rate" and v.obstacle_id == "lead"
+    assert v.time_to_collision_s == pytest.approx(2.5)
+    # why the plan alone missed it: its path passes the lead's stopping point with room
+    plan = d["plan_xy_m"]
+    lead_stop_x = float(d["lead_x_m"][0]) + float(d["lead_x_m"][1] - d["lead_x_m"][0]) ** 2 / (
+        2.0 * AebConfig().obstacle_decel_mps2 * c.t_grid_s[1] ** 2
+    )
+    at = plan[np.argmin(np.abs(plan[:, 0] - lead_stop_x))]
+    assert at[1] > 2 * float(d["lead_radius_m"]) + 0.3
 
 
 def test_config_is_validated_and_names_the_field() -> None:
@@ -120,6 +175,13 @@ def test_config_is_validated_and_names_the_field() -> None:
     with pytest.raises(ConfigError, match=r"safety\.aeb\.bogus"):
         validate_config({"safety": {"aeb": {"bogus": 1}}})
     assert DriveConfig().safety.aeb.enabled  # on by default: it is the product
+    # the gate brakes at max_brake_pct: the map must reach the assumed decel below that pedal
+    with pytest.raises(ConfigError, match=r"needs 54 % brake at 0 m/s.*max_brake_pct \(50 %\)"):
+        validate_config({"safety": {"max_brake_pct": 50.0}})
+    with pytest.raises(ConfigError, match=r"beyond control\.brake_map \(up to 8 m/s\^2\)"):
+        validate_config({"safety": {"aeb": {"decel_mps2": 9.0}}})
+    off = validate_config({"safety": {"max_brake_pct": 50.0, "aeb": {"enabled": False}}})
+    assert off.safety.max_brake_pct == 50.0
 
 
 # ---------------------------------------------------------------- the gate
@@ -136,17 +198,21 @@ REQ_FULL = ActuatorRequest(throttle_pct=40.0, brake_pct=0.0, steer_wheel_angle_r
 CLEAR = AebVerdict(False, None, math.inf, 20.0, "plan", 1)
 
 
-def test_gate_brakes_at_the_aeb_decel_through_the_brake_map_and_counts_it() -> None:
+def test_gate_brakes_at_full_authority_and_counts_it() -> None:
     d = _gate_drive()
     cmd = d.tick(aeb=IMMINENT, speed_mps=15.0)
     assert d.gate.state is SystemState.STOPPING and d.gate.aeb_active
     assert d.gate.counters.aeb_activations == 1
     assert cmd.throttle_pct == 0.0 and cmd.system_state == "STOPPING"
     assert any(e.reason == "aeb" and "lead" in e.detail for e in d.events)
-    # the brake rises at the gate's brake rate (not the controlled stop's ramp) to the map's
-    # pedal for the AEB decel (test map: 10 %/(m/s^2))
+    # the brake rises at the gate's brake rate (not the controlled stop's ramp) to the brake
+    # limit: the check assumes aeb.decel_mps2, which the map (test map: 10 %/(m/s^2)) reaches
+    # below it; a lead that brakes harder than assumed, or a brake weaker than the map, is what
+    # the rest is for
+    cfg = SafetyConfig()
+    assert 10.0 * AEB.decel_mps2 < cfg.max_brake_pct
     cmd = d.run(50, aeb=IMMINENT, speed_mps=15.0)
-    assert cmd.brake_pct == pytest.approx(min(10.0 * AEB.decel_mps2, SafetyConfig().max_brake_pct))
+    assert cmd.brake_pct == cfg.max_brake_pct
     assert cmd.accel_setpoint_mps2 <= -AEB.decel_mps2 + 1e-9
     assert d.gate.counters.aeb_activations == 1  # one activation, held
 
@@ -227,11 +293,26 @@ T0 = 10**12
 WALL0 = 1_700_000_000_000_000_000
 
 
-class Road:
-    """DriveCore + the toy plant + a lane plan at 12 m/s that ignores obstacles (the planner
-    "missed" the car), and one other car published as an obstacle every tick."""
+def _lane_keeping(road: Road, ego: dict[str, float]) -> ToyPlan | None:
+    return lane_plan(ego["x_m"], ego["y_m"], ego["theta_rad"], ego["v_mps"], 12.0)
 
-    def __init__(self, cfg: DriveConfig, *, other_y_m: float, other_x_m: float, other_v: float):
+
+class Road:
+    """DriveCore + the toy plant + a plan every 0.1 s from ``planner`` (default: the lane at
+    12 m/s, ignoring obstacles: the planner "missed" the car; ``None``: the planner failed to
+    deliver), and one other car published as an obstacle every tick."""
+
+    def __init__(
+        self,
+        cfg: DriveConfig,
+        *,
+        other_y_m: float,
+        other_x_m: float,
+        other_v: float,
+        planner: Callable[[Road, dict[str, float]], ToyPlan | None] = _lane_keeping,
+    ):
+        self.planner = planner
+        self.planner_failed = False
         self.now = T0
         self.store = InputStore(
             max_age_s=cfg.zenoh.input_max_age_s,
@@ -245,6 +326,7 @@ class Road:
         self.tick = 0
         self.states: list[str] = []
         self.gaps: list[float] = []
+        self.events: list[Any] = []
         self.put("input/goal", {"x_m": 5000.0, "y_m": 0.0, "theta_rad": 0.0})
 
     def put(self, topic: str, data: dict[str, Any]) -> None:
@@ -271,7 +353,7 @@ class Road:
                 ),
                 p.v,
             ),
-            "imu": {"yaw_rate_radps": 0.0, "accel_lon_mps2": 0.0, "accel_lat_mps2": 0.0},
+            "imu": {"yaw_rate_radps": p.yaw_rate, "accel_lon_mps2": 0.0, "accel_lat_mps2": 0.0},
             "steering": {"steer_wheel_angle_rad": p.steer_rad, "steer_wheel_rate_radps": 0.0},
             "driver_input": {
                 "brake_pressed": 0.0,
@@ -295,10 +377,12 @@ class Road:
         if self.tick % 5 == 0:
             request, _ = self.core.planning_request(self.now)
             assert request is not None
-            e = request.ego
-            plan = lane_plan(e["x_m"], e["y_m"], e["theta_rad"], e["v_mps"], 12.0)
-            self.core.on_plan(plan, request.stamp_ns)
-        q = self.core.tick(self.now).quantities
+            plan = self.planner(self, request.ego)
+            if plan is not None:
+                self.core.on_plan(plan, request.stamp_ns)
+        out = self.core.tick(self.now)
+        self.events.extend(out.events)
+        q = out.quantities
         p.step(
             float(q["throttle_pct"]) if q["throttle_enable"] else 0.0,
             float(q["brake_pct"]) if q["brake_enable"] else 0.0,
@@ -307,8 +391,12 @@ class Road:
         )
         self.tick += 1
         self.states.append(str(q["system_state"]))
-        # surface gap ego front to the other's rear, in the same lane
-        self.gaps.append(x + min(CAR_OFFSETS) - CAR_RADIUS - (p.x + 3.0 + EGO_RADIUS))
+        # surface gap between the footprints (the circles the check uses)
+        ex = p.x + np.asarray(EGO_OFFSETS) * math.cos(p.theta)
+        ey = p.y + np.asarray(EGO_OFFSETS) * math.sin(p.theta)
+        ox = x + np.asarray(CAR_OFFSETS)
+        dist = np.hypot(ex[:, None] - ox[None, :], ey[:, None] - y)
+        self.gaps.append(float(dist.min()) - EGO_RADIUS - CAR_RADIUS)
 
     def drive(self, seconds: float) -> None:
         for _ in range(25):
@@ -339,6 +427,39 @@ def test_closed_loop_without_aeb_the_same_drive_hits_the_car() -> None:
     r.drive(16.0)
     assert min(r.gaps) < 0.0  # the planner ignored it: only AEB stood between
     assert r.core.gate.counters.aeb_activations == 0 and r.core.aeb is None
+
+
+def _swerve_then_fail(road: Road, ego: dict[str, float]) -> ToyPlan | None:
+    """Lane plans that swerve into the left lane from x = 85 m round the car stopped at 110 m
+    (a smooth 3.5 m step over 20 m), until the planner fails for good at x = 70 m."""
+    if road.planner_failed or ego["x_m"] >= 70.0:
+        road.planner_failed = True
+        return None
+    p = lane_plan(ego["x_m"], ego["y_m"], ego["theta_rad"], ego["v_mps"], 12.0)
+    u = np.clip((p.x_m - 85.0) / 20.0, 0.0, 1.0)
+    y = p.y_m + 3.5 * u * u * (3.0 - 2.0 * u)
+    theta = np.arctan2(np.gradient(y), np.gradient(p.x_m))
+    return dataclasses.replace(p, y_m=y, theta_rad=theta, theta_dot_radps=np.gradient(theta, p.t_s))
+
+
+@pytest.mark.parametrize("enabled", [True, False], ids=["aeb", "no-aeb"])
+def test_closed_loop_planner_fails_before_a_swerve_aeb_catches_the_held_steering(
+    enabled: bool,
+) -> None:
+    """The mechanism of the bench's sudden-braking misses: the last plan swerves round the car,
+    the gate follows it for the fallback second, then stops with the steering held -- straight
+    at the car, which the plan's path passes. The arc sees it."""
+    r = Road(_cfg(enabled), other_y_m=0.0, other_x_m=110.0, other_v=0.0, planner=_swerve_then_fail)
+    r.drive(25.0)
+    assert r.planner_failed and r.plant.v < 0.05
+    assert "FALLBACK" in r.states and "STOPPING" in r.states
+    if enabled:
+        assert min(r.gaps) > 0.5
+        assert r.core.gate.counters.aeb_activations == 1
+        (start,) = [e for e in r.events if e.reason == "aeb"]
+        assert "constant_yaw_rate path" in start.detail
+    else:
+        assert min(r.gaps) < 0.0  # the controlled stop alone does not make it
 
 
 @pytest.mark.parametrize(("y", "v"), [(3.5, 0.0), (0.0, 16.0)], ids=["next-lane", "moving-away"])
