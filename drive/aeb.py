@@ -196,29 +196,30 @@ class EmergencyBrakeCheck:
     ) -> tuple[FloatArray, FloatArray, FloatArray, list[int]] | None:
         """Every obstacle circle ahead of the ego now and within its reach, over the first
         ``n`` steps: x and y ``(n, C)``, radii ``(C,)`` and each circle's obstacle index."""
+        k = len(self.t_grid_s)
+        if any(len(ob.x_m) != k or len(ob.y_m) != k or len(ob.theta_rad) != k for ob in obstacles):
+            raise ValueError(f"obstacle trajectories must be on the check's time grid ({k} steps)")
+        xs, ys, ths = self._braking_obstacles(
+            np.array([ob.x_m for ob in obstacles], dtype=np.float64),
+            np.array([ob.y_m for ob in obstacles], dtype=np.float64),
+            np.array([ob.theta_rad for ob in obstacles], dtype=np.float64),
+            theta_rad,
+        )
+        counts = [len(ob.circle_offsets_m) for ob in obstacles]
+        owner = np.repeat(np.arange(len(obstacles)), counts)
+        offsets = np.array([o for ob in obstacles for o in ob.circle_offsets_m], dtype=np.float64)
+        radii = np.repeat(np.array([ob.radius_m for ob in obstacles], dtype=np.float64), counts)
+        th = ths[owner, :n].T  # (n, C)
+        ox = xs[owner, :n].T + offsets[None, :] * np.cos(th)
+        oy = ys[owner, :n].T + offsets[None, :] * np.sin(th)
         c0, s0 = math.cos(theta_rad), math.sin(theta_rad)
         reach_m += self._ego_radius + float(np.abs(self._ego_offsets).max())
-        xs: list[FloatArray] = []
-        ys: list[FloatArray] = []
-        radii: list[FloatArray] = []
-        owner: list[int] = []
-        for index, ob in enumerate(obstacles):
-            obx, oby, obth = self._braking_obstacle(ob, theta_rad)
-            offs = np.asarray(ob.circle_offsets_m, dtype=float)
-            oc, os_ = np.cos(obth[:n]), np.sin(obth[:n])
-            ox = obx[:n, None] + offs[None, :] * oc[:, None]
-            oy = oby[:n, None] + offs[None, :] * os_[:, None]
-            ahead_now = (ox[0] - x_m) * c0 + (oy[0] - y_m) * s0 > 0.0
-            near = np.hypot(ox - x_m, oy - y_m).min(axis=0) <= reach_m + ob.radius_m
-            use = ahead_now & near
-            if use.any():
-                xs.append(ox[:, use])
-                ys.append(oy[:, use])
-                radii.append(np.full(int(use.sum()), ob.radius_m))
-                owner.extend([index] * int(use.sum()))
-        if not xs:
+        ahead_now = (ox[0] - x_m) * c0 + (oy[0] - y_m) * s0 > 0.0
+        near = np.hypot(ox - x_m, oy - y_m).min(axis=0) <= reach_m + radii
+        use = ahead_now & near
+        if not use.any():
             return None
-        return np.hstack(xs), np.hstack(ys), np.concatenate(radii), owner
+        return ox[:, use], oy[:, use], radii[use], [int(i) for i in owner[use]]
 
     def _first_contact(
         self,
@@ -245,27 +246,36 @@ class EmergencyBrakeCheck:
         k = int(np.argmax(hit.any(axis=1)))
         return k, owner[int(np.argmax(hit[k]))]
 
-    def _braking_obstacle(
-        self, ob: AebObstacle, ego_theta_rad: float
+    def _braking_obstacles(
+        self, xs: FloatArray, ys: FloatArray, ths: FloatArray, ego_theta_rad: float
     ) -> tuple[FloatArray, FloatArray, FloatArray]:
-        """The obstacle's trajectory re-timed as if it braked at ``obstacle_decel_mps2`` from
-        now, if it moves our way (RSS's assumption about the car in front: its prediction is
-        usually constant velocity, which a hard-braking lead belies); as sent otherwise."""
+        """The obstacles' trajectories (rows of ``(M, K)``) re-timed as if each braked at
+        ``obstacle_decel_mps2`` from now, if it moves our way (RSS's assumption about the car
+        in front: its prediction is usually constant velocity, which a hard-braking lead
+        belies); as sent otherwise."""
         a = self.cfg.obstacle_decel_mps2
         t = self.t_grid_s
         if a <= 0.0 or len(t) < 2:
-            return ob.x_m, ob.y_m, ob.theta_rad
-        v = math.hypot(float(ob.x_m[1] - ob.x_m[0]), float(ob.y_m[1] - ob.y_m[0])) / float(t[1])
-        same_way = math.cos(float(ob.theta_rad[0]) - ego_theta_rad) > 0.0
-        if v < 0.1 or not same_way:
-            return ob.x_m, ob.y_m, ob.theta_rad
+            return xs, ys, ths
+        dt = float(t[1])
+        speed = np.hypot(xs[:, 1] - xs[:, 0], ys[:, 1] - ys[:, 0]) / dt
+        moving = np.flatnonzero((speed >= 0.1) & (np.cos(ths[:, 0] - ego_theta_rad) > 0.0))
+        if len(moving) == 0:
+            return xs, ys, ths
+        v = speed[moving, None]
         # where it would be at t under braking = where the prediction has it at tau(t)
         tau = np.where(t < v / a, t - 0.5 * a * t * t / v, 0.5 * v / a)
-        return (
-            np.interp(tau, t, ob.x_m),
-            np.interp(tau, t, ob.y_m),
-            np.interp(tau, t, ob.theta_rad),
-        )
+        # linear interpolation on the uniform grid (np.interp's, row by row)
+        f = np.clip(tau / dt, 0.0, len(t) - 1.0)
+        i = np.minimum(f.astype(np.intp), len(t) - 2)
+        w = f - i
+        rows = moving[:, None]
+        out = []
+        for sent in (xs, ys, ths):
+            braked = sent.copy()
+            braked[moving] = sent[rows, i] * (1.0 - w) + sent[rows, i + 1] * w
+            out.append(braked)
+        return out[0], out[1], out[2]
 
 
 def _arc(

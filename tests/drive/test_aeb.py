@@ -91,6 +91,13 @@ def test_no_trigger_for_the_next_lane_moving_away_behind_or_too_slow() -> None:
     assert not verdict(c, [car(c, 25.0, 0.0)], speed_mps=math.nan).imminent
 
 
+def test_obstacles_off_the_time_grid_are_refused() -> None:
+    c = check()
+    short = AebObstacle("car", np.zeros(3), np.zeros(3), np.zeros(3), CAR_OFFSETS, CAR_RADIUS)
+    with pytest.raises(ValueError, match="time grid"):
+        verdict(c, [car(c, 25.0, 0.0), short])
+
+
 def test_a_slower_car_ahead_triggers_later_than_a_stopped_one() -> None:
     c = check()
     stopped = max(x for x in range(10, 80) if verdict(c, [car(c, x, 0.0)]).imminent)
