@@ -11,16 +11,18 @@ imminent when, before the ego would be stopped, an ego circle comes within
 far short; moved *along the path* (not as a rigid circle ahead of the car), so a tight swerve
 the plan makes around an obstacle does not sweep the margin into it.
 
-Two predicted paths are checked, as Autoware's AEB checks its MPC trajectory and its IMU path:
-the plan being followed (from the ego's current position on, extended straight beyond its end)
-and the arc of the current speed and yaw rate; a contact on either is imminent. The plan's path
-alone is not enough: it is where the car goes only while the plan is followed, and a car that
-lags its plan, or a gate that gives up a stale plan and stops with the steering held, goes
-along the arc (bench, sudden braking, seed 30: the last plan swerved round the braking lead, the
-planner then failed, the gate followed the swerve for the fallback second and stopped with the
-steering held into the lead; the plan's path said "clear" to the contact). The price is a
-check that also fires when a plan swerves round an obstacle later than braking could still
-avoid it: a plan that close to an obstacle is one the car must not rely on. An
+The predicted paths (Autoware's AEB checks its MPC trajectory and its IMU path) are the plan
+being followed (from the ego's current position on, extended straight beyond its end) and the
+arc of the current speed and yaw rate; the caller says which (:meth:`DriveCore.aeb_check
+<drive.core.DriveCore.aeb_check>`: the plan alone while the gate steers along a fresh plan,
+both in its fallback and while emergency braking is under way, the arc alone in a controlled
+stop) and a contact on any of them is imminent. The plan's path is where the car goes only
+while the plan is followed: a gate that gives up a stale plan and stops with the steering held
+goes along the arc (bench, sudden braking, seed 30: the last plan swerved round the braking
+lead, the planner then failed, the gate followed the swerve for the fallback second and stopped
+with the steering held into the lead; the plan's path said "clear" to the contact). The arc is
+not checked while a fresh plan is followed: entering a bend it runs straight into the road
+edge, an emergency brake at every curve. An
 obstacle moving our way is assumed to brake at ``obstacle_decel_mps2`` from now (RSS's
 assumption about the car in front; its prediction is usually constant velocity). Only
 obstacles ahead count (the circle's centre in front of the ego's reference point, along the
@@ -70,7 +72,9 @@ class AebVerdict:
     ``imminent``: braking now at the AEB deceleration is the last chance (with the margins).
     ``obstacle_id``, ``time_to_collision_s``: the first contact found under the braking
     hypothesis (``None``/inf when none). ``stopping_distance_m``: the ego's travel until it
-    would be stopped. ``path``: ``"plan"`` or ``"constant_yaw_rate"``.
+    would be stopped. ``path``: ``"plan"`` or ``"constant_yaw_rate"`` (the path of the contact,
+    else the first checked), ``"none"`` when nothing was checked (no obstacle, too slow,
+    non-finite values).
     """
 
     imminent: bool
@@ -127,14 +131,15 @@ class EmergencyBrakeCheck:
         plan_xy_m: FloatArray | None,
         obstacles: Sequence[AebObstacle],
         braking: bool = True,
+        with_arc: bool = False,
     ) -> AebVerdict:
         """Check the ego at a pose and speed against ``obstacles`` (on :attr:`t_grid_s`).
 
         ``plan_xy_m`` is the plan's path ahead of the ego, ``(P, 2)`` (the ego's position is
-        prepended), or ``None``. The arc of the current speed and yaw rate is always checked;
-        the plan's path as well when one is given, and a contact on either is imminent (the
-        verdict names the path with the earlier contact). Non-finite ego values give a verdict
-        that is not imminent (the gate faults on them anyway).
+        prepended), or ``None`` for the arc of the current speed and yaw rate. With
+        ``with_arc`` the arc is checked as well as the plan's path: a contact on either is
+        imminent (the verdict names the path with the earlier contact). Non-finite ego values
+        give a verdict that is not imminent (the gate faults on them anyway).
 
         ``braking=False`` checks the hypothesis "constant speed over the whole horizon"
         instead: whether the paths are clear at all, the release test of an emergency braking
@@ -151,15 +156,13 @@ class EmergencyBrakeCheck:
         if not obstacles or (braking and v0 < cfg.min_speed_mps):
             return AebVerdict(False, None, math.inf, stop_m, "none", len(obstacles))
         reach_m = float(travel[-1]) + cfg.longitudinal_margin_m + float(self._ego_offsets.max())
-        yaw = yaw_rate_radps if math.isfinite(yaw_rate_radps) else 0.0
-        paths = [
-            (
-                "constant_yaw_rate",
-                _arc(x_m, y_m, theta_rad, speed_mps=v0, yaw_rate_radps=yaw, length_m=reach_m),
-            )
-        ]
+        paths: list[tuple[str, FloatArray]] = []
         if plan_xy_m is not None and len(plan_xy_m) > 0:
-            paths.insert(0, ("plan", np.vstack([[x_m, y_m], np.asarray(plan_xy_m, dtype=float)])))
+            paths.append(("plan", np.vstack([[x_m, y_m], np.asarray(plan_xy_m, dtype=float)])))
+        if with_arc or not paths:
+            yaw = yaw_rate_radps if math.isfinite(yaw_rate_radps) else 0.0
+            arc = _arc(x_m, y_m, theta_rad, speed_mps=v0, yaw_rate_radps=yaw, length_m=reach_m)
+            paths.append(("constant_yaw_rate", arc))
         # only the steps while the ego still moves (after that braking has done what it can)
         n = len(self.t_grid_s)
         if braking:

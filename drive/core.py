@@ -285,10 +285,14 @@ class DriveCore:
         return TickOutput(commands, commands.as_quantities(), events, state)
 
     def aeb_check(self, state: VehicleState, now_ns: int) -> AebVerdict | None:
-        """The emergency-braking check of ``now_ns`` (:mod:`drive.aeb`): the ego on the path of
-        the plan being followed and on its constant-yaw-rate arc against the validated
-        obstacles; ``None`` when AEB is off or there is no fresh obstacle input. While the
-        gate's AEB is braking, the check is whether the paths are clear at constant speed (its
+        """The emergency-braking check of ``now_ns`` (:mod:`drive.aeb`) against the validated
+        obstacles; ``None`` when AEB is off or there is no fresh obstacle input.
+
+        The paths are those the gate will drive: the plan's while it steers along a fresh plan
+        (ENGAGED); in FALLBACK the stale plan's and the constant-yaw-rate arc (it gives the
+        plan up within ``safety.fallback_horizon_s`` and stops with the steering held); the arc
+        alone in a controlled stop (the steering held). While the gate's AEB is braking, the
+        check is whether the plan's path and the arc are both clear at constant speed (its
         release)."""
         if self.aeb is None:
             return None
@@ -312,9 +316,12 @@ class DriveCore:
                     radius_m=float(arrays["radius_m"]),
                 )
             )
+        gate = self.gate
+        state_now = gate.state
         plan_xy = None
         current = self.plans.current
-        if current is not None:
+        steering_held = state_now is SystemState.STOPPING and not gate.aeb_active
+        if current is not None and not steering_held:
             plan = current.plan
             t = np.asarray(plan.t_s, dtype=float)
             ahead = t > (now_ns - current.stamp_ns) / 1e9
@@ -334,7 +341,8 @@ class DriveCore:
             plan_xy_m=plan_xy,
             obstacles=obstacles,
             # braking under way: is the path clear at all (the gate's release test)
-            braking=not self.gate.aeb_active,
+            braking=not gate.aeb_active,
+            with_arc=gate.aeb_active or state_now is SystemState.FALLBACK,
         )
 
     def telemetry(self, out: TickOutput, *, now_ns: int, wall_ns: int) -> list[tuple[str, Any]]:

@@ -18,7 +18,7 @@ States (the ``SYSTEM_STATE`` value table of ``AMD_HEARTBEAT``):
 ``STOPPING``
     Controlled stop: throttle zero, brake ramped to the pedal for ``safety.stop_decel_mps2``,
     steering held, then disengage once at standstill (or after a deadline without speed).
-    Also the state of autonomous emergency braking (below), with its own deceleration.
+    Also the state of autonomous emergency braking (below), at full brake authority.
 ``FAULT``
     Disengaged with a latched fault; engaging is refused until every fault has cleared (its
     cause absent for ``safety.fault_clear_s``).
@@ -49,9 +49,10 @@ Transitions:
   reach below that pedal), throttle zero, the lateral controller still steering. It is
   held until standstill (then disengaged, reason ``aeb_stop_complete``: the driver takes over),
   or until the check has been clear for ``aeb.release_clear_s`` (while braking the daemon
-  checks whether the path is clear at constant speed, not under braking; then back to ENGAGED on a
-  fresh plan, FALLBACK without one, the controlled stop if a fault is latched). Each activation
-  counts in ``counters.aeb_activations`` and as an intervention of the bench.
+  checks whether the plan's path and the arc are clear at constant speed, not under braking;
+  then back to ENGAGED on a fresh plan, FALLBACK without one, the controlled stop if a fault is
+  latched). Each activation counts in ``counters.aeb_activations`` and as an intervention of
+  the bench.
 
 Limits on every active command: throttle and brake ranges, never both pedals, throttle rise and
 brake rates (the actuator-side jerk limit), acceleration setpoint range and jerk, steering-wheel

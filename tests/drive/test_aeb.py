@@ -105,30 +105,54 @@ def test_a_slower_car_ahead_triggers_later_than_a_stopped_one() -> None:
     assert slower < stopped
 
 
-def test_both_the_plan_path_and_the_yaw_rate_arc_are_checked() -> None:
+def test_the_plan_path_is_used_when_given_and_the_yaw_rate_arc_otherwise() -> None:
+    c = check()
+    ahead = car(c, 22.0, 0.0)
+    # the plan swerves into the left lane: the car straight ahead is not on its path
+    s = np.linspace(1.0, 60.0, 60)
+    swerve = np.column_stack([s, np.clip((s - 2.0) * 0.6, 0.0, 4.0)])
+    v = verdict(c, [ahead], plan_xy_m=swerve)
+    assert not v.imminent and v.path == "plan"
+    # a plan straight ahead hits it
+    straight = np.column_stack([s, np.zeros_like(s)])
+    assert verdict(c, [ahead], plan_xy_m=straight).imminent
+    # no plan, turning left at 0.375 rad/s: the arc leaves the lane before reaching the car
+    v = verdict(c, [car(c, 30.0, 0.0)], yaw_rate_radps=0.375)
+    assert not v.imminent and v.path == "constant_yaw_rate"
+    # the same car with no yaw rate is hit
+    assert verdict(c, [car(c, 30.0, 0.0)]).imminent
+
+
+def test_with_arc_both_paths_are_checked_and_the_earlier_contact_named() -> None:
     c = check()
     s = np.linspace(1.0, 60.0, 60)
     swerve = np.column_stack([s, np.clip((s - 2.0) * 0.6, 0.0, 4.0)])
-    # the plan swerves into the left lane around the car the ego is heading at: the arc (where
-    # the car goes if the plan stops being followed) runs into it
-    v = verdict(c, [car(c, 22.0, 0.0)], plan_xy_m=swerve)
+    # the swerve passes the car the arc runs into
+    v = verdict(c, [car(c, 22.0, 0.0)], plan_xy_m=swerve, with_arc=True)
     assert v.imminent and v.path == "constant_yaw_rate" and v.obstacle_id == "car"
     # a car in the left lane: the arc passes it, the swerve runs into it
     left = car(c, 22.0, 4.0)
     assert not verdict(c, [left]).imminent
-    v = verdict(c, [left], plan_xy_m=swerve)
+    v = verdict(c, [left], plan_xy_m=swerve, with_arc=True)
     assert v.imminent and v.path == "plan"
-    # no plan, turning left at 0.375 rad/s: the arc leaves the lane before reaching the car
-    v = verdict(c, [car(c, 30.0, 0.0)], yaw_rate_radps=0.375)
-    assert not v.imminent and v.path == "constant_yaw_rate"
-    assert verdict(c, [car(c, 30.0, 0.0)]).imminent  # the same car with no yaw rate is hit
-    # both clear: clear (the verdict names the plan)
-    straight = np.column_stack([s, np.zeros_like(s)])
-    v = verdict(c, [car(c, 25.0, 3.5)], plan_xy_m=straight)
+    # both clear: clear, named after the plan
+    v = verdict(c, [car(c, 25.0, -3.5)], plan_xy_m=swerve, with_arc=True)
     assert not v.imminent and v.path == "plan"
-    # both hit: the earlier contact is reported
-    v = verdict(c, [car(c, 40.0, 0.0), car(c, 18.0, 4.0)], plan_xy_m=swerve)
-    assert v.imminent and v.path == "plan"
+
+    # both hit, each a different car: the earlier contact wins, whichever path it is on
+    def named(name: str, x: float, y: float) -> AebObstacle:
+        return dataclasses.replace(car(c, x, y), id=name)
+
+    near_arc = [named("on-arc", 16.0, 0.0), named("on-plan", 34.0, 4.0)]
+    v = verdict(c, near_arc, plan_xy_m=swerve, with_arc=True)
+    assert v.imminent and v.path == "constant_yaw_rate" and v.obstacle_id == "on-arc"
+    near_plan = [named("on-arc", 34.0, 0.0), named("on-plan", 18.0, 4.0)]
+    v = verdict(c, near_plan, plan_xy_m=swerve, with_arc=True)
+    assert v.imminent and v.path == "plan" and v.obstacle_id == "on-plan"
+    # the release test (constant speed): clear only if both are
+    v = verdict(c, [named("on-arc", 40.0, 0.0)], plan_xy_m=swerve, with_arc=True, braking=False)
+    assert v.imminent and v.path == "constant_yaw_rate"
+    assert not verdict(c, [named("on-arc", 40.0, 0.0)], plan_xy_m=swerve, braking=False).imminent
 
 
 def test_the_scene_of_a_missed_emergency_the_car_leaving_a_stale_plan() -> None:
@@ -154,24 +178,20 @@ def test_the_scene_of_a_missed_emergency_the_car_leaving_a_stale_plan() -> None:
         tuple(d["lead_circle_offsets_m"]),
         float(d["lead_radius_m"]),
     )
-    v = c.check(
-        x_m=float(d["x_m"]),
-        y_m=float(d["y_m"]),
-        theta_rad=float(d["theta_rad"]),
-        speed_mps=float(d["speed_mps"]),
-        yaw_rate_radps=float(d["yaw_rate_radps"]),
-        plan_xy_m=d["plan_xy_m"],
-        obstacles=[lead],
-    )
+    ego: dict[str, Any] = {
+        "x_m": float(d["x_m"]),
+        "y_m": float(d["y_m"]),
+        "theta_rad": float(d["theta_rad"]),
+        "speed_mps": float(d["speed_mps"]),
+        "yaw_rate_radps": float(d["yaw_rate_radps"]),
+    }
+    # the check as it was in FALLBACK, the plan's path alone: clear
+    plan_only = c.check(**ego, plan_xy_m=d["plan_xy_m"], obstacles=[lead])
+    assert not plan_only.imminent and plan_only.path == "plan"
+    # with the arc (FALLBACK now): brake
+    v = c.check(**ego, plan_xy_m=d["plan_xy_m"], obstacles=[lead], with_arc=True)
     assert v.imminent and v.path == "constant_yaw_rate" and v.obstacle_id == "lead"
     assert v.time_to_collision_s == pytest.approx(2.5)
-    # why the plan alone missed it: its path passes the lead's stopping point with room
-    plan = d["plan_xy_m"]
-    lead_stop_x = float(d["lead_x_m"][0]) + float(d["lead_x_m"][1] - d["lead_x_m"][0]) ** 2 / (
-        2.0 * AebConfig().obstacle_decel_mps2 * c.t_grid_s[1] ** 2
-    )
-    at = plan[np.argmin(np.abs(plan[:, 0] - lead_stop_x))]
-    assert at[1] > 2 * float(d["lead_radius_m"]) + 0.3
 
 
 def test_config_is_validated_and_names_the_field() -> None:
@@ -283,7 +303,9 @@ def test_gate_aeb_off_or_not_engaged_does_nothing_and_the_driver_wins() -> None:
 def test_gate_aeb_never_throttles_and_never_exceeds_the_brake_limit(
     ticks: list[tuple[bool, float, float]],
 ) -> None:
-    cfg = SafetyConfig(max_brake_pct=55.0)  # below the map's pedal for the AEB decel
+    # a gate limit below the map's pedal for the AEB decel (a DriveConfig would refuse it;
+    # the gate alone must still never exceed it)
+    cfg = SafetyConfig(max_brake_pct=55.0)
     d = _gate_drive(cfg)
     for imminent, speed, throttle in ticks:
         req = dataclasses.replace(REQ_FULL, throttle_pct=throttle)
@@ -436,17 +458,40 @@ def test_closed_loop_without_aeb_the_same_drive_hits_the_car() -> None:
     assert r.core.gate.counters.aeb_activations == 0 and r.core.aeb is None
 
 
+def _swerve_plan(ego: dict[str, float], *, start_m: float, length_m: float) -> ToyPlan:
+    """A plan along a path that steps 3.5 m into the left lane (smoothly, from x = ``start_m``
+    over ``length_m``), at the lane plan's speeds."""
+    p = lane_plan(ego["x_m"], ego["y_m"], ego["theta_rad"], ego["v_mps"], 12.0)
+    u = np.clip((p.x_m - start_m) / length_m, 0.0, 1.0)
+    y = 3.5 * u * u * (3.0 - 2.0 * u)
+    theta = np.arctan2(np.gradient(y), np.gradient(p.x_m))
+    return dataclasses.replace(p, y_m=y, theta_rad=theta, theta_dot_radps=np.gradient(theta, p.t_s))
+
+
 def _swerve_then_fail(road: Road, ego: dict[str, float]) -> ToyPlan | None:
-    """Lane plans that swerve into the left lane from x = 85 m round the car stopped at 110 m
-    (a smooth 3.5 m step over 20 m), until the planner fails for good at x = 70 m."""
+    """Plans that swerve round the car stopped at 110 m from x = 85 m (over 20 m), until the
+    planner fails for good at x = 70 m."""
     if road.planner_failed or ego["x_m"] >= 70.0:
         road.planner_failed = True
         return None
-    p = lane_plan(ego["x_m"], ego["y_m"], ego["theta_rad"], ego["v_mps"], 12.0)
-    u = np.clip((p.x_m - 85.0) / 20.0, 0.0, 1.0)
-    y = p.y_m + 3.5 * u * u * (3.0 - 2.0 * u)
-    theta = np.arctan2(np.gradient(y), np.gradient(p.x_m))
-    return dataclasses.replace(p, y_m=y, theta_rad=theta, theta_dot_radps=np.gradient(theta, p.t_s))
+    return _swerve_plan(ego, start_m=85.0, length_m=20.0)
+
+
+def test_closed_loop_a_fresh_plan_round_a_car_is_not_braked_for() -> None:
+    """Engaged on fresh plans, only the plan's path counts: the arc runs straight into the car
+    the plan swerves round (as it runs into the road edge entering every bend)."""
+    r = Road(
+        _cfg(True),
+        other_y_m=-0.5,  # a car parked half a metre right of the lane centre
+        other_x_m=110.0,
+        other_v=0.0,
+        planner=lambda road, ego: _swerve_plan(ego, start_m=55.0, length_m=40.0),
+    )
+    r.drive(18.0)
+    assert r.plant.x > 120.0 and r.plant.y > 1.5  # past it, to its left
+    assert min(r.gaps) > 0.4  # 0.54 m (with the arc checked too: AEB stops it at 100.9 m)
+    assert r.core.gate.counters.aeb_activations == 0
+    assert set(r.states[30:]) == {"ENGAGED"}
 
 
 @pytest.mark.parametrize("enabled", [True, False], ids=["aeb", "no-aeb"])
