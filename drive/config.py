@@ -201,11 +201,11 @@ class AebConfig(_Section):
     """Autonomous emergency braking in the safety gate (:mod:`drive.aeb`), independent of the
     planner: every command tick the ego's predicted paths (the plan being followed; in the
     gate's fallback the arc of constant speed and yaw rate too) are checked against the
-    validated obstacle inputs under the
-    hypothesis "brake at ``decel_mps2`` after ``response_time_s``"; when even that would touch
-    an obstacle ahead (within the margins), the gate brakes at ``safety.max_brake_pct`` (which
-    the brake map must say gives at least ``decel_mps2``) until standstill, or until the check
-    has been clear for ``release_clear_s``."""
+    validated obstacle inputs under the hypothesis "brake at ``decel_mps2`` after
+    ``response_time_s``"; when even that would touch an obstacle ahead (within the margins),
+    the gate brakes at ``safety.max_brake_pct`` (which the brake map must say gives at least
+    ``decel_mps2``) until standstill, or until the check has been clear for
+    ``release_clear_s``."""
 
     enabled: bool = True
     # the deceleration the check assumes; the brake map must reach it below max_brake_pct
