@@ -38,6 +38,58 @@ def shift_inputs(plan: Plan, elapsed_s: float, dt_s: float) -> tuple[FloatArray,
     return theta_ddot, v_cmd
 
 
+def realign_heading(
+    plan: Plan,
+    elapsed_s: float,
+    theta_ddot: FloatArray,
+    state: tuple[float, float, float, float, float],
+    config: PlannerConfig,
+) -> FloatArray:
+    """The shifted ``θ̈`` re-aligned to the measured heading and yaw rate.
+
+    The guess replays the previous plan's angular accelerations from the state measured now.
+    Its heading is a double integrator of ``θ̈``: a yaw-rate error at the start (the car lags
+    its plan) stays for the whole horizon and the heading error grows linearly, so a guess
+    along a bend runs wide by ``½ Δθ̇ v T`` (5 m at 0.045 rad/s, 10 m/s, 5 s). Here each
+    ``θ̈_k`` is the shifted one plus a critically damped feedback
+    ``ω²(θ^p_k - θ_k) + 2ω(θ̇^p_k - θ̇_k)`` onto the previous plan's heading ``θ^p`` re-timed
+    (``ω = solver.warm_start_heading_bandwidth_radps``; past the old horizon the heading
+    goes on at its last yaw rate), kept within ``|θ̈| ≤ θ̈_max`` and
+    ``|θ̇| ≤ min(θ̇_max, κ_max v)`` along the previous plan's speeds. With no error the
+    guess is the plain shift; ``ω = 0`` returns it unchanged.
+    """
+    omega = config.solver.warm_start_heading_bandwidth_radps
+    theta_ddot = np.asarray(theta_ddot, dtype=float)
+    if omega <= 0.0:
+        return theta_ddot
+    lim, dt = config.limits, config.dt_s
+    n = theta_ddot.size
+    t = elapsed_s + np.arange(n + 1) * dt
+    beyond = np.maximum(t - plan.t_s[-1], 0.0)
+    theta_ref = np.interp(t, plan.t_s, plan.theta_rad) + beyond * plan.theta_dot_radps[-1]
+    rate_ref = np.interp(t, plan.t_s, plan.theta_dot_radps)
+    rate_max = np.minimum(
+        lim.yaw_rate_max_radps, lim.curvature_max_1pm * np.interp(t, plan.t_s, plan.v_mps)
+    )
+    kp, kd = omega**2, 2.0 * omega
+    theta, rate = float(state[2]), float(state[3])
+    out = np.empty(n)
+    for k in range(n):
+        # the heading error wrapped: a measured heading wrapped to (-π, π] against a plan's
+        # continuous one must not read as a turn of 2π
+        error = math.remainder(theta_ref[k] - theta, 2.0 * math.pi)
+        a = theta_ddot[k] + kp * error + kd * (rate_ref[k] - rate)
+        a = min(max(a, -lim.yaw_accel_max_radps2), lim.yaw_accel_max_radps2)
+        # keep the yaw rate inside its bound where one step of θ̈ can (else θ̈_max wins)
+        lo, hi = (-rate_max[k + 1] - rate) / dt, (rate_max[k + 1] - rate) / dt
+        if lo <= hi:
+            a = min(max(a, lo), hi)
+        out[k] = a
+        theta += dt * rate + 0.5 * dt**2 * a  # the heading recursion of planner.models
+        rate += dt * a
+    return out
+
+
 class MpcPlanner:
     """The planner the daemon calls every tick.
 
@@ -129,7 +181,9 @@ class MpcPlanner:
         )
         shift_steps = None
         if usable and prev is not None:
-            guess = shift_inputs(prev, elapsed, dt)
+            theta_ddot, v_cmd = shift_inputs(prev, elapsed, dt)
+            state = ego.as_tuple()
+            guess = (realign_heading(prev, elapsed, theta_ddot, state, self.config), v_cmd)
             shift_steps = round(elapsed / dt)
             if v_cmd_prev_mps is None:
                 k = int(np.clip(round(elapsed / dt) - 1, 0, len(prev.v_cmd_mps) - 1))

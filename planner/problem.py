@@ -164,6 +164,12 @@ class SolverSettings(_Frozen):
     # MPC warm start of the QPs' duals too: each QP's first solve of a tick starts from its
     # previous dual re-timed by the elapsed steps (the primal guess is the shifted plan)
     dual_warm_start: bool = False
+    # MPC warm start: the shifted plan's θ̈ re-aligned to the measured heading and yaw rate by a
+    # critically damped feedback of this bandwidth onto the previous plan's heading (0: the
+    # plain shift). Replayed from a different θ̇₀ the plain shift keeps the yaw-rate error for
+    # the whole horizon (measured in the bench's curve: 0.045 rad/s behind the plan, the guess
+    # ran 5 m wide into the road edge and the tick failed from it)
+    warm_start_heading_bandwidth_radps: float = Field(3.0, ge=0.0, allow_inf_nan=False)
     velocity_proximal_weight: float = Field(0.0, ge=0.0, allow_inf_nan=False)
     trust_region_shrink: float = Field(0.5, gt=0.0, lt=1.0, allow_inf_nan=False)
     trust_region_min_fraction: float = Field(1.0 / 64.0, gt=0.0, le=1.0, allow_inf_nan=False)

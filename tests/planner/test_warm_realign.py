@@ -1,0 +1,179 @@
+"""The MPC warm start re-aligned to the measured heading and yaw rate (planner.mpc.realign_heading).
+
+``tests/data/planner/curve_warm_start.npz`` is one planning request of the closed-loop bench
+(``amdrive bench scenarios --scenario curve --actuator first-order --latency 0.1 --accel-bound
+body``, seed 0, the tick at 5.5 s, in the bend of radius 76 m at 10.7 m/s): the previous plan
+(0.1 s old) and the state measured now, whose yaw rate is 0.045 rad/s behind the plan's. The
+plain shift replays the plan's ``θ̈`` from that yaw rate: its guess runs wide into the outer road
+edge (2.8 m), the AM solve from it ends ``infeasible`` (collision unavoidable near this guess),
+and the daemon fell back on the stale plan, then braked in the bend.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from planner import EgoState, Goal, MpcPlanner, PlannerConfig
+from planner.am import AmSolver
+from planner.models import rollout_heading
+from planner.mpc import realign_heading, shift_inputs
+from planner.plan import Plan
+from planner.problem import Obstacle
+from planner.scp import max_violation_m, roll
+
+DATA = Path(__file__).resolve().parents[1] / "data" / "planner"
+DT = 0.1
+N = 50
+
+
+def _saved() -> tuple[PlannerConfig, Plan, float, EgoState, Goal, list[Obstacle]]:
+    d = np.load(DATA / "curve_warm_start.npz")
+    config = PlannerConfig.model_validate_json(str(d["config_json"]))
+    plan = Plan(
+        t_s=d["plan_t_s"],
+        x_m=d["plan_x_m"],
+        y_m=d["plan_y_m"],
+        theta_rad=d["plan_theta_rad"],
+        theta_dot_radps=d["plan_theta_dot_radps"],
+        v_mps=d["plan_v_mps"],
+        theta_ddot_radps2=d["plan_theta_ddot_radps2"],
+        v_cmd_mps=d["plan_v_cmd_mps"],
+        status="solved",
+        iterations_angular=0,
+        iterations_velocity=0,
+        solve_time_s=0.0,
+        max_violation_m=0.0,
+        max_bound_violation=0.0,
+        cost_terms={},
+    )
+    obstacles = [
+        Obstacle(
+            x_m=x,
+            y_m=y,
+            theta_rad=th,
+            circle_offsets_m=tuple(float(v) for v in off[~np.isnan(off)]),
+            radius_m=float(r),
+        )
+        for x, y, th, off, r in zip(
+            d["obstacle_x"],
+            d["obstacle_y"],
+            d["obstacle_theta"],
+            d["obstacle_offsets"],
+            d["obstacle_radius"],
+            strict=True,
+        )
+    ]
+    x, y, th, rate, v = (float(a) for a in d["ego"])
+    ego = EgoState(x_m=x, y_m=y, theta_rad=th, theta_dot_radps=rate, v_mps=v)
+    goal = Goal(x_m=float(d["goal"][0]), y_m=float(d["goal"][1]), theta_rad=float(d["goal"][2]))
+    return config, plan, float(d["elapsed_s"]), ego, goal, obstacles
+
+
+def _bend_plan(rate_radps: float = 0.15, speed_mps: float = 10.0, theta0: float = 0.0) -> Plan:
+    """A plan driving a constant-yaw-rate bend at constant speed."""
+    t = np.arange(N + 1) * DT
+    theta = theta0 + rate_radps * t
+    x = np.concatenate(([0.0], np.cumsum(speed_mps * np.cos(theta[1:]) * DT)))
+    y = np.concatenate(([0.0], np.cumsum(speed_mps * np.sin(theta[1:]) * DT)))
+    return Plan(
+        t_s=t,
+        x_m=x,
+        y_m=y,
+        theta_rad=theta,
+        theta_dot_radps=np.full(N + 1, rate_radps),
+        v_mps=np.full(N + 1, speed_mps),
+        theta_ddot_radps2=np.zeros(N),
+        v_cmd_mps=np.full(N, speed_mps),
+        status="solved",
+        iterations_angular=1,
+        iterations_velocity=1,
+        solve_time_s=0.0,
+        max_violation_m=0.0,
+        max_bound_violation=0.0,
+        cost_terms={},
+    )
+
+
+def _state_on(plan: Plan, t_s: float, rate_error: float = 0.0) -> tuple[Any, ...]:
+    at = (np.interp(t_s, plan.t_s, a) for a in (plan.x_m, plan.y_m, plan.theta_rad))
+    x, y, th = at
+    rate = float(np.interp(t_s, plan.t_s, plan.theta_dot_radps)) + rate_error
+    return (x, y, th, rate, float(np.interp(t_s, plan.t_s, plan.v_mps)))
+
+
+def test_on_its_plan_the_guess_is_the_plain_shift() -> None:
+    config = PlannerConfig()
+    plan = _bend_plan()
+    shifted, _ = shift_inputs(plan, DT, DT)
+    out = realign_heading(plan, DT, shifted, _state_on(plan, DT), config)
+    np.testing.assert_allclose(out, shifted, atol=1e-9)
+
+
+def test_a_yaw_rate_lag_no_longer_carries_over_the_horizon() -> None:
+    config = PlannerConfig()
+    plan = _bend_plan()
+    shifted, _ = shift_inputs(plan, DT, DT)
+    state = _state_on(plan, DT, rate_error=-0.045)  # the car 0.045 rad/s behind its plan
+    realigned = realign_heading(plan, DT, shifted, state, config)
+    target = np.interp(DT + np.arange(N + 1) * DT, plan.t_s, plan.theta_rad)
+    target[-1] = plan.theta_rad[-1] + DT * plan.theta_dot_radps[-1]  # past the old horizon
+    plain, _ = rollout_heading(state[2], state[3], shifted, DT)
+    fixed, rate = rollout_heading(state[2], state[3], realigned, DT)
+    # the plain shift ends 0.045 rad/s x 5 s behind; the feedback takes the error out in ~1 s
+    assert plain[-1] - target[-1] == pytest.approx(-0.045 * N * DT, rel=1e-6)
+    assert abs(fixed[-1] - target[-1]) < 1e-3
+    assert np.max(np.abs(fixed[20:] - target[20:])) < 2e-3
+    lim = config.limits
+    assert np.max(np.abs(realigned)) <= lim.yaw_accel_max_radps2 + 1e-12
+    assert np.max(np.abs(rate)) <= lim.yaw_rate_max_radps + 1e-12
+
+
+def test_the_bounds_hold_for_a_large_error() -> None:
+    config = PlannerConfig()
+    lim = config.limits
+    plan = _bend_plan(rate_radps=0.5, speed_mps=3.0)  # κ_max v = 0.6 rad/s: near the bound
+    shifted, _ = shift_inputs(plan, DT, DT)
+    state = _state_on(plan, DT, rate_error=-0.5)  # heading still, plan turning hard
+    out = realign_heading(plan, DT, shifted, state, config)
+    _, rate = rollout_heading(state[2], state[3], out, DT)
+    assert np.max(np.abs(out)) <= lim.yaw_accel_max_radps2 + 1e-12
+    assert np.max(np.abs(rate)) <= min(lim.yaw_rate_max_radps, lim.curvature_max_1pm * 3.0) + 1e-9
+
+
+def test_a_wrapped_heading_is_not_a_turn_of_two_pi() -> None:
+    config = PlannerConfig()
+    plan = _bend_plan(rate_radps=0.0, theta0=math.pi - 0.01)
+    shifted, _ = shift_inputs(plan, DT, DT)
+    x, y, th, rate, v = _state_on(plan, DT)
+    wrapped = (x, y, th - 2.0 * math.pi, rate, v)  # the same heading, as (-π, π] reports it
+    out = realign_heading(plan, DT, shifted, wrapped, config)
+    np.testing.assert_allclose(out, shifted, atol=1e-9)
+
+
+def test_bandwidth_zero_is_the_plain_shift() -> None:
+    config = PlannerConfig.model_validate({"solver": {"warm_start_heading_bandwidth_radps": 0.0}})
+    plan = _bend_plan()
+    shifted, _ = shift_inputs(plan, DT, DT)
+    out = realign_heading(plan, DT, shifted, _state_on(plan, DT, rate_error=-0.1), config)
+    np.testing.assert_array_equal(out, shifted)
+
+
+def test_the_bench_curve_tick_solves_from_the_realigned_guess() -> None:
+    config, plan, elapsed, ego, goal, obstacles = _saved()
+    scene = MpcPlanner(config).scene(ego, goal, obstacles)
+    theta_ddot, v_cmd = shift_inputs(plan, elapsed, config.dt_s)
+    realigned = realign_heading(plan, elapsed, theta_ddot, ego.as_tuple(), config)
+    # the plain shift runs wide into the outer edge; the realigned guess stays near the lane
+    assert max_violation_m(scene, roll(scene, theta_ddot, v_cmd)) > 2.0
+    assert max_violation_m(scene, roll(scene, realigned, v_cmd)) < 1.0
+    plain = AmSolver(config).solve(scene, (theta_ddot, v_cmd))
+    assert not plain.ok
+    assert plain.message.startswith("collision unavoidable"), plain.message
+    fixed = AmSolver(config).solve(scene, (realigned, v_cmd))
+    assert fixed.ok, fixed.message
+    assert fixed.max_violation_m <= config.solver.violation_tolerance_m
