@@ -31,7 +31,7 @@ from planner import (
     road_edge_obstacles,
 )
 from planner.models import rollout
-from planner.mpc import shift_inputs
+from planner.mpc import realign_heading, shift_inputs
 from planner.problem import AnyObstacle, StaticCircles
 from planner.reference import ReferenceSolver
 
@@ -306,7 +306,12 @@ def run_ipopt(
         v_prev = None
         if warm and prev is not None:
             elapsed = inst.stamp_s - prev_stamp
-            guess = shift_inputs(prev, elapsed, planner.config.dt_s)
+            # the same warm start as MpcPlanner.plan gives AM and the joint SCP
+            theta_ddot, v_cmd = shift_inputs(prev, elapsed, planner.config.dt_s)
+            theta_ddot = realign_heading(
+                prev, elapsed, theta_ddot, inst.ego.as_tuple(), planner.config
+            )
+            guess = (theta_ddot, v_cmd)
             k = int(np.clip(round(elapsed / planner.config.dt_s) - 1, 0, len(prev.v_cmd_mps) - 1))
             v_prev = float(prev.v_cmd_mps[k])
         scene = planner.scene(inst.ego, inst.goal, inst.obstacles, v_prev)
