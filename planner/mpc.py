@@ -79,11 +79,12 @@ def realign_heading(
         # continuous one must not read as a turn of 2π
         error = math.remainder(theta_ref[k] - theta, 2.0 * math.pi)
         a = theta_ddot[k] + kp * error + kd * (rate_ref[k] - rate)
-        a = min(max(a, -lim.yaw_accel_max_radps2), lim.yaw_accel_max_radps2)
-        # keep the yaw rate inside its bound where one step of θ̈ can (else θ̈_max wins)
+        # the yaw rate into its bound as far as one step of θ̈ can take it: θ̈_max wins (a
+        # yaw rate above a bound that fell, e.g. κ_max v as the plan slows to a stop, comes
+        # down at θ̈_max, as the angular layer's decay allowance lets it)
         lo, hi = (-rate_max[k + 1] - rate) / dt, (rate_max[k + 1] - rate) / dt
-        if lo <= hi:
-            a = min(max(a, lo), hi)
+        a = min(max(a, lo), hi)
+        a = min(max(a, -lim.yaw_accel_max_radps2), lim.yaw_accel_max_radps2)
         out[k] = a
         theta += dt * rate + 0.5 * dt**2 * a  # the heading recursion of planner.models
         rate += dt * a

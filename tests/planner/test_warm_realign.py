@@ -11,6 +11,7 @@ and the daemon fell back on the stale plan, then braked in the bend.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from pathlib import Path
 from typing import Any
@@ -143,6 +144,20 @@ def test_the_bounds_hold_for_a_large_error() -> None:
     _, rate = rollout_heading(state[2], state[3], out, DT)
     assert np.max(np.abs(out)) <= lim.yaw_accel_max_radps2 + 1e-12
     assert np.max(np.abs(rate)) <= min(lim.yaw_rate_max_radps, lim.curvature_max_1pm * 3.0) + 1e-9
+
+
+def test_a_plan_slowing_to_a_stop_keeps_the_yaw_acceleration_bound() -> None:
+    # κ_max v falls to 0 with the plan's speed: the yaw rate must come down, at θ̈_max at most
+    config = PlannerConfig()
+    lim = config.limits
+    plan = _bend_plan(rate_radps=0.3, speed_mps=2.0)
+    plan = dataclasses.replace(plan, v_mps=np.where(plan.t_s < 1.0, 2.0, 0.0))  # a hard stop
+    shifted, _ = shift_inputs(plan, DT, DT)
+    out = realign_heading(plan, DT, shifted, _state_on(plan, DT), config)
+    _, rate = rollout_heading(plan.theta_rad[1], 0.3, out, DT)
+    assert np.all(np.isfinite(out))
+    assert np.max(np.abs(out)) <= lim.yaw_accel_max_radps2 + 1e-12
+    assert abs(rate[-1]) < 1e-9  # stopped turning by the standstill
 
 
 def test_a_wrapped_heading_is_not_a_turn_of_two_pi() -> None:
