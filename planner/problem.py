@@ -202,6 +202,18 @@ class PlannerConfig(_Frozen):
     actuator: ActuatorConfig = ActuatorConfig()
     solver: SolverSettings = SolverSettings()
 
+    @model_validator(mode="after")
+    def _warm_start_stable(self) -> PlannerConfig:
+        # the realigned warm start is a discrete feedback at dt_s: past ω·Δt ≈ 0.5 it rings
+        # (measured at Δt 0.1 s: ω 10 oscillates over the whole horizon, 12 chatters at θ̈_max)
+        omega = self.solver.warm_start_heading_bandwidth_radps
+        if omega * self.dt_s > 0.5:
+            raise ValueError(
+                f"solver.warm_start_heading_bandwidth_radps: {omega} rad/s with dt_s "
+                f"{self.dt_s} s rings; keep it at most 0.5 / dt_s ({0.5 / self.dt_s:g} rad/s)"
+            )
+        return self
+
 
 class EgoState(_Frozen):
     """The ego vehicle's state at the plan's stamp."""

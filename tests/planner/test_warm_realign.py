@@ -192,3 +192,31 @@ def test_the_bench_curve_tick_solves_from_the_realigned_guess() -> None:
     fixed = AmSolver(config).solve(scene, (realigned, v_cmd))
     assert fixed.ok, fixed.message
     assert fixed.max_violation_m <= config.solver.violation_tolerance_m
+
+
+def test_a_bandwidth_that_would_ring_is_refused() -> None:
+    with pytest.raises(ValueError, match="warm_start_heading_bandwidth_radps"):
+        PlannerConfig.model_validate({"solver": {"warm_start_heading_bandwidth_radps": 6.0}})
+    PlannerConfig.model_validate({"solver": {"warm_start_heading_bandwidth_radps": 5.0}})
+
+
+def test_the_mpc_warm_start_goes_through_the_realignment(monkeypatch: pytest.MonkeyPatch) -> None:
+    from planner import mpc
+
+    calls: list[tuple[float, tuple[float, ...]]] = []
+    real = mpc.realign_heading
+
+    def spy(plan: Plan, elapsed_s: float, theta_ddot: Any, state: Any, config: Any) -> Any:
+        calls.append((elapsed_s, tuple(state)))
+        return real(plan, elapsed_s, theta_ddot, state, config)
+
+    monkeypatch.setattr(mpc, "realign_heading", spy)
+    config = PlannerConfig()
+    planner_ = MpcPlanner(config)
+    ego = EgoState(x_m=0.0, y_m=0.0, theta_rad=0.0, theta_dot_radps=0.0, v_mps=10.0)
+    goal = Goal(x_m=50.0, y_m=5.0, theta_rad=0.2)
+    assert planner_.plan(ego, goal, stamp_s=0.0).ok
+    assert not calls  # a cold start
+    lagging = EgoState(x_m=1.0, y_m=0.0, theta_rad=0.0, theta_dot_radps=0.01, v_mps=10.0)
+    assert planner_.plan(lagging, goal, stamp_s=0.1).warm_started
+    assert calls == [(pytest.approx(0.1), lagging.as_tuple())]
