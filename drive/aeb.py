@@ -6,13 +6,10 @@ current speed for ``response_time_s``, then brake at ``decel_mps2`` to a standst
 circles are compared, time step by time step, with the predicted circles of every obstacle of
 the validated ``input/obstacles`` message (vehicles and road edges alike). A collision is
 imminent when, before the ego would be stopped, an ego circle comes within
-``lateral_margin_m`` of an obstacle circle *ahead* of it. Against an obstacle in front (all of
-it ahead of the ego's front circle) the ego is placed ``longitudinal_margin_m`` further along its
-path than the hypothesis says, so that it stops that far short; moved *along the path* (not as a
-rigid circle ahead of the car), so a tight swerve the plan makes around an obstacle does not
-sweep the margin into it. Not against one alongside: stopping short means nothing there, and
-2 m further along a path easing into the next lane reads as lateral progress into a car beside
-the ego (bench, lane change: AEB 0.7 s before a contact that was not coming).
+``lateral_margin_m`` of an obstacle circle *ahead* of it. The ego is placed
+``longitudinal_margin_m`` further along its path than the hypothesis says, so that it stops that
+far short; moved *along the path* (not as a rigid circle ahead of the car), so a tight swerve
+the plan makes around an obstacle does not sweep the margin into it.
 
 The predicted paths (Autoware's AEB checks its MPC trajectory and its IMU path) are the plan
 being followed (from the ego's current position on, extended straight beyond its end) and the
@@ -62,11 +59,8 @@ _ARC_MIN_SPEED_MPS = 0.5
 
 
 #: obstacle circles of one check: x, y ``(n, C)``, radii ``(C,)``, each circle's hypothesis
-#: ``(C,)``, each hypothesis's obstacle ``(H,)`` and whether the circle's obstacle is in front
-#: of the ego ``(C,)`` (see EmergencyBrakeCheck._obstacle_circles)
-Circles = tuple[
-    FloatArray, FloatArray, FloatArray, NDArray[np.intp], NDArray[np.intp], NDArray[np.bool_]
-]
+#: ``(C,)`` and each hypothesis's obstacle ``(H,)`` (see EmergencyBrakeCheck._obstacle_circles)
+Circles = tuple[FloatArray, FloatArray, FloatArray, NDArray[np.intp], NDArray[np.intp]]
 
 
 @dataclass(frozen=True, slots=True)
@@ -192,11 +186,8 @@ class EmergencyBrakeCheck:
         first: tuple[int, int, str] | None = None
         for path_kind, path in paths:
             # the ego a margin further along its path: it stops that far short
-            # (towards obstacles in front; beside the car stopping short means nothing, and
-            # the margin along a path easing over would read as lateral progress)
-            ax, ay, ath = _along(path, travel[:n] + cfg.longitudinal_margin_m, theta_rad)
-            bx, by, bth = _along(path, travel[:n], theta_rad)
-            contact = self._first_contact((ax, ay, ath), (bx, by, bth), circles, len(obstacles))
+            ex, ey, eth = _along(path, travel + cfg.longitudinal_margin_m, theta_rad)
+            contact = self._first_contact(ex[:n], ey[:n], eth[:n], circles, len(obstacles))
             if contact is not None and (first is None or contact[0] < first[0]):
                 first = (*contact, path_kind)
         if first is None:
@@ -219,8 +210,7 @@ class EmergencyBrakeCheck:
     ) -> Circles | None:
         """Every obstacle circle ahead of the ego now and within its reach, over the first
         ``n`` steps, under each obstacle's hypotheses: x and y ``(n, C)``, radii ``(C,)``,
-        each circle's hypothesis, each hypothesis's obstacle index ``(H,)`` and whether the
-        circle's obstacle is in front of the ego (all of it ahead of the ego's front circle)."""
+        each circle's hypothesis and each hypothesis's obstacle index ``(H,)``."""
         k = len(self.t_grid_s)
         if any(len(ob.x_m) != k or len(ob.y_m) != k or len(ob.theta_rad) != k for ob in obstacles):
             raise ValueError(f"obstacle trajectories must be on the check's time grid ({k} steps)")
@@ -262,15 +252,22 @@ class EmergencyBrakeCheck:
         use = ahead_now & near
         if not use.any():
             return None
-        return ox[:, use], oy[:, use], radii[use], owner[use], rows, in_front[rows][owner[use]]
+        return ox[:, use], oy[:, use], radii[use], owner[use], rows
 
-    def _hits(
-        self, ego: tuple[FloatArray, FloatArray, FloatArray], circles: Circles
-    ) -> NDArray[np.bool_]:
-        """``(n, C)``: an ego circle (reference point and heading ``ego``) touches the obstacle
-        circle at that step, the circle still ahead of the ego's reference point."""
-        ex, ey, eth = ego
-        ox_all, oy_all, r_all = circles[0], circles[1], circles[2]
+    def _first_contact(
+        self,
+        ex: FloatArray,
+        ey: FloatArray,
+        eth: FloatArray,
+        circles: Circles,
+        n_obstacles: int,
+    ) -> tuple[int, int] | None:
+        """The first step at which an ego circle (reference point at ``ex``, ``ey``, heading
+        ``eth``) touches an obstacle circle still ahead of it, and that circle's obstacle. An
+        obstacle with two hypotheses (alongside, see :meth:`_obstacle_circles`) is touched
+        only where both are, at the later of the two steps."""
+        ox_all, oy_all, r_all, hyp, rows = circles
+        n = len(ex)
         cos_e, sin_e = np.cos(eth), np.sin(eth)
         cx = ex[:, None] + self._ego_offsets[None, :] * cos_e[:, None]  # (n, E)
         cy = ey[:, None] + self._ego_offsets[None, :] * sin_e[:, None]
@@ -280,26 +277,7 @@ class EmergencyBrakeCheck:
         ahead = (ox_all - ex[:, None]) * cos_e[:, None] + (oy_all - ey[:, None]) * sin_e[
             :, None
         ] > 0.0
-        hits: NDArray[np.bool_] = touch.any(axis=1) & ahead
-        return hits
-
-    def _first_contact(
-        self,
-        ahead_of: tuple[FloatArray, FloatArray, FloatArray],
-        beside: tuple[FloatArray, FloatArray, FloatArray],
-        circles: Circles,
-        n_obstacles: int,
-    ) -> tuple[int, int] | None:
-        """The first step at which an ego circle touches an obstacle circle still ahead of it,
-        and that circle's obstacle: the ego at ``ahead_of`` (the longitudinal margin further
-        along its path) against obstacles in front, at ``beside`` (without it) against the
-        others. An obstacle with two hypotheses (alongside, see :meth:`_obstacle_circles`) is
-        touched only where both are, at the later of the two steps."""
-        hyp, rows, in_front = circles[3], circles[4], circles[5]
-        n = len(ahead_of[0])
-        hit = np.where(
-            in_front[None, :], self._hits(ahead_of, circles), self._hits(beside, circles)
-        )
+        hit = touch.any(axis=1) & ahead  # (n, C)
         if not hit.any():
             return None
         circle_step = np.where(hit.any(axis=0), np.argmax(hit, axis=0), n)

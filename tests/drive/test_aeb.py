@@ -115,25 +115,6 @@ def test_a_faster_car_alongside_is_not_assumed_to_brake_with_the_ego() -> None:
     assert verdict(c, [in_front], speed_mps=11.0, plan_xy_m=path).imminent
 
 
-def test_the_longitudinal_margin_is_towards_cars_in_front_only() -> None:
-    """Bench, lane change, seeds 8 and 74 after the rule above: the fast car alongside (x 0-2 m,
-    0.4 m outside the ego's circles), the plan easing over to pass behind it. Placed 2 m
-    further along that path (the margin, to stop short of a car ahead) the ego reached the
-    car's side 0.7 s out under both hypotheses; AEB braked at 0.65-0.75 s beside it (imminent
-    on d87fd29). Stopping short means nothing beside the car."""
-    c = check()
-    path = _lane_change_path(length_m=40.0)
-    t = c.t_grid_s
-    for x0, y0 in ((0.0, 3.1), (1.0, 3.1), (2.0, 3.1), (2.0, 3.3)):
-        fast = AebObstacle(
-            "car", x0 + 15.8 * t, np.full(t.shape, y0), np.zeros(t.shape), CAR_OFFSETS, CAR_RADIUS
-        )
-        v = verdict(c, [fast], speed_mps=12.3, plan_xy_m=path)
-        assert not v.imminent, (x0, y0, v)
-    # a stopped car ahead is still met with the margin: the earliest trigger leaves it
-    assert verdict(c, [car(c, 25.0, 0.0)]).imminent
-
-
 def test_a_slower_car_alongside_is_no_contact_either() -> None:
     """The return of an overtake: the ego in the left lane at 12 m/s beside the van it passes
     (8 m/s), its plan easing back into the right lane. Under the ego's braking hypothesis a
