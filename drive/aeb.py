@@ -25,12 +25,9 @@ not checked while a fresh plan is followed: entering a bend it runs straight int
 edge, an emergency brake at every curve. An
 obstacle moving our way and in front of the ego (all of it ahead of the ego's front circle) is
 assumed to brake at ``obstacle_decel_mps2`` from now (RSS's assumption about the car in front;
-its prediction is usually constant velocity). One alongside is checked under both its
-prediction and the braking assumption, and a contact with it needs both: with either alone a
-car beside the ego stays beside it while the ego brakes -- a faster one passing in the target
-lane at the start of a lane change (bench, lane change: full braking mid-manoeuvre with that car
-beside), or, with the prediction alone, the van the ego is passing as its path eases back in
-front of it. Braking does not help against a car beside the car either way. Only
+its prediction is usually constant velocity); one alongside keeps its prediction: assumed to
+brake with the ego, a faster car passing in the next lane would stay beside it and the ego's
+path easing over at the start of a lane change would read as a contact. Only
 obstacles ahead count (the circle's centre in front of the ego's reference point, along the
 ego's heading at that time): braking cannot help against a vehicle running into the back of
 the car, and must not be provoked by one.
@@ -56,11 +53,6 @@ FloatArray = NDArray[np.float64]
 _MIN_SEGMENT_M = 1e-3
 # below this speed the constant-yaw-rate path is straight (no curvature from ~0 / ~0)
 _ARC_MIN_SPEED_MPS = 0.5
-
-
-#: obstacle circles of one check: x, y ``(n, C)``, radii ``(C,)``, each circle's hypothesis
-#: ``(C,)`` and each hypothesis's obstacle ``(H,)`` (see EmergencyBrakeCheck._obstacle_circles)
-Circles = tuple[FloatArray, FloatArray, FloatArray, NDArray[np.intp], NDArray[np.intp]]
 
 
 @dataclass(frozen=True, slots=True)
@@ -187,7 +179,7 @@ class EmergencyBrakeCheck:
         for path_kind, path in paths:
             # the ego a margin further along its path: it stops that far short
             ex, ey, eth = _along(path, travel + cfg.longitudinal_margin_m, theta_rad)
-            contact = self._first_contact(ex[:n], ey[:n], eth[:n], circles, len(obstacles))
+            contact = self._first_contact(ex[:n], ey[:n], eth[:n], circles)
             if contact is not None and (first is None or contact[0] < first[0]):
                 first = (*contact, path_kind)
         if first is None:
@@ -207,10 +199,9 @@ class EmergencyBrakeCheck:
         *,
         n: int,
         reach_m: float,
-    ) -> Circles | None:
+    ) -> tuple[FloatArray, FloatArray, FloatArray, list[int]] | None:
         """Every obstacle circle ahead of the ego now and within its reach, over the first
-        ``n`` steps, under each obstacle's hypotheses: x and y ``(n, C)``, radii ``(C,)``,
-        each circle's hypothesis and each hypothesis's obstacle index ``(H,)``."""
+        ``n`` steps: x and y ``(n, C)``, radii ``(C,)`` and each circle's obstacle index."""
         k = len(self.t_grid_s)
         if any(len(ob.x_m) != k or len(ob.y_m) != k or len(ob.theta_rad) != k for ob in obstacles):
             raise ValueError(f"obstacle trajectories must be on the check's time grid ({k} steps)")
@@ -219,29 +210,21 @@ class EmergencyBrakeCheck:
         front = float(self._ego_offsets.max())
         fx, fy = x_m + front * c0, y_m + front * s0
         rear = np.array([min(ob.circle_offsets_m) for ob in obstacles], dtype=np.float64)
-        sent = (
+        x0 = np.array([ob.x_m[0] for ob in obstacles], dtype=np.float64)
+        y0 = np.array([ob.y_m[0] for ob in obstacles], dtype=np.float64)
+        h0 = np.array([ob.theta_rad[0] for ob in obstacles], dtype=np.float64)
+        in_front = (x0 + rear * np.cos(h0) - fx) * c0 + (y0 + rear * np.sin(h0) - fy) * s0 > 0.0
+        xs, ys, ths = self._braking_obstacles(
             np.array([ob.x_m for ob in obstacles], dtype=np.float64),
             np.array([ob.y_m for ob in obstacles], dtype=np.float64),
             np.array([ob.theta_rad for ob in obstacles], dtype=np.float64),
+            theta_rad,
+            in_front,
         )
-        x0, y0, h0 = sent[0][:, 0], sent[1][:, 0], sent[2][:, 0]
-        in_front = (x0 + rear * np.cos(h0) - fx) * c0 + (y0 + rear * np.sin(h0) - fy) * s0 > 0.0
-        braked, moving = self._braking_obstacles(*sent, theta_rad)
-        # one hypothesis per obstacle (braking if it moves our way), two for one moving our
-        # way alongside (as sent and braking): a contact with it needs both (see check())
-        both = moving & ~in_front
-        rows = np.concatenate([np.arange(len(obstacles)), np.flatnonzero(both)])
-        use_braked = np.concatenate([moving & in_front, np.ones(int(both.sum()), dtype=bool)])
-        xs, ys, ths = (
-            np.where(use_braked[:, None], b[rows], a[rows])
-            for a, b in zip(sent, braked, strict=True)
-        )
-        counts = [len(obstacles[i].circle_offsets_m) for i in rows]
-        owner = np.repeat(np.arange(len(rows)), counts)
-        offsets = np.array(
-            [o for i in rows for o in obstacles[i].circle_offsets_m], dtype=np.float64
-        )
-        radii = np.repeat(np.array([obstacles[i].radius_m for i in rows], dtype=np.float64), counts)
+        counts = [len(ob.circle_offsets_m) for ob in obstacles]
+        owner = np.repeat(np.arange(len(obstacles)), counts)
+        offsets = np.array([o for ob in obstacles for o in ob.circle_offsets_m], dtype=np.float64)
+        radii = np.repeat(np.array([ob.radius_m for ob in obstacles], dtype=np.float64), counts)
         th = ths[owner, :n].T  # (n, C)
         ox = xs[owner, :n].T + offsets[None, :] * np.cos(th)
         oy = ys[owner, :n].T + offsets[None, :] * np.sin(th)
@@ -252,22 +235,18 @@ class EmergencyBrakeCheck:
         use = ahead_now & near
         if not use.any():
             return None
-        return ox[:, use], oy[:, use], radii[use], owner[use], rows
+        return ox[:, use], oy[:, use], radii[use], [int(i) for i in owner[use]]
 
     def _first_contact(
         self,
         ex: FloatArray,
         ey: FloatArray,
         eth: FloatArray,
-        circles: Circles,
-        n_obstacles: int,
+        circles: tuple[FloatArray, FloatArray, FloatArray, list[int]],
     ) -> tuple[int, int] | None:
         """The first step at which an ego circle (reference point at ``ex``, ``ey``, heading
-        ``eth``) touches an obstacle circle still ahead of it, and that circle's obstacle. An
-        obstacle with two hypotheses (alongside, see :meth:`_obstacle_circles`) is touched
-        only where both are, at the later of the two steps."""
-        ox_all, oy_all, r_all, hyp, rows = circles
-        n = len(ex)
+        ``eth``) touches an obstacle circle still ahead of it, and that circle's obstacle."""
+        ox_all, oy_all, r_all, owner = circles
         cos_e, sin_e = np.cos(eth), np.sin(eth)
         cx = ex[:, None] + self._ego_offsets[None, :] * cos_e[:, None]  # (n, E)
         cy = ey[:, None] + self._ego_offsets[None, :] * sin_e[:, None]
@@ -280,34 +259,36 @@ class EmergencyBrakeCheck:
         hit = touch.any(axis=1) & ahead  # (n, C)
         if not hit.any():
             return None
-        circle_step = np.where(hit.any(axis=0), np.argmax(hit, axis=0), n)
-        hyp_step = np.full(len(rows), n)
-        np.minimum.at(hyp_step, hyp, circle_step)
-        step = np.zeros(n_obstacles, dtype=np.intp)
-        np.maximum.at(step, rows, hyp_step)  # every hypothesis of an obstacle must touch it
-        k = int(step.min())
-        if k >= n:
-            return None
-        return k, int(np.argmin(step))
+        k = int(np.argmax(hit.any(axis=1)))
+        return k, owner[int(np.argmax(hit[k]))]
 
     def _braking_obstacles(
-        self, xs: FloatArray, ys: FloatArray, ths: FloatArray, ego_theta_rad: float
-    ) -> tuple[tuple[FloatArray, FloatArray, FloatArray], NDArray[np.bool_]]:
+        self,
+        xs: FloatArray,
+        ys: FloatArray,
+        ths: FloatArray,
+        ego_theta_rad: float,
+        in_front: NDArray[np.bool_],
+    ) -> tuple[FloatArray, FloatArray, FloatArray]:
         """The obstacles' trajectories (rows of ``(M, K)``) re-timed as if each braked at
-        ``obstacle_decel_mps2`` from now, if it moves our way (RSS's assumption about the car
-        in front: its prediction is usually constant velocity, which a hard-braking lead
-        belies); as sent otherwise. Also which ones move our way ``(M,)``."""
+        ``obstacle_decel_mps2`` from now, if it moves our way and is in front of the ego
+        (``in_front``: all of it ahead of the ego's front circle; RSS's assumption about the
+        car in front: its prediction is usually constant velocity, which a hard-braking lead
+        belies); as sent otherwise. Not for a car alongside: assumed to brake with the ego, a
+        faster car passing in the next lane stays beside it, and the ego's path easing over
+        towards that lane reads as a contact that braking cannot avoid (bench, lane change:
+        emergency braking mid-manoeuvre with the fast car beside)."""
         a = self.cfg.obstacle_decel_mps2
         t = self.t_grid_s
-        none = np.zeros(len(xs), dtype=bool)
         if a <= 0.0 or len(t) < 2:
-            return (xs, ys, ths), none
+            return xs, ys, ths
         dt = float(t[1])
         speed = np.hypot(xs[:, 1] - xs[:, 0], ys[:, 1] - ys[:, 0]) / dt
-        mask = (speed >= 0.1) & (np.cos(ths[:, 0] - ego_theta_rad) > 0.0)
-        moving = np.flatnonzero(mask)
+        moving = np.flatnonzero(
+            (speed >= 0.1) & (np.cos(ths[:, 0] - ego_theta_rad) > 0.0) & in_front
+        )
         if len(moving) == 0:
-            return (xs, ys, ths), none
+            return xs, ys, ths
         v = speed[moving, None]
         # where it would be at t under braking = where the prediction has it at tau(t)
         tau = np.where(t < v / a, t - 0.5 * a * t * t / v, 0.5 * v / a)
@@ -321,7 +302,7 @@ class EmergencyBrakeCheck:
             braked = sent.copy()
             braked[moving] = sent[rows, i] * (1.0 - w) + sent[rows, i + 1] * w
             out.append(braked)
-        return (out[0], out[1], out[2]), mask
+        return out[0], out[1], out[2]
 
 
 def _arc(

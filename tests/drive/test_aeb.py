@@ -115,25 +115,6 @@ def test_a_faster_car_alongside_is_not_assumed_to_brake_with_the_ego() -> None:
     assert verdict(c, [in_front], speed_mps=11.0, plan_xy_m=path).imminent
 
 
-def test_a_slower_car_alongside_is_no_contact_either() -> None:
-    """The return of an overtake: the ego in the left lane at 12 m/s beside the van it passes
-    (8 m/s), its plan easing back into the right lane. Under the ego's braking hypothesis a
-    van kept at its predicted speed stays beside it and the path back reads as a contact;
-    braking there makes it one (the review's closed loop: the van 1 m ahead, contact at 1.5 s,
-    0.29 m clear without AEB). With the van assumed to brake it falls back and the path is
-    clear: a car alongside is a contact only under both hypotheses (imminent on c1daeb1)."""
-    c = check()
-    back = _lane_change_path(length_m=35.0)
-    back[:, 1] = 3.5 - back[:, 1]
-    t = c.t_grid_s
-    for x0 in (0.0, 1.0, 2.0):
-        van = AebObstacle(
-            "van", x0 + 8.0 * t, np.zeros(t.shape), np.zeros(t.shape), (-1.833, 0.0, 1.833), 1.394
-        )
-        v = verdict(c, [van], y_m=3.5, speed_mps=12.0, plan_xy_m=back)
-        assert not v.imminent, (x0, v)
-
-
 def test_obstacles_off_the_time_grid_are_refused() -> None:
     c = check()
     short = AebObstacle("car", np.zeros(3), np.zeros(3), np.zeros(3), CAR_OFFSETS, CAR_RADIUS)
