@@ -23,11 +23,8 @@ lead, the planner then failed, the gate followed the swerve for the fallback sec
 with the steering held into the lead; the plan's path said "clear" to the contact). The arc is
 not checked while a fresh plan is followed: entering a bend it runs straight into the road
 edge, an emergency brake at every curve. An
-obstacle moving our way and in front of the ego (all of it ahead of the ego's front circle) is
-assumed to brake at ``obstacle_decel_mps2`` from now (RSS's assumption about the car in front;
-its prediction is usually constant velocity); one alongside keeps its prediction: assumed to
-brake with the ego, a faster car passing in the next lane would stay beside it and the ego's
-path easing over at the start of a lane change would read as a contact. Only
+obstacle moving our way is assumed to brake at ``obstacle_decel_mps2`` from now (RSS's
+assumption about the car in front; its prediction is usually constant velocity). Only
 obstacles ahead count (the circle's centre in front of the ego's reference point, along the
 ego's heading at that time): braking cannot help against a vehicle running into the back of
 the car, and must not be provoked by one.
@@ -205,21 +202,11 @@ class EmergencyBrakeCheck:
         k = len(self.t_grid_s)
         if any(len(ob.x_m) != k or len(ob.y_m) != k or len(ob.theta_rad) != k for ob in obstacles):
             raise ValueError(f"obstacle trajectories must be on the check's time grid ({k} steps)")
-        # RSS's "car in front": its rearmost circle ahead of the ego's front circle now
-        c0, s0 = math.cos(theta_rad), math.sin(theta_rad)
-        front = float(self._ego_offsets.max())
-        fx, fy = x_m + front * c0, y_m + front * s0
-        rear = np.array([min(ob.circle_offsets_m) for ob in obstacles], dtype=np.float64)
-        x0 = np.array([ob.x_m[0] for ob in obstacles], dtype=np.float64)
-        y0 = np.array([ob.y_m[0] for ob in obstacles], dtype=np.float64)
-        h0 = np.array([ob.theta_rad[0] for ob in obstacles], dtype=np.float64)
-        in_front = (x0 + rear * np.cos(h0) - fx) * c0 + (y0 + rear * np.sin(h0) - fy) * s0 > 0.0
         xs, ys, ths = self._braking_obstacles(
             np.array([ob.x_m for ob in obstacles], dtype=np.float64),
             np.array([ob.y_m for ob in obstacles], dtype=np.float64),
             np.array([ob.theta_rad for ob in obstacles], dtype=np.float64),
             theta_rad,
-            in_front,
         )
         counts = [len(ob.circle_offsets_m) for ob in obstacles]
         owner = np.repeat(np.arange(len(obstacles)), counts)
@@ -263,30 +250,19 @@ class EmergencyBrakeCheck:
         return k, owner[int(np.argmax(hit[k]))]
 
     def _braking_obstacles(
-        self,
-        xs: FloatArray,
-        ys: FloatArray,
-        ths: FloatArray,
-        ego_theta_rad: float,
-        in_front: NDArray[np.bool_],
+        self, xs: FloatArray, ys: FloatArray, ths: FloatArray, ego_theta_rad: float
     ) -> tuple[FloatArray, FloatArray, FloatArray]:
         """The obstacles' trajectories (rows of ``(M, K)``) re-timed as if each braked at
-        ``obstacle_decel_mps2`` from now, if it moves our way and is in front of the ego
-        (``in_front``: all of it ahead of the ego's front circle; RSS's assumption about the
-        car in front: its prediction is usually constant velocity, which a hard-braking lead
-        belies); as sent otherwise. Not for a car alongside: assumed to brake with the ego, a
-        faster car passing in the next lane stays beside it, and the ego's path easing over
-        towards that lane reads as a contact that braking cannot avoid (bench, lane change:
-        emergency braking mid-manoeuvre with the fast car beside)."""
+        ``obstacle_decel_mps2`` from now, if it moves our way (RSS's assumption about the car
+        in front: its prediction is usually constant velocity, which a hard-braking lead
+        belies); as sent otherwise."""
         a = self.cfg.obstacle_decel_mps2
         t = self.t_grid_s
         if a <= 0.0 or len(t) < 2:
             return xs, ys, ths
         dt = float(t[1])
         speed = np.hypot(xs[:, 1] - xs[:, 0], ys[:, 1] - ys[:, 0]) / dt
-        moving = np.flatnonzero(
-            (speed >= 0.1) & (np.cos(ths[:, 0] - ego_theta_rad) > 0.0) & in_front
-        )
+        moving = np.flatnonzero((speed >= 0.1) & (np.cos(ths[:, 0] - ego_theta_rad) > 0.0))
         if len(moving) == 0:
             return xs, ys, ths
         v = speed[moving, None]

@@ -91,30 +91,6 @@ def test_no_trigger_for_the_next_lane_moving_away_behind_or_too_slow() -> None:
     assert not verdict(c, [car(c, 25.0, 0.0)], speed_mps=math.nan).imminent
 
 
-def _lane_change_path(width_m: float = 3.5, length_m: float = 60.0) -> np.ndarray:
-    """A plan's path easing over into the left lane (a half cosine over ``length_m``)."""
-    x = np.linspace(1.2, 80.0, 66)
-    y = np.where(x < length_m, 0.5 * width_m * (1.0 - np.cos(np.pi * x / length_m)), width_m)
-    return np.column_stack([x, y])
-
-
-def test_a_faster_car_alongside_is_not_assumed_to_brake_with_the_ego() -> None:
-    """Bench, lane change, seeds 1, 8, 84 (and 15 more): the fast car of the target lane passing
-    alongside as the plan starts its lane change. Assumed to brake at 6 m/s² with the ego, it
-    stayed beside it, the path eased into it, and AEB braked at full authority mid-manoeuvre
-    (the fast car behind-beside). RSS assumes braking of the car *in front* only; this one,
-    at its predicted speed, is gone ahead long before the ego gets over."""
-    c = check()
-    path = _lane_change_path(length_m=35.0)
-    alongside = car(c, 1.0, 3.5, speed=15.6)
-    v = verdict(c, [alongside], speed_mps=11.0, plan_xy_m=path)
-    assert not v.imminent, v
-    # the same car in front of the ego (all of it ahead of its front circle) and as slow as
-    # the ego: assumed to brake, it is a contact on the path into its lane
-    in_front = car(c, 8.0, 3.5, speed=11.0)
-    assert verdict(c, [in_front], speed_mps=11.0, plan_xy_m=path).imminent
-
-
 def test_obstacles_off_the_time_grid_are_refused() -> None:
     c = check()
     short = AebObstacle("car", np.zeros(3), np.zeros(3), np.zeros(3), CAR_OFFSETS, CAR_RADIUS)
