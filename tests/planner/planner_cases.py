@@ -2,8 +2,16 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
 from planner import EgoState, Goal, PlannerConfig, Weights, constant_velocity_obstacle
 from planner.problem import Obstacle
+
+#: captured planning requests of the closed-loop bench (``.npz``)
+DATA = Path(__file__).resolve().parents[1] / "data" / "planner"
 
 #: terminal weights high enough that a reachable goal is reached (the answer is known)
 GOAL_CONFIG = PlannerConfig(weights=Weights(terminal_x=100, terminal_y=100, terminal_theta=100))
@@ -17,3 +25,31 @@ def static_obstacle() -> Obstacle:
     return constant_velocity_obstacle(
         25.0, 0.3, 0.0, 0.0, n_steps=50, dt_s=0.1, circle_offsets_m=(0.0,), radius_m=1.0
     )
+
+
+def saved_request(name: str) -> tuple[Any, PlannerConfig, EgoState, Goal, list[Obstacle]]:
+    """A captured request ``DATA/name``: the arrays, its config, ego state, goal and obstacles
+    (``obstacle_offsets`` padded with NaN to a common length)."""
+    d = np.load(DATA / name)
+    config = PlannerConfig.model_validate_json(str(d["config_json"]))
+    obstacles = [
+        Obstacle(
+            x_m=x,
+            y_m=y,
+            theta_rad=th,
+            circle_offsets_m=tuple(float(v) for v in off[~np.isnan(off)]),
+            radius_m=float(r),
+        )
+        for x, y, th, off, r in zip(
+            d["obstacle_x"],
+            d["obstacle_y"],
+            d["obstacle_theta"],
+            d["obstacle_offsets"],
+            d["obstacle_radius"],
+            strict=True,
+        )
+    ]
+    x, y, th, rate, v = (float(a) for a in d["ego"])
+    ego = EgoState(x_m=x, y_m=y, theta_rad=th, theta_dot_radps=rate, v_mps=v)
+    goal = Goal(x_m=float(d["goal"][0]), y_m=float(d["goal"][1]), theta_rad=float(d["goal"][2]))
+    return d, config, ego, goal, obstacles

@@ -16,42 +16,18 @@ guess is the warm start the daemon's planner used (the last good plan, 0.2 s old
 
 from __future__ import annotations
 
-from pathlib import Path
 from typing import Any
 
-import numpy as np
+from planner_cases import saved_request
 
-from planner import EgoState, Goal, MpcPlanner, PlannerConfig
+from planner import MpcPlanner, PlannerConfig
 from planner.am import AmSolver
-from planner.problem import Obstacle, SolverSettings
+from planner.problem import SolverSettings
 from planner.scp import Scene, collision_unavoidable
-
-DATA = Path(__file__).resolve().parents[1] / "data" / "planner"
 
 
 def _saved_scene() -> tuple[PlannerConfig, Scene, tuple[Any, Any]]:
-    d = np.load(DATA / "sudden_braking_unavoidable.npz")
-    config = PlannerConfig.model_validate_json(str(d["config_json"]))
-    obstacles = [
-        Obstacle(
-            x_m=x,
-            y_m=y,
-            theta_rad=th,
-            circle_offsets_m=tuple(float(v) for v in off[~np.isnan(off)]),
-            radius_m=float(r),
-        )
-        for x, y, th, off, r in zip(
-            d["obstacle_x"],
-            d["obstacle_y"],
-            d["obstacle_theta"],
-            d["obstacle_offsets"],
-            d["obstacle_radius"],
-            strict=True,
-        )
-    ]
-    x, y, th, rate, v = (float(a) for a in d["ego"])
-    ego = EgoState(x_m=x, y_m=y, theta_rad=th, theta_dot_radps=rate, v_mps=v)
-    goal = Goal(x_m=float(d["goal"][0]), y_m=float(d["goal"][1]), theta_rad=float(d["goal"][2]))
+    d, config, ego, goal, obstacles = saved_request("sudden_braking_unavoidable.npz")
     scene = MpcPlanner(config).scene(ego, goal, obstacles, float(d["v_cmd_prev_mps"]))
     return config, scene, (d["guess_theta_ddot"], d["guess_v_cmd"])
 

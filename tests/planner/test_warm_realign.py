@@ -13,11 +13,11 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
+from planner_cases import saved_request
 
 from planner import EgoState, Goal, MpcPlanner, PlannerConfig
 from planner.am import AmSolver
@@ -27,23 +27,14 @@ from planner.plan import Plan
 from planner.problem import Obstacle
 from planner.scp import max_violation_m, roll
 
-DATA = Path(__file__).resolve().parents[1] / "data" / "planner"
 DT = 0.1
 N = 50
 
 
-def _saved() -> tuple[PlannerConfig, Plan, float, EgoState, Goal, list[Obstacle]]:
-    d = np.load(DATA / "curve_warm_start.npz")
-    config = PlannerConfig.model_validate_json(str(d["config_json"]))
-    plan = Plan(
-        t_s=d["plan_t_s"],
-        x_m=d["plan_x_m"],
-        y_m=d["plan_y_m"],
-        theta_rad=d["plan_theta_rad"],
-        theta_dot_radps=d["plan_theta_dot_radps"],
-        v_mps=d["plan_v_mps"],
-        theta_ddot_radps2=d["plan_theta_ddot_radps2"],
-        v_cmd_mps=d["plan_v_cmd_mps"],
+def _plan(**arrays: Any) -> Plan:
+    """A solved plan with the given arrays (bookkeeping fields zero)."""
+    return Plan(
+        **arrays,
         status="solved",
         iterations_angular=0,
         iterations_velocity=0,
@@ -52,26 +43,16 @@ def _saved() -> tuple[PlannerConfig, Plan, float, EgoState, Goal, list[Obstacle]
         max_bound_violation=0.0,
         cost_terms={},
     )
-    obstacles = [
-        Obstacle(
-            x_m=x,
-            y_m=y,
-            theta_rad=th,
-            circle_offsets_m=tuple(float(v) for v in off[~np.isnan(off)]),
-            radius_m=float(r),
-        )
-        for x, y, th, off, r in zip(
-            d["obstacle_x"],
-            d["obstacle_y"],
-            d["obstacle_theta"],
-            d["obstacle_offsets"],
-            d["obstacle_radius"],
-            strict=True,
-        )
-    ]
-    x, y, th, rate, v = (float(a) for a in d["ego"])
-    ego = EgoState(x_m=x, y_m=y, theta_rad=th, theta_dot_radps=rate, v_mps=v)
-    goal = Goal(x_m=float(d["goal"][0]), y_m=float(d["goal"][1]), theta_rad=float(d["goal"][2]))
+
+
+def _saved() -> tuple[PlannerConfig, Plan, float, EgoState, Goal, list[Obstacle]]:
+    d, config, ego, goal, obstacles = saved_request("curve_warm_start.npz")
+    names = ("t_s", "x_m", "y_m", "theta_rad", "theta_dot_radps", "v_mps")
+    plan = _plan(
+        **{n: d[f"plan_{n}"] for n in names},
+        theta_ddot_radps2=d["plan_theta_ddot_radps2"],
+        v_cmd_mps=d["plan_v_cmd_mps"],
+    )
     return config, plan, float(d["elapsed_s"]), ego, goal, obstacles
 
 
@@ -81,7 +62,7 @@ def _bend_plan(rate_radps: float = 0.15, speed_mps: float = 10.0, theta0: float 
     theta = theta0 + rate_radps * t
     x = np.concatenate(([0.0], np.cumsum(speed_mps * np.cos(theta[1:]) * DT)))
     y = np.concatenate(([0.0], np.cumsum(speed_mps * np.sin(theta[1:]) * DT)))
-    return Plan(
+    return _plan(
         t_s=t,
         x_m=x,
         y_m=y,
@@ -90,13 +71,6 @@ def _bend_plan(rate_radps: float = 0.15, speed_mps: float = 10.0, theta0: float 
         v_mps=np.full(N + 1, speed_mps),
         theta_ddot_radps2=np.zeros(N),
         v_cmd_mps=np.full(N, speed_mps),
-        status="solved",
-        iterations_angular=1,
-        iterations_velocity=1,
-        solve_time_s=0.0,
-        max_violation_m=0.0,
-        max_bound_violation=0.0,
-        cost_terms={},
     )
 
 
