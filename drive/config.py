@@ -14,7 +14,9 @@ The result is validated once; any bad value raises :class:`~drive.errors.ConfigE
 message names the field path and its source, e.g. ``control.command_rate_hz: must be > 0``.
 
 The ``planner`` section is passed through as a table: the planner validates it
-(``planner.PlannerConfig``), so this module never duplicates the planner's rules.
+(``planner.PlannerConfig``), so this module never duplicates the planner's rules. One product
+default differs from the planner's (the paper's): ``planner.limits.accel_bound`` is ``"body"``
+unless set (:data:`PRODUCT_ACCEL_BOUND`).
 """
 
 from __future__ import annotations
@@ -327,13 +329,18 @@ class LoggingConfig(_Section):
     frame_log_flush_s: Annotated[float, Field(gt=0.0, le=60.0)] = 1.0
 
 
+#: ``planner.limits.accel_bound`` when the config does not set it (the paper's is ``"command"``)
+PRODUCT_ACCEL_BOUND = "body"
+
+
 class DriveConfig(_Section):
     """The whole daemon configuration."""
 
     vehicle: VehicleConfig = Field(default_factory=VehicleConfig)
     bus: BusConfig = Field(default_factory=BusConfig)
     # validated by planner.PlannerConfig; [planner.actuator] is what sysid writes
-    planner: dict[str, Any] = Field(default_factory=dict)
+    # (validate_default: the product's planner defaults below apply to the default table too)
+    planner: dict[str, Any] = Field(default_factory=dict, validate_default=True)
     control: ControlConfig = Field(default_factory=ControlConfig)
     estimator: EstimatorConfig = Field(default_factory=EstimatorConfig)
     safety: SafetyConfig = Field(default_factory=SafetyConfig)
@@ -343,6 +350,20 @@ class DriveConfig(_Section):
     realtime: RealtimeConfig = Field(default_factory=RealtimeConfig)
     # the velocity steps of ``amdrive steptest`` (drive/steptest_config.py); ignored by run
     steptest: StepTestConfig | None = None
+
+    @field_validator("planner", mode="after")
+    @classmethod
+    def _product_planner_defaults(cls, section: dict[str, Any]) -> dict[str, Any]:
+        # Where the car's planner differs from the paper's defaults (planner.PlannerConfig).
+        # The paper bounds the command step (v_c,i - v_{i-1}); with the first-order model that
+        # caps the planned body deceleration at (1 - exp(-dt/tau)) |a_min|, 0.6 of 6 m/s^2 at
+        # tau 0.93 s, so the plan cannot brake for a slower car or a bend although the car
+        # can. On the car the limits bound the body speed step (v_i - v_{i-1}) unless the
+        # config says otherwise (README status: the measured effect).
+        limits = section.get("limits", {})
+        if isinstance(limits, Mapping) and "accel_bound" not in limits:
+            section = {**section, "limits": {**limits, "accel_bound": PRODUCT_ACCEL_BOUND}}
+        return section  # anything else is planner.PlannerConfig's to reject
 
     @model_validator(mode="after")
     def _check_aeb_brake(self) -> DriveConfig:

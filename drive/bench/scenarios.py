@@ -43,7 +43,7 @@ import numpy as np
 from drive.bench.loop_vehicle import sim_calibration
 from drive.bench.scenario_inputs import RouteInputs
 from drive.bench.scenario_summary import run_row
-from drive.config import DriveConfig, validate_config
+from drive.config import PRODUCT_ACCEL_BOUND, DriveConfig, validate_config
 from drive.framelog import FrameLog, FrameLogConfig
 from drive.sim.metrics import gap_series_m
 from drive.sim.scenarios import Scenario
@@ -98,7 +98,7 @@ def bench_config(
     world: WorldParams,
     *,
     aeb: bool = True,
-    accel_bound: str = "command",
+    accel_bound: str = PRODUCT_ACCEL_BOUND,
 ) -> DriveConfig:
     """The daemon's config of a run: the ``virtual`` bus on ``channel``, the car's geometry
     and pedal calibration as the simulator has it (a calibrated car), the ego footprint of the
@@ -106,7 +106,8 @@ def bench_config(
     is off: the inputs come in through :meth:`Daemon.submit_input`. ``aeb`` switches the safety
     gate's autonomous emergency braking (``safety.aeb.enabled``; on in the product);
     ``accel_bound`` is the planner's ``limits.accel_bound`` (:class:`planner.problem.Limits`:
-    ``"command"``, the paper's bound on ``v_c,i - v_{i-1}``, or ``"body"`` on ``v_i - v_{i-1}``).
+    ``"body"`` on ``v_i - v_{i-1}``, the product's default, or ``"command"``, the paper's bound
+    on ``v_c,i - v_{i-1}``).
 
     The calibration maps are the simulated car's (:func:`drive.bench.loop_vehicle.
     sim_calibration`), not the car defaults of ``[control]``: those are a different car's, and
@@ -168,13 +169,14 @@ class RunResult:
 
 
 def run_name(
-    scenario: Scenario, actuator: str, *, aeb: bool = True, accel_bound: str = "command"
+    scenario: Scenario, actuator: str, *, aeb: bool = True, accel_bound: str = PRODUCT_ACCEL_BOUND
 ) -> str:
     """``<scenario>-<actuator>-<seed>``: the stem of the run's files (``-aeb-off`` appended for
-    a run without the gate's emergency braking, ``-body-accel`` for the planner's acceleration
-    bound on the body speed)."""
+    a run without the gate's emergency braking, ``-command-accel`` for the paper's acceleration
+    bound on the command step instead of the product's on the body speed)."""
     stem = f"{scenario.name}-{actuator}-{scenario.seed}"
-    return stem + ("" if aeb else "-aeb-off") + ("" if accel_bound == "command" else "-body-accel")
+    bound = "" if accel_bound == PRODUCT_ACCEL_BOUND else f"-{accel_bound}-accel"
+    return stem + ("" if aeb else "-aeb-off") + bound
 
 
 class _FrameTap:
@@ -225,7 +227,7 @@ def run_lockstep(
     setup: Callable[[Any, Any, SimWorld], None] | None = None,
     on_step: Callable[[Any, Any, int], None] | None = None,
     aeb: bool = True,
-    accel_bound: str = "command",
+    accel_bound: str = PRODUCT_ACCEL_BOUND,
 ) -> LockstepRun:
     """Daemon and simulated car in lock-step on one ``virtual`` channel (module docstring).
 
@@ -336,7 +338,7 @@ def run_scenario(
     latency_s: float | None = None,
     world_params: WorldParams | None = None,
     aeb: bool = True,
-    accel_bound: str = "command",
+    accel_bound: str = PRODUCT_ACCEL_BOUND,
 ) -> RunResult:
     """Run one scenario with one actuator model in closed loop; write its frame log
     ``out_dir/<scenario>-<actuator>-<seed>.log``.
@@ -541,7 +543,7 @@ def bench_scenarios(
     out_dir: Path,
     realtime: bool = False,
     aeb: bool = True,
-    accel_bound: str = "command",
+    accel_bound: str = PRODUCT_ACCEL_BOUND,
     jobs: int = 1,
     log: Callable[[str], None] = lambda _m: None,
 ) -> tuple[list[RunResult], dict[str, Any]]:

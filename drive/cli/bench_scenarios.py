@@ -13,6 +13,8 @@ import os
 import sys
 from pathlib import Path
 
+from drive.config import PRODUCT_ACCEL_BOUND
+
 _THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
 
@@ -66,10 +68,10 @@ def add_subparser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser
     parser.add_argument(
         "--accel-bound",
         choices=("command", "body"),
-        default="command",
-        help="what the planner's acceleration limits bound: the command step v_c,i - v_{i-1} "
-        "(default, the paper's; for the first-order model it caps the planned braking at "
-        "(1 - exp(-dt/tau)) a_min) or the body speed step v_i - v_{i-1}",
+        default=PRODUCT_ACCEL_BOUND,
+        help="what the planner's acceleration limits bound: the body speed step v_i - v_{i-1} "
+        "(default, the product's) or the command step v_c,i - v_{i-1} (the paper's; for the "
+        "first-order model it caps the planned braking at (1 - exp(-dt/tau)) a_min)",
     )
     parser.add_argument(
         "--jobs",

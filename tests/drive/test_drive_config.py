@@ -140,3 +140,45 @@ def test_pass_through_section_errors_name_the_field() -> None:
     with pytest.raises(ConfigError, match=r"planner\.horizon_steps: must be > 0 \(got 0\)"):
         validate_section(Section, cfg.planner, path="planner")
     assert validate_section(Section, {"horizon_steps": 3}, path="planner").horizon_steps == 3
+
+
+@pytest.mark.parametrize(
+    ("toml", "expected"),
+    [
+        ("", "body"),  # no [planner] at all
+        ("[planner]\nhorizon_steps = 50\n", "body"),  # a [planner] table without limits
+        ("[planner.limits]\nspeed_max_mps = 20.0\n", "body"),  # limits without the bound
+        ('[planner.limits]\naccel_bound = "command"\n', "command"),  # the paper's, if asked
+    ],
+)
+def test_the_car_bounds_the_body_acceleration_unless_the_config_says_otherwise(
+    tmp_path: Path, toml: str, expected: str
+) -> None:
+    from drive.planner_adapter import planner_config
+
+    path = tmp_path / "car.toml"
+    path.write_text(toml)
+    cfg = load_config(path, env={})
+    assert planner_config(cfg.planner).limits.accel_bound == expected
+    if "speed_max_mps" in toml:
+        assert cfg.planner["limits"]["speed_max_mps"] == 20.0  # the file's limits kept
+    # the planner library keeps the paper's bound as its own default
+    assert planner_config({}).limits.accel_bound == "command"
+
+
+def test_configs_built_in_code_get_the_products_bound_too() -> None:
+    from drive.planner_adapter import planner_config
+
+    for cfg in (DriveConfig(), validate_config({}), validate_config({"bus": {"channel": "x"}})):
+        assert planner_config(cfg.planner).limits.accel_bound == "body"
+
+
+def test_a_bad_accel_bound_names_its_path() -> None:
+    from drive.planner_adapter import planner_config
+
+    cfg = validate_config({"planner": {"limits": {"accel_bound": "wheel"}}})
+    with pytest.raises(ConfigError, match=r"planner\.limits\.accel_bound"):
+        planner_config(cfg.planner)
+    cfg = validate_config({"planner": {"limits": 3}})  # not a table: the planner rejects it
+    with pytest.raises(ConfigError, match=r"planner\.limits"):
+        planner_config(cfg.planner)

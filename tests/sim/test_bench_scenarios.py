@@ -41,20 +41,18 @@ SHORT_S = {"occluded-overtake": 6.0, "lane-change": 5.0, "sudden-braking": 6.5, 
 
 # Known failures of the stack these runs found (measured, not tuned away; see the report).
 # strict: a fix makes these XPASS and fail, so the marks go with the defects.
-# occluded-overtake, planner alone: no collision on main after session 2's merges (min gap
-# 5.6 m, engaged 96 % of the run; on the bench5 branch the solves ended at max_iterations
-# from the start and the idle car hit the van: the planner's changes of that session move the
-# closed loop onto slightly different states), but the overtake leaves the road (edge gap
-# -1.21 m). sudden-braking, planner alone (traced tick by tick, session 3): the perception's
-# constant-velocity prediction shows the conflict inside the horizon only ~1.2 s after the lead
-# starts braking; from then on the SCP fails on almost every tick (the scene is infeasible for
-# the model: "infeasible: collision unavoidable"), the gate follows the last plan and then
-# stops at 3 m/s^2: too late. The paper's bound a_min <= (v_c,i - v_{i-1})/dt also caps the
-# planned body deceleration at (1 - exp(-dt/tau)) |a_min| (1.2 m/s^2 at the fixed tau 0.45 s
-# of these tests), but with the bound on the body speed (planner.limits.accel_bound = "body")
-# it still collides (nominal seed, tau 0.93 s: -1.22 m instead of -1.94 m).
+# These runs have the product's acceleration bound, on the body speed (planner.limits.
+# accel_bound = "body", drive.config.PRODUCT_ACCEL_BOUND). occluded-overtake, planner alone: no
+# collision, but the plans ride the road edge at their constraint and the car's tracking takes it
+# over: edge gap -0.11 m (-1.2 m with the paper's bound on the command step). sudden-braking, planner alone (traced tick by tick, session 3): the
+# perception's constant-velocity prediction shows the conflict inside the horizon only ~1.2 s
+# after the lead starts braking; from then on the SCP fails on almost every tick (the scene is
+# infeasible for the model: "infeasible: collision unavoidable"), the gate follows the last plan
+# and then stops at 3 m/s^2: too late (nominal seed, tau 0.93 s: -1.22 m with the body bound,
+# -1.94 m with the paper's, which caps the planned body deceleration at (1 - exp(-dt/tau))
+# |a_min|).
 _KNOWN_PLANNER_ALONE: dict[str, str] = {
-    "occluded-overtake": "no collision, but the overtake leaves the road (edge gap -1.2 m)",
+    "occluded-overtake": "no collision, but the overtake leaves the road (edge gap -0.11 m)",
     "sudden-braking": "late conflict in the CV prediction, then failed plans: "
     "the fallback stop at 3 m/s^2 collides",
 }
@@ -177,7 +175,7 @@ def test_bench_config_carries_the_planners_acceleration_bound(bound: str) -> Non
     cfg = bench_config("chan-x", section, sc, WorldParams(), accel_bound=bound)
     assert PlannerConfig.model_validate(cfg.planner).limits.accel_bound == bound
     stem = run_name(sc, "first-order", aeb=False, accel_bound=bound)
-    suffix = "-body-accel" if bound == "body" else ""
+    suffix = "-command-accel" if bound == "command" else ""  # the product's bound: no suffix
     assert stem == f"sudden-braking-first-order-0-aeb-off{suffix}"
 
 
