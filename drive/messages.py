@@ -31,7 +31,7 @@ import itertools
 import json
 import math
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
@@ -99,6 +99,11 @@ class SolverMsg(_Msg):
     cost_terms: dict[str, float | None]
     overruns: int = Field(description="solves that took longer than the plan period")
     failures: int = Field(description="solves that raised or returned not ok")
+    start: Literal["warm", "cold", "braking_retry"] = Field(
+        "cold",
+        description="what the solve started from: the previous plan shifted, the cold guess, "
+        "or the braking guess after the cold guess failed (solve_time_s is then both solves)",
+    )
 
 
 class SafetyCommandsMsg(BaseModel):

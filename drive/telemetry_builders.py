@@ -122,6 +122,13 @@ def solver_msg(plan: Any, *, overruns: int, failures: int, wall_ns: int) -> Solv
         cost_terms={str(k): finite_or_none(float(v)) for k, v in cost_terms.items()},
         overruns=overruns,
         failures=failures,
+        start=(
+            "braking_retry"
+            if getattr(plan, "braking_retry", False)
+            else "warm"
+            if getattr(plan, "warm_started", False)
+            else "cold"
+        ),
     )
 
 

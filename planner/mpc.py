@@ -17,7 +17,7 @@ from planner.joint import JointSolver
 from planner.models import angular_maps
 from planner.plan import Plan
 from planner.problem import AnyObstacle, EgoState, Goal, PlannerConfig, StaticCircles
-from planner.scp import Scene, cold_guess, make_scene, roll
+from planner.scp import Scene, braking_guess, cold_guess, make_scene, roll
 
 FloatArray = NDArray[np.float64]
 
@@ -146,6 +146,49 @@ class MpcPlanner:
             tree_cache=self._trees,
         )
 
+    def _solve(
+        self, scene: Scene, guess: tuple[FloatArray, FloatArray] | None, shift_steps: int | None
+    ) -> Plan:
+        """One solve; a :class:`SolverError` becomes a plan with status ``error``."""
+        t0 = time.perf_counter()  # an error plan's time includes the solve that raised
+        try:
+            return self._solver.solve(scene, guess, shift_steps)
+        except SolverError as e:
+            fallback = guess if guess is not None else cold_guess(scene)
+            return make_plan(
+                scene,
+                roll(scene, *fallback),
+                status="error",
+                it_ang=0,
+                it_vel=0,
+                t_start=t0,
+                solver=self.solver_name,
+                message=str(e),
+            )
+
+    def _retry_braking(self, scene: Scene, failed: Plan) -> Plan:
+        """The failed cold start solved again from :func:`planner.scp.braking_guess`.
+
+        Its plan if that succeeds, else the first failure with both reasons; either way with
+        both solves' time, which is what the tick took.
+        """
+        guess = braking_guess(scene)
+        cold = cold_guess(scene)
+        if all(np.array_equal(a, b) for a, b in zip(guess, cold, strict=True)):
+            return failed  # at a standstill the two are the same guess
+        retry = self._solve(scene, guess, None)
+        took_s = failed.solve_time_s + retry.solve_time_s
+        if retry.ok:
+            return dataclasses.replace(retry, solve_time_s=took_s, braking_retry=True)
+        message = "; ".join(
+            [
+                ": ".join(p for p in (failed.status, failed.message) if p),
+                "from the braking guess: "
+                + ": ".join(p for p in (retry.status, retry.message) if p),
+            ]
+        )
+        return dataclasses.replace(failed, solve_time_s=took_s, message=message)
+
     def plan(
         self,
         ego: EgoState,
@@ -160,7 +203,9 @@ class MpcPlanner:
 
         Warm start: the previous successful plan shifted by ``stamp_s - previous stamp``, used
         when it is finite and not older than its horizon; otherwise the cold guess
-        (``solver.cold_guess``, by default a straight line at the current speed). A failed solve
+        (``solver.cold_guess``, by default a straight line at the current speed); a cold start
+        that fails is solved once more from the braking guess (``solver.cold_retry_braking``,
+        :func:`planner.scp.braking_guess`). A failed solve
         is never a warm start: its iterate is what failed (an infeasible or unconverged guess
         would make every later tick fail from it too).
         The previous command (for the jerk cost) defaults to the previous plan's command now
@@ -190,21 +235,9 @@ class MpcPlanner:
                 k = int(np.clip(round(elapsed / dt) - 1, 0, len(prev.v_cmd_mps) - 1))
                 v_cmd_prev_mps = float(prev.v_cmd_mps[k])
         scene = self.scene(ego, goal, obstacles, v_cmd_prev_mps)
-        try:
-            plan = self._solver.solve(scene, guess, shift_steps)
-        except SolverError as e:
-            t0 = time.perf_counter()
-            fallback = guess if guess is not None else cold_guess(scene)
-            plan = make_plan(
-                scene,
-                roll(scene, *fallback),
-                status="error",
-                it_ang=0,
-                it_vel=0,
-                t_start=t0,
-                solver=self.solver_name,
-                message=str(e),
-            )
+        plan = self._solve(scene, guess, shift_steps)
+        if guess is None and not plan.ok and self.config.solver.cold_retry_braking:
+            plan = self._retry_braking(scene, plan)
         plan = dataclasses.replace(plan, warm_started=guess is not None)
         if plan.ok:
             self._last = plan

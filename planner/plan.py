@@ -43,6 +43,9 @@ class Plan:
         Largest collision slack of the last QP(s) (0 for IPOPT, which has none).
     warm_started
         Whether the solve started from the previous plan (else from ``solver.cold_guess``).
+    braking_retry
+        A cold start solved from the braking guess because the cold guess failed
+        (``solver.cold_retry_braking``); ``solve_time_s`` is then both solves' time.
     """
 
     t_s: FloatArray
@@ -64,6 +67,7 @@ class Plan:
     message: str = ""
     max_slack_m: float = 0.0
     warm_started: bool = False
+    braking_retry: bool = False
 
     @property
     def ok(self) -> bool:

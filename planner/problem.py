@@ -153,6 +153,9 @@ class SolverSettings(_Frozen):
     # brief's); "goal_arc" = the arc from the current pose through the goal, which on a curved
     # road follows the lane (see planner.scp.goal_arc_guess)
     cold_guess: Literal["straight", "goal_arc"] = "straight"
+    # a cold start that fails from that guess is solved once more from the braking guess
+    # (planner.scp.braking_guess): the same tick, so a failing cold tick takes both solves
+    cold_retry_braking: bool = True
     # ε of Algorithm 1: converged when a step changes the true cost J by at most
     # max(cost_tolerance·|J|, cost_tolerance_abs). A smaller absolute floor (1e-4, 1e-6) was
     # measured: on scenes of small cost (J ~ 1e-2) the ADMM-accurate velocity QPs then crawl a

@@ -454,6 +454,38 @@ def cold_guess(scene: Scene) -> tuple[FloatArray, FloatArray]:
     return straight_guess(scene)
 
 
+def braking_guess(scene: Scene) -> tuple[FloatArray, FloatArray]:
+    """The cold guess's heading with the hardest braking its acceleration bound allows.
+
+    Every ``v_c,i`` at the bottom of its bound (:func:`reachable_guess` of zero commands): to a
+    standstill at ``a_min`` where the bound is on the body speed, at ``(1 - exp(-Δt/τ)) a_min``
+    where it is the paper's on the command step. The MPC tries it when a cold start from
+    :func:`cold_guess` fails (``solver.cold_retry_braking``): with a slower car ahead inside
+    the straight guess's reach, the SCP from that guess can end stuck in the car (measured:
+    occluded overtake seed 6, a van 27 m ahead 8.4 m/s slower: 30 iterations, 1.0 m into it),
+    while from the braking guess, which starts collision-free, it finds the plan behind it.
+    """
+    lim, dt = scene.config.limits, scene.dt_s
+    cold_theta_ddot, _ = cold_guess(scene)
+    _, v_cmd = reachable_guess(scene, cold_theta_ddot, np.zeros(scene.n_steps))
+    speed = roll(scene, cold_theta_ddot, v_cmd).v_mps
+    # the cold guess's yaw rate, held inside |θ̇| <= min(θ̇_max, κ_max v) as the car slows
+    # (kept as it was, a car braking to a stop would still be turning: spinning on the spot);
+    # the cap lowered ahead of time where the speed drops faster than θ̈_max can follow
+    cap = np.minimum(lim.yaw_rate_max_radps, lim.curvature_max_1pm * speed[1:])
+    for i in range(scene.n_steps - 2, -1, -1):
+        cap[i] = min(cap[i], cap[i + 1] + lim.yaw_accel_max_radps2 * dt)
+    theta_ddot = np.empty(scene.n_steps)
+    rate = cold = float(scene.state[3])
+    for i in range(scene.n_steps):
+        cold += cold_theta_ddot[i] * dt
+        target = min(max(cold, -cap[i]), cap[i])
+        step = (target - rate) / dt
+        theta_ddot[i] = min(max(step, -lim.yaw_accel_max_radps2), lim.yaw_accel_max_radps2)
+        rate += theta_ddot[i] * dt
+    return theta_ddot, v_cmd
+
+
 def roll(scene: Scene, theta_ddot: FloatArray, v_cmd: FloatArray) -> Trajectory:
     """Rollout of the full model from the scene's state."""
     return rollout(scene.state, theta_ddot, v_cmd, scene.actuator, scene.dt_s)

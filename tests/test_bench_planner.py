@@ -38,3 +38,17 @@ def test_bad_tick_count_is_a_usage_error(
 ) -> None:
     assert cli.main(["bench", "planner", "--ticks", "1", "--out", str(tmp_path)]) == 2
     assert "--ticks" in capsys.readouterr().err
+
+
+def test_every_solver_gets_one_cold_guess() -> None:
+    # the MPC's second cold start from the braking guess would give AM and the joint SCP two
+    # attempts where IPOPT has one
+    from drive.bench.planner_suite import scenarios
+    from planner import PlannerConfig
+
+    base = PlannerConfig()
+    assert base.solver.cold_retry_braking  # the product's MPC retries
+    for scene in scenarios():
+        config = scene.config(base)
+        assert not config.solver.cold_retry_braking
+        assert config.solver.cold_guess == scene.cold_guess

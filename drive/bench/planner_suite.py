@@ -72,8 +72,15 @@ class Scenario:
     cold_guess: Literal["straight", "goal_arc"] = "straight"
 
     def config(self, base: PlannerConfig) -> PlannerConfig:
-        """``base`` with this scene's cold guess."""
-        solver = base.solver.model_copy(update={"cold_guess": self.cold_guess})
+        """``base`` with this scene's cold guess and no second cold start.
+
+        The MPC's retry of a failed cold start from the braking guess
+        (``solver.cold_retry_braking``) is off: every solver, IPOPT too, gets the one guess,
+        so the benchmark compares solvers, not numbers of attempts.
+        """
+        solver = base.solver.model_copy(
+            update={"cold_guess": self.cold_guess, "cold_retry_braking": False}
+        )
         return base.model_copy(update={"solver": solver})
 
     def goal(self, ego: EgoState, horizon_s: float) -> Goal:

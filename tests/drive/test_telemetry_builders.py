@@ -60,6 +60,14 @@ def test_plan_and_solver_messages() -> None:
     sm = solver_msg(plan, overruns=1, failures=0, wall_ns=5)
     assert sm.iterations_angular == 3 and sm.max_violation_m is None
     assert sm.cost_terms == {"jerk": 1.5, "goal": None}
+    assert sm.start == "cold"  # a plan that does not say otherwise
+    for flags, start in (
+        ({"warm_started": True}, "warm"),
+        ({"braking_retry": True}, "braking_retry"),
+        ({"warm_started": False, "braking_retry": False}, "cold"),
+    ):
+        msg = solver_msg(SimpleNamespace(**vars(plan), **flags), overruns=0, failures=0, wall_ns=5)
+        assert msg.start == start
 
 
 def test_obstacle_resampled_on_the_plan_grid_with_its_age() -> None:
