@@ -102,7 +102,8 @@ class SolverMsg(_Msg):
     start: Literal["warm", "cold", "braking_retry"] = Field(
         "cold",
         description="what the solve started from: the previous plan shifted, the cold guess, "
-        "or the braking guess after the cold guess failed (solve_time_s is then both solves)",
+        "or the braking guess after the cold guess failed (solve_time_s is then both solves; "
+        "if not ok, both failed)",
     )
 
 

@@ -91,6 +91,14 @@ def realign_heading(
     return out
 
 
+def _reason(plan: Plan) -> str:
+    """A failed plan's status and message, or its iterations and violation if it has none."""
+    detail = plan.message or (
+        f"{plan.iterations} iterations, largest violation {plan.max_violation_m:.3f} m"
+    )
+    return f"{plan.status}: {detail}"
+
+
 class MpcPlanner:
     """The planner the daemon calls every tick.
 
@@ -169,25 +177,20 @@ class MpcPlanner:
     def _retry_braking(self, scene: Scene, failed: Plan) -> Plan:
         """The failed cold start solved again from :func:`planner.scp.braking_guess`.
 
-        Its plan if that succeeds, else the first failure with both reasons; either way with
-        both solves' time, which is what the tick took.
+        Its plan if that succeeds, else the first failure with both reasons; either way marked
+        ``braking_retry`` and with the time of both solves and the guess, which is what the
+        tick took. Not retried where both guesses command the same speeds (at a standstill).
         """
+        t0 = time.perf_counter()
         guess = braking_guess(scene)
-        cold = cold_guess(scene)
-        if all(np.array_equal(a, b) for a, b in zip(guess, cold, strict=True)):
-            return failed  # at a standstill the two are the same guess
+        if np.array_equal(guess[1], cold_guess(scene)[1]):
+            return failed
         retry = self._solve(scene, guess, None)
-        took_s = failed.solve_time_s + retry.solve_time_s
+        took_s = failed.solve_time_s + (time.perf_counter() - t0)
         if retry.ok:
             return dataclasses.replace(retry, solve_time_s=took_s, braking_retry=True)
-        message = "; ".join(
-            [
-                ": ".join(p for p in (failed.status, failed.message) if p),
-                "from the braking guess: "
-                + ": ".join(p for p in (retry.status, retry.message) if p),
-            ]
-        )
-        return dataclasses.replace(failed, solve_time_s=took_s, message=message)
+        message = f"{_reason(failed)}; from the braking guess: {_reason(retry)}"
+        return dataclasses.replace(failed, solve_time_s=took_s, message=message, braking_retry=True)
 
     def plan(
         self,

@@ -44,8 +44,9 @@ class Plan:
     warm_started
         Whether the solve started from the previous plan (else from ``solver.cold_guess``).
     braking_retry
-        A cold start solved from the braking guess because the cold guess failed
-        (``solver.cold_retry_braking``); ``solve_time_s`` is then both solves' time.
+        A cold start solved again from the braking guess because the cold guess failed
+        (``solver.cold_retry_braking``): this is that solve's plan if ``ok``, else both
+        failed (``message`` gives both reasons). ``solve_time_s`` is then both solves' time.
     """
 
     t_s: FloatArray

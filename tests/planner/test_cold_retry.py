@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 from planner_cases import saved_request
 
-from planner import EgoState, Goal, MpcPlanner, PlannerConfig
+from planner import EgoState, Goal, MpcPlanner, Plan, PlannerConfig
 from planner.am import AmSolver
 from planner.problem import Obstacle
 from planner.scp import braking_guess, cold_guess, make_scene, roll
@@ -89,23 +89,32 @@ def test_both_failures_are_reported_with_both_solves_time() -> None:
     assert not first.ok and not retry.ok
     plan = mpc.plan(ego, goal, obstacles, stamp_s=0.0)
     assert not plan.ok
-    assert not plan.braking_retry
+    assert plan.braking_retry  # tried, and failed too
     assert plan.status == first.status
-    failed = ("max_iterations", "infeasible", "error")
-    assert plan.message.startswith(failed)
-    assert plan.message.split("; from the braking guess: ")[1].startswith(failed)
+    # each reason with its detail: the message, else the iterations and the violation
+    reasons = plan.message.split("; from the braking guess: ")
+    assert len(reasons) == 2
+    for reason in reasons:
+        status, detail = reason.split(": ", 1)
+        assert status in ("max_iterations", "infeasible", "error")
+        assert detail
+    assert reasons[0] == f"{first.status}: {first.message or _detail(first)}"
     # the tick's time is both solves' (each the same deterministic solve as above)
     assert plan.solve_time_s > 0.5 * (first.solve_time_s + retry.solve_time_s)
     assert mpc.last_plan is None  # nothing to warm-start from
 
 
-def test_no_retry_of_the_same_guess_at_a_standstill() -> None:
+def _detail(plan: Plan) -> str:
+    return f"{plan.iterations} iterations, largest violation {plan.max_violation_m:.3f} m"
+
+
+@pytest.mark.parametrize("yaw_rate", [0.0, 0.002])  # a stationary car's gyro reads noise
+def test_no_retry_of_the_same_speeds_at_a_standstill(yaw_rate: float) -> None:
     config, _, goal, obstacles = _saved()
     mpc = MpcPlanner(config)
-    ego = EgoState(x_m=0.0, y_m=0.0, theta_rad=0.0, v_mps=0.0)
+    ego = EgoState(x_m=0.0, y_m=0.0, theta_rad=0.0, theta_dot_radps=yaw_rate, v_mps=0.0)
     scene = mpc.scene(ego, goal, obstacles)
-    for a, b in zip(braking_guess(scene), cold_guess(scene), strict=True):
-        assert np.array_equal(a, b)
+    assert np.array_equal(braking_guess(scene)[1], cold_guess(scene)[1])
     failed = dataclasses.replace(
         AmSolver(config).solve(scene, cold_guess(scene)), status="max_iterations"
     )

@@ -42,17 +42,17 @@ SHORT_S = {"occluded-overtake": 6.0, "lane-change": 5.0, "sudden-braking": 6.5, 
 # Known failures of the stack these runs found (measured, not tuned away; see the report).
 # strict: a fix makes these XPASS and fail, so the marks go with the defects.
 # These runs have the product's acceleration bound, on the body speed (planner.limits.
-# accel_bound = "body", drive.config.PRODUCT_ACCEL_BOUND). occluded-overtake, planner alone: no
-# collision, but the plans ride the road edge at their constraint and the car's tracking takes it
-# over: edge gap -0.05 m (the first cold start solved from the braking guess; -0.11 m without
-# that retry, -1.2 m with the paper's bound on the command step). It is that close: one
-# version of the braking guess passed. sudden-braking, planner alone (traced tick by tick, session 3): the
-# perception's constant-velocity prediction shows the conflict inside the horizon only ~1.2 s
-# after the lead starts braking; from then on the SCP fails on almost every tick (the scene is
-# infeasible for the model: "infeasible: collision unavoidable"), the gate follows the last plan
-# and then stops at 3 m/s^2: too late (nominal seed, tau 0.93 s: -1.22 m with the body bound,
-# -1.94 m with the paper's, which caps the planned body deceleration at (1 - exp(-dt/tau))
-# |a_min|).
+# accel_bound = "body", drive.config.PRODUCT_ACCEL_BOUND).
+# occluded-overtake, planner alone: no collision, but the plans ride the road edge at their
+# constraint and the car's tracking takes it over: edge gap -0.05 m (the first cold start solved
+# from the braking guess; -0.11 m without that retry, -1.2 m with the paper's bound on the
+# command step). It is that close: one version of the braking guess passed.
+# sudden-braking, planner alone (traced tick by tick, session 3): the perception's
+# constant-velocity prediction shows the conflict inside the horizon only ~1.2 s after the lead
+# starts braking; from then on the SCP fails on almost every tick (the scene is infeasible for
+# the model: "infeasible: collision unavoidable"), the gate follows the last plan and then stops
+# at 3 m/s^2: too late (nominal seed, tau 0.93 s: -1.22 m with the body bound, -1.94 m with the
+# paper's, which caps the planned body deceleration at (1 - exp(-dt/tau)) |a_min|).
 _KNOWN_PLANNER_ALONE: dict[str, str] = {
     "occluded-overtake": "no collision, but the overtake leaves the road (edge gap -0.05 m)",
     "sudden-braking": "late conflict in the CV prediction, then failed plans: "
