@@ -154,6 +154,19 @@ class MpcPlanner:
             tree_cache=self._trees,
         )
 
+    def _still_describes(self, prev: Plan, elapsed_s: float, ego: EgoState) -> bool:
+        """Whether the car is where ``prev`` has it ``elapsed_s`` in: speed and position within
+        ``solver.warm_start_max_speed_error_mps`` and ``..._position_error_m``."""
+        settings = self.config.solver
+        t = prev.t_s
+        speed = float(np.interp(elapsed_s, t, prev.v_mps))
+        dx = float(np.interp(elapsed_s, t, prev.x_m)) - ego.x_m
+        dy = float(np.interp(elapsed_s, t, prev.y_m)) - ego.y_m
+        return (
+            abs(speed - ego.v_mps) <= settings.warm_start_max_speed_error_mps
+            and math.hypot(dx, dy) <= settings.warm_start_max_position_error_m
+        )
+
     def _solve(
         self, scene: Scene, guess: tuple[FloatArray, FloatArray] | None, shift_steps: int | None
     ) -> Plan:
@@ -227,6 +240,7 @@ class MpcPlanner:
             and 0.0 <= elapsed < horizon_s
             and bool(np.all(np.isfinite(prev.v_cmd_mps)))
             and bool(np.all(np.isfinite(prev.theta_ddot_radps2)))
+            and self._still_describes(prev, elapsed, ego)
         )
         shift_steps = None
         if usable and prev is not None:

@@ -179,3 +179,49 @@ def test_a_turning_braking_guess_keeps_the_yaw_rate_and_curvature_bounds(
     late = slice(5, None)
     assert np.all(np.abs(rate[late]) <= lim.curvature_max_1pm * traj.v_mps[1:][late] + 1e-6)
     assert abs(rate[-1]) < 0.05
+
+
+def _state_at(plan: Plan, t_s: float) -> EgoState:
+    def at(a: np.ndarray) -> float:
+        return float(np.interp(t_s, plan.t_s, a))
+
+    return EgoState(
+        x_m=at(plan.x_m),
+        y_m=at(plan.y_m),
+        theta_rad=at(plan.theta_rad),
+        theta_dot_radps=at(plan.theta_dot_radps),
+        v_mps=at(plan.v_mps),
+    )
+
+
+def test_a_plan_the_car_did_not_follow_is_no_warm_start() -> None:
+    # Measured in the bench with the solves' own latency: the braking plan of the first tick
+    # reached the car 1.3 s later, before amdrive engaged. The car kept 15 m/s, and each warm
+    # start from that plan failed (1.1 m into the van) for 4 s until the idle car hit it.
+    config, ego, goal, obstacles = _saved()
+    mpc = MpcPlanner(config)
+    first = mpc.plan(ego, goal, obstacles, stamp_s=0.0)
+    assert first.ok and first.braking_retry
+    # the car where the plan has it 0.1 s later: warm
+    followed = mpc.plan(_state_at(first, 0.1), goal, obstacles, stamp_s=0.1)
+    assert followed.warm_started
+    # the car 1.4 s on at its own speed, not braking: the plan says 7 m/s slower, so cold
+    mpc = MpcPlanner(config)
+    mpc.plan(ego, goal, obstacles, stamp_s=0.0)
+    moved = ego.model_copy(update={"x_m": ego.x_m + 1.4 * ego.v_mps})
+    stale = mpc.plan(moved, goal, obstacles, stamp_s=1.4)
+    assert not stale.warm_started
+    # and off the plan's path at its speed: cold as well
+    mpc = MpcPlanner(config)
+    mpc.plan(ego, goal, obstacles, stamp_s=0.0)
+    there = _state_at(mpc.last_plan, 0.5)  # type: ignore[arg-type]
+    aside = there.model_copy(update={"y_m": there.y_m + 2.5})
+    assert not mpc.plan(aside, goal, obstacles, stamp_s=0.5).warm_started
+
+
+@pytest.mark.parametrize(
+    "field", ["warm_start_max_speed_error_mps", "warm_start_max_position_error_m"]
+)
+def test_the_warm_start_tolerances_must_be_positive(field: str) -> None:
+    with pytest.raises(ValueError, match=field):
+        PlannerConfig.model_validate({"solver": {field: 0.0}})
