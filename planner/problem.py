@@ -157,9 +157,10 @@ class SolverSettings(_Frozen):
     # (planner.scp.braking_guess): the same tick, so a failing cold tick takes both solves
     cold_retry_braking: bool = True
     # MPC warm start only while the previous plan still describes the car: its speed and
-    # position at the elapsed time within these of the measured state (else a cold start)
-    warm_start_max_speed_error_mps: float = Field(2.0, gt=0.0, allow_inf_nan=False)
-    warm_start_max_position_error_m: float = Field(2.0, gt=0.0, allow_inf_nan=False)
+    # position at the elapsed time within these of the measured state (else a cold start;
+    # inf: no check). NaN is refused by gt.
+    warm_start_max_speed_error_mps: float = Field(2.0, gt=0.0)
+    warm_start_max_position_error_m: float = Field(2.0, gt=0.0)
     # ε of Algorithm 1: converged when a step changes the true cost J by at most
     # max(cost_tolerance·|J|, cost_tolerance_abs). A smaller absolute floor (1e-4, 1e-6) was
     # measured: on scenes of small cost (J ~ 1e-2) the ADMM-accurate velocity QPs then crawl a

@@ -51,4 +51,7 @@ def test_every_solver_gets_one_cold_guess() -> None:
     for scene in scenarios():
         config = scene.config(base)
         assert not config.solver.cold_retry_braking
+        # and warm mode is warm on every tick, as for IPOPT
+        assert config.solver.warm_start_max_speed_error_mps == math.inf
+        assert config.solver.warm_start_max_position_error_m == math.inf
         assert config.solver.cold_guess == scene.cold_guess

@@ -72,14 +72,22 @@ class Scenario:
     cold_guess: Literal["straight", "goal_arc"] = "straight"
 
     def config(self, base: PlannerConfig) -> PlannerConfig:
-        """``base`` with this scene's cold guess and no second cold start.
+        """``base`` with this scene's cold guess, no second cold start, always warm.
 
         The MPC's retry of a failed cold start from the braking guess
         (``solver.cold_retry_braking``) is off: every solver, IPOPT too, gets the one guess,
-        so the benchmark compares solvers, not numbers of attempts.
+        so the benchmark compares solvers, not numbers of attempts. The MPC's check that the
+        car is still on the previous plan (``solver.warm_start_max_*``) is off as well: warm
+        mode warm-starts every tick from the previous plan, as :func:`run_ipopt` does (the
+        suite's closed loop leaves its plans in the controlled stop).
         """
         solver = base.solver.model_copy(
-            update={"cold_guess": self.cold_guess, "cold_retry_braking": False}
+            update={
+                "cold_guess": self.cold_guess,
+                "cold_retry_braking": False,
+                "warm_start_max_speed_error_mps": math.inf,
+                "warm_start_max_position_error_m": math.inf,
+            }
         )
         return base.model_copy(update={"solver": solver})
 

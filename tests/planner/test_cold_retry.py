@@ -202,9 +202,11 @@ def test_a_plan_the_car_did_not_follow_is_no_warm_start() -> None:
     mpc = MpcPlanner(config)
     first = mpc.plan(ego, goal, obstacles, stamp_s=0.0)
     assert first.ok and first.braking_retry
-    # the car where the plan has it 0.1 s later: warm
-    followed = mpc.plan(_state_at(first, 0.1), goal, obstacles, stamp_s=0.1)
-    assert followed.warm_started
+    # the car near where the plan has it 0.1 s later (1.5 m/s and 1.5 m off, inside the
+    # tolerances): warm
+    there = _state_at(first, 0.1)
+    near = there.model_copy(update={"v_mps": there.v_mps + 1.5, "y_m": there.y_m + 1.5})
+    assert mpc.plan(near, goal, obstacles, stamp_s=0.1).warm_started
     # the car 1.4 s on at its own speed, not braking: the plan says 7 m/s slower, so cold
     mpc = MpcPlanner(config)
     mpc.plan(ego, goal, obstacles, stamp_s=0.0)
@@ -217,11 +219,21 @@ def test_a_plan_the_car_did_not_follow_is_no_warm_start() -> None:
     there = _state_at(mpc.last_plan, 0.5)  # type: ignore[arg-type]
     aside = there.model_copy(update={"y_m": there.y_m + 2.5})
     assert not mpc.plan(aside, goal, obstacles, stamp_s=0.5).warm_started
+    # the configured tolerance is the one used: 3 m lets that car warm-start
+    solver = config.solver.model_copy(update={"warm_start_max_position_error_m": 3.0})
+    mpc = MpcPlanner(config.model_copy(update={"solver": solver}))
+    mpc.plan(ego, goal, obstacles, stamp_s=0.0)
+    assert mpc.plan(aside, goal, obstacles, stamp_s=0.5).warm_started
 
 
 @pytest.mark.parametrize(
     "field", ["warm_start_max_speed_error_mps", "warm_start_max_position_error_m"]
 )
 def test_the_warm_start_tolerances_must_be_positive(field: str) -> None:
-    with pytest.raises(ValueError, match=field):
-        PlannerConfig.model_validate({"solver": {field: 0.0}})
+    for bad in (0.0, math.nan):
+        with pytest.raises(ValueError, match=field):
+            PlannerConfig.model_validate({"solver": {field: bad}})
+    # inf switches the check off
+    assert getattr(PlannerConfig.model_validate({"solver": {field: math.inf}}).solver, field) == (
+        math.inf
+    )
