@@ -218,7 +218,8 @@ class MpcPlanner:
         """Plan from ``ego`` at time ``stamp_s`` (any monotonic clock, seconds).
 
         Warm start: the previous successful plan shifted by ``stamp_s - previous stamp``, used
-        when it is finite and not older than its horizon; otherwise the cold guess
+        when it is finite, not older than its horizon and still describes the car (its speed
+        and position then within ``solver.warm_start_max_*`` of ``ego``); otherwise the cold guess
         (``solver.cold_guess``, by default a straight line at the current speed); a cold start
         that fails is solved once more from the braking guess (``solver.cold_retry_braking``,
         :func:`planner.scp.braking_guess`). A failed solve
