@@ -35,6 +35,7 @@ from planner.problem import (
     AnyObstacle,
     EgoState,
     Goal,
+    Limits,
     PlannerConfig,
     SolverSettings,
     StaticCircles,
@@ -410,13 +411,20 @@ def goal_arc_guess(scene: Scene) -> tuple[FloatArray, FloatArray]:
     kappa = min(max(kappa, -lim.curvature_max_1pm), lim.curvature_max_1pm)
     v = min(max(v0, 0.0), lim.speed_max_mps)
     omega = min(max(kappa * v, -lim.yaw_rate_max_radps), lim.yaw_rate_max_radps)
-    theta_ddot = np.zeros(n)
+    return yaw_accel_towards(float(rate0), np.full(n, omega), lim, dt), np.full(n, v)
+
+
+def yaw_accel_towards(rate0: float, targets: FloatArray, lim: Limits, dt: float) -> FloatArray:
+    """``θ̈`` taking the yaw rate from ``rate0`` to ``targets[i]`` after each step ``i``, at
+    most ``yaw_accel_max`` per step (where it cannot get there in one step, as close as it can).
+    """
+    theta_ddot = np.empty(targets.size)
     rate = rate0
-    for i in range(n):
-        step = min(max((omega - rate) / dt, -lim.yaw_accel_max_radps2), lim.yaw_accel_max_radps2)
-        theta_ddot[i] = step
-        rate += step * dt
-    return theta_ddot, np.full(n, v)
+    for i, target in enumerate(targets):
+        step = (float(target) - rate) / dt
+        theta_ddot[i] = min(max(step, -lim.yaw_accel_max_radps2), lim.yaw_accel_max_radps2)
+        rate += theta_ddot[i] * dt
+    return theta_ddot
 
 
 def reachable_guess(
@@ -475,15 +483,14 @@ def braking_guess(scene: Scene) -> tuple[FloatArray, FloatArray]:
     cap = np.minimum(lim.yaw_rate_max_radps, lim.curvature_max_1pm * speed[1:])
     for i in range(scene.n_steps - 2, -1, -1):
         cap[i] = min(cap[i], cap[i + 1] + lim.yaw_accel_max_radps2 * dt)
-    theta_ddot = np.empty(scene.n_steps)
-    rate = cold = float(scene.state[3])
+    rate0 = float(scene.state[3])
+    cold_rate = np.empty(scene.n_steps)
+    rate = rate0
     for i in range(scene.n_steps):
-        cold += cold_theta_ddot[i] * dt
-        target = min(max(cold, -cap[i]), cap[i])
-        step = (target - rate) / dt
-        theta_ddot[i] = min(max(step, -lim.yaw_accel_max_radps2), lim.yaw_accel_max_radps2)
-        rate += theta_ddot[i] * dt
-    return theta_ddot, v_cmd
+        rate += cold_theta_ddot[i] * dt
+        cold_rate[i] = rate
+    targets = np.clip(cold_rate, -cap, cap)
+    return yaw_accel_towards(rate0, targets, lim, dt), v_cmd
 
 
 def roll(scene: Scene, theta_ddot: FloatArray, v_cmd: FloatArray) -> Trajectory:
