@@ -14,9 +14,10 @@ The result is validated once; any bad value raises :class:`~drive.errors.ConfigE
 message names the field path and its source, e.g. ``control.command_rate_hz: must be > 0``.
 
 The ``planner`` section is passed through as a table: the planner validates it
-(``planner.PlannerConfig``), so this module never duplicates the planner's rules. One product
-default differs from the planner's (the paper's): ``planner.limits.accel_bound`` is ``"body"``
-unless set (:data:`PRODUCT_ACCEL_BOUND`).
+(``planner.PlannerConfig``), so this module never duplicates the planner's rules. Two product
+defaults differ from the planner's: ``planner.limits.accel_bound`` is ``"body"`` unless set
+(:data:`PRODUCT_ACCEL_BOUND`; the paper's is ``"command"``), and ``planner.solver.deadline_s``
+is 0.06 s (:data:`PRODUCT_DEADLINE_S`; the library has no deadline).
 """
 
 from __future__ import annotations
@@ -331,6 +332,9 @@ class LoggingConfig(_Section):
 
 #: ``planner.limits.accel_bound`` when the config does not set it (the paper's is ``"command"``)
 PRODUCT_ACCEL_BOUND = "body"
+#: ``planner.solver.deadline_s`` when the config does not set it: a plan 60 ms after its
+#: request at the 10 Hz plan rate, leaving the rest of the period to the transport
+PRODUCT_DEADLINE_S = 0.06
 
 
 class DriveConfig(_Section):
@@ -363,6 +367,11 @@ class DriveConfig(_Section):
         limits = section.get("limits", {})
         if isinstance(limits, Mapping) and "accel_bound" not in limits:
             section = {**section, "limits": {**limits, "accel_bound": PRODUCT_ACCEL_BOUND}}
+        # On the car a tick never holds the plan for longer than the deadline; the planner
+        # library has none, so that its answers do not depend on the machine.
+        solver = section.get("solver", {})
+        if isinstance(solver, Mapping) and "deadline_s" not in solver:
+            section = {**section, "solver": {**solver, "deadline_s": PRODUCT_DEADLINE_S}}
         return section  # anything else is planner.PlannerConfig's to reject
 
     @model_validator(mode="after")

@@ -220,6 +220,11 @@ class Obstacle(BaseModel):
         Field(min_length=1, max_length=16),
     ] = [0.0]  # pydantic copies mutable defaults
     trajectory: Annotated[list[PredictedPoint], Field(min_length=1, max_length=200)]
+    #: set for a road edge: on which side of the row (along its heading) the road is. The
+    #: planner then keeps the ego on that side of the edge the row stands for (the circles
+    #: moved by their radius to the road), as a half-plane rather than circles; the AEB
+    #: checks the circles as they are.
+    road_side: Literal["left", "right"] | None = None
 
     @model_validator(mode="after")
     def _increasing(self) -> Obstacle:

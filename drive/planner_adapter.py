@@ -20,6 +20,8 @@ import logging
 from collections.abc import Mapping
 from typing import Any, Literal
 
+import numpy as np
+
 import planner
 from drive.config import validate_section
 from drive.realtime import leave_realtime
@@ -45,8 +47,27 @@ class MpcAdapter:
         """
         ego = planner.EgoState(**request.ego)
         goal = planner.Goal(**request.goal)
-        obstacles = [planner.Obstacle(**o) for o in request.obstacles]
+        obstacles = [planner_obstacle(o) for o in request.obstacles]
         return self.mpc.plan(ego, goal, obstacles, stamp_s=request.stamp_ns / 1e9)
+
+
+def planner_obstacle(arrays: Mapping[str, Any]) -> planner.Obstacle | planner.RoadEdge:
+    """A request's obstacle: a ``planner.Obstacle``, or for a road edge's row of circles (with
+    ``road_side``) the ``planner.RoadEdge`` the row stands for, at its first sample."""
+    side = arrays.get("road_side")
+    if side is None:
+        return planner.Obstacle(**arrays)
+    x, y, theta = (np.asarray(arrays[k], dtype=float) for k in ("x_m", "y_m", "theta_rad"))
+    if not (x.size and np.all(np.isfinite(x[:1])) and np.all(np.isfinite(y[:1]))):
+        raise ValueError("road edge: x_m, y_m must be finite")
+    return planner.road_edge_from_circle_row(
+        float(x[0]),
+        float(y[0]),
+        float(theta[0]),
+        arrays["circle_offsets_m"],
+        radius_m=float(arrays["radius_m"]),
+        road_side=side,
+    )
 
 
 def planner_config(section: Mapping[str, Any], *, source: str = "config") -> planner.PlannerConfig:

@@ -5,7 +5,7 @@ Pure functions, so the control loop only calls them and hands the result to the 
 :func:`solver_msg`; and :func:`obstacle_arrays`, which resamples an :class:`ObstaclesMsg`
 obstacle onto the plan's time grid in the shape of ``planner.Obstacle`` (``x_m``, ``y_m``,
 ``theta_rad`` sampled at ``t = 0..N`` steps, ``circle_offsets_m``, ``radius_m``), compensating
-the message's age.
+the message's age (and ``road_side`` for a road edge's row of circles).
 """
 
 from __future__ import annotations
@@ -147,10 +147,13 @@ def obstacle_arrays(
     y = np.asarray([p.y_m for p in obstacle.trajectory], dtype=float)
     theta = np.unwrap(np.asarray([p.theta_rad for p in obstacle.trajectory], dtype=float))
     query = np.asarray(t_grid_s, dtype=float) + age_s
-    return {
+    arrays: dict[str, Any] = {
         "x_m": np.interp(query, t, x),
         "y_m": np.interp(query, t, y),
         "theta_rad": np.interp(query, t, theta),
         "circle_offsets_m": tuple(obstacle.circle_offsets_m),
         "radius_m": obstacle.radius_m,
     }
+    if obstacle.road_side is not None:
+        arrays["road_side"] = obstacle.road_side
+    return arrays

@@ -29,11 +29,12 @@ from planner.problem import (
     Limits,
     Obstacle,
     PlannerConfig,
+    RoadEdge,
     SolverSettings,
     StaticCircles,
     Weights,
     constant_velocity_obstacle,
-    road_edge_obstacles,
+    road_edge_from_circle_row,
 )
 
 __all__ = [
@@ -52,6 +53,7 @@ __all__ = [
     "PlannerConfig",
     "PlannerError",
     "PlannerInputError",
+    "RoadEdge",
     "SolverError",
     "SolverSettings",
     "StaticCircles",
@@ -59,5 +61,5 @@ __all__ = [
     "Weights",
     "actuator_class",
     "constant_velocity_obstacle",
-    "road_edge_obstacles",
+    "road_edge_from_circle_row",
 ]

@@ -1,354 +1,507 @@
 """Alternating minimization (Algorithm 1 of Babu et al.): an angular and a velocity layer.
 
-Each pass of the loop solves two QPs on the guess trajectory and rolls the full model out:
+Each pass of the loop solves two condensed QPs on the guess trajectory and rolls the full model
+out:
 
-1. **Angular layer** over ``θ̈`` (``v`` fixed at the guess): heading exact, positions
-   linearized in ``θ``; bounds on ``θ̈`` and on ``θ̇`` (``|θ̇| ≤ min(θ̇_max, κ_max v)`` with the
-   current ``v``), a trust region ``|θ - θ̄| ≤ rho_theta`` and slacked collision rows.
-2. **Velocity layer** over ``v_c`` (``θ`` fixed): body velocity and positions exactly affine in
-   ``v_c`` (the actuator recursion, i.e. the closed form of eqn. 5), no trust region; bounds on
-   ``v_c``, on the acceleration ``(v_c,i - v_{i-1})/Δt``, curvature on body ``v``
-   (``v ≥ |θ̇|/κ_max``), slacked collision rows.
+1. **Angular layer** over ``θ̈`` (``v`` fixed at the guess): heading and yaw rate exact affine
+   maps of ``θ̈`` (:func:`planner.models.angular_maps`), positions linearized in ``θ``; bounds on
+   ``θ̈`` and on ``θ̇`` (``|θ̇| ≤ min(θ̇_max, κ_max v)`` with the current ``v``), a trust region
+   ``|θ - θ̄| ≤ rho_theta`` and slacked collision and road-edge rows.
+2. **Velocity layer** over ``v_c`` (``θ`` fixed): body velocity (eqn. 5,
+   :meth:`~planner.models.ActuatorModel.velocity_map`) and positions exactly affine in ``v_c``,
+   no trust region; bounds on ``v_c``, on the acceleration (``Limits.accel_bound``), curvature
+   on body ``v`` (``v ≥ |θ̇|/κ_max``), slacked collision and road-edge rows.
 
-The collision slacks ``s_i ≥ 0`` (one per step, in metres) are penalized by ``w_s Σ s_i²``;
-while any true collision constraint is violated the slack weight ``w_s`` grows by ``δ``
-(``solver.slack_growth``). (A quadratic rather than an L1 penalty: with a large linear slack
-cost OSQP's cost scaling drowns the real objective and ADMM needs thousands of iterations; the
-growing weight still drives the true violation below ``solver.violation_tolerance_m``.)
-An angular step is kept only if the true merit (cost plus slack penalty) does not grow
-(:func:`~planner.scp.take_step`, shared with the joint SCP), else the trust region halves; the
-velocity step is exact and always taken. The loop stops when the angular step and the whole
-iteration change the true cost by at most ``ε = max(solver.cost_tolerance·|J|,
-solver.cost_tolerance_abs)`` with no violation, or at ``solver.max_iterations``.
+The variables of a layer are its ``N`` inputs and one collision slack ``s ≥ 0`` (metres) that
+relaxes every collision and road-edge row, penalized by ``w_s (s + s²)`` (an elastic
+L-infinity relaxation, an exact penalty: above the rows' multipliers the QP keeps ``s = 0``
+wherever its linearized rows can be met); while any true constraint is violated the slack
+weight ``w_s`` grows by ``δ`` (``solver.slack_growth``). Each QP is dense and small (``N + 1``
+variables) and solved exactly (``solver.qp_solver``, DAQP by default, warm-started from the
+layer's previous active set).
 
-Both layers keep the states as QP variables tied by the (linearized) dynamics as equality
-rows: the KKT system is banded, so OSQP's factorization stays cheap, and the sparsity pattern
-is the same every iteration whichever obstacle fills a collision slot. Each layer is one
-:class:`~planner.scp.FixedQP`: set up at the first solve, then updated in place every iteration
-and every tick, warm-started.
+An angular step is kept when the true merit (cost plus slack penalty) falls by at least
+``solver.trust_region_accept_ratio`` of what the QP predicted, else the trust region halves;
+it grows back after a step whose ratio reaches ``solver.trust_region_expand_ratio``. The
+velocity step is exact for a fixed ``τ``; for ``tau-v`` (whose ``m_i`` is frozen at the
+guess's speeds) it is checked on the merit too and halved until it passes. A layer is
+stationary when its step changed the true cost by at most ``ε = max(solver.cost_tolerance·|J|,
+solver.cost_tolerance_abs)``, or its QP predicts no more than that. The loop stops when both
+layers are stationary with no violation, at ``solver.max_iterations`` or at the deadline
+(``solver.deadline_s``), where the best iterate that keeps every true constraint is returned
+(status ``deadline``).
 """
 
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
 
+from planner import kernels
 from planner.errors import SolverError
-from planner.models import Trajectory
+from planner.models import FirstOrderActuator, LinearActuator, Trajectory
 from planner.plan import Plan
 from planner.problem import PlannerConfig
-from planner.qp import FixedQP, QpPattern, QpResult, osqp_settings
+from planner.qp import DenseQP, QpResult, solve_qp
 from planner.scp import (
+    Rows,
     Scene,
     SlackSchedule,
     bound_violation,
     cold_guess,
+    collision_rows,
     cost_terms,
-    cost_tolerance,
+    heading_directions,
+    jerk_matrix,
+    lever_bound,
     max_violation_m,
+    motion_bound,
     reachable_guess,
     roll,
-    select_slots,
-    slot_coefficients,
+    slack_penalty,
+    speed_envelope,
     take_step,
     yaw_rate_limit,
 )
 
 FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.intp]
 
-#: initial quadratic weight of the slacks in the P pattern (overwritten every solve)
-SLACK_QUADRATIC = 1.0
-#: regularization of variables without a cost of their own (positions, body velocity)
-STATE_REGULARIZATION = 1e-8
-
-
-def add_recursion(
-    pattern: QpPattern, *, row0: int, cur: int, prev: int, n: int, prev_value: float = -1.0
-) -> tuple[slice, slice]:
-    """Entries ``+1·z[cur+i]`` and ``prev_value·z[prev+i-1]`` (``i >= 1``) of rows ``row0+i``."""
-    i = np.arange(n)
-    j = np.arange(1, n)
-    return pattern.add(row0 + i, cur + i, 1.0), pattern.add(row0 + j, prev + j - 1, prev_value)
+#: added to every Hessian's diagonal: keeps a QP strictly convex for the active-set solver
+#: when a weight is zero (far below every cost term's curvature)
+REGULARIZATION = 1e-7
+#: step sizes the velocity layer's merit check tries, largest first
+VELOCITY_STEP_FRACTIONS = (1.0, 0.5, 0.25)
 
 
-def add_slot_rows(
-    pattern: QpPattern, *, n: int, k: int, x: int, y: int, theta: int | None, s: int
-) -> tuple[int, slice, slice, slice | None]:
-    """Slot rows: step ``r // k`` on ``x_i``, ``y_i`` (, ``θ_i``) and its slack ``s_i``."""
-    row0 = pattern.new_rows(n * k, per_step=k)
-    rows = row0 + np.arange(n * k)
-    step = np.repeat(np.arange(n), k)
-    sx = pattern.add(rows, x + step)
-    sy = pattern.add(rows, y + step)
-    st = pattern.add(rows, theta + step) if theta is not None else None
-    pattern.add(rows, s + step, 1.0)
-    return row0, sx, sy, st
+@dataclass
+class SolveStats:
+    """Where one solve's time went."""
+
+    qp_solves: int = 0
+    qp_time_s: float = 0.0
+    build_time_s: float = 0.0
+
+    def add(self, res: QpResult, build_s: float) -> None:
+        self.qp_solves += 1
+        self.qp_time_s += res.solve_time_s
+        self.build_time_s += build_s
 
 
-def jerk_pattern(pattern: QpPattern, col0: int, n: int, scale: float) -> None:
-    """Upper triangle of ``scale · DᵀD`` (second differences of ``u[col0 .. col0+n)``)."""
-    d = np.zeros((max(n - 1, 0), n))
-    j = np.arange(n - 1)
-    d[j, j] = -2.0
-    d[j, j + 1] = 1.0
-    d[j[1:], j[1:] - 1] = 1.0
-    gram = scale * (d.T @ d)
-    for off in range(3):
-        i = np.arange(n - off)
-        pattern.add(col0 + i, col0 + i + off, gram[i, i + off])
+@dataclass(frozen=True)
+class LayerQP:
+    """A condensed QP and what is needed to read its result."""
+
+    qp: DenseQP
+    #: the QP's objective at zero step (its merit model at the guess)
+    objective_at_guess: float
+    rows: Rows
+    keys: NDArray[np.int64]
 
 
-def jerk_linear(n: int, v_cmd_prev: float, scale: float) -> FloatArray:
-    """Linear term ``scale · Dᵀd`` of the jerk cost with the known previous command."""
-    q = np.zeros(n)
+#: a block of input rows: matrix, lower, upper, and the step of each row
+Block = tuple[FloatArray, FloatArray, FloatArray, IntArray]
+
+
+#: the key fields: kind (bits 48..), step (32..47), ego circle or input block (24..31), source
+_STEP_SHIFT, _STEP_MASK = 32, np.int64(0xFFFF) << 32
+_SLACK_KIND = 14
+_ROW_KIND = 15
+
+
+def constraint_keys(
+    n_inputs: int, n_steps: int, blocks: list[Block], rows: Rows
+) -> NDArray[np.int64]:
+    """One integer per bound and row naming what it constrains (kind, step, ego, source).
+
+    Rows of two QPs with the same key constrain the same thing, so the active set of one
+    warm-starts the other (:class:`ActiveSet`); the step field lets it be re-timed.
+    """
+    index = np.arange(n_inputs, dtype=np.int64)
+    step, block = index % n_steps, index // n_steps
+    parts = [(step << _STEP_SHIFT) | (block << 24), np.array([np.int64(_SLACK_KIND) << 48])]
+    for kind, (_, _, _, steps) in enumerate(blocks, start=1):
+        parts.append((np.int64(kind) << 48) | (steps.astype(np.int64) << 32))
+    if len(rows):
+        parts.append(
+            (np.int64(_ROW_KIND) << 48)
+            | (rows.step.astype(np.int64) << _STEP_SHIFT)
+            | (rows.ego.astype(np.int64) << 24)
+            | rows.source.astype(np.int64)
+        )
+    return np.concatenate(parts)
+
+
+class ActiveSet:
+    """The active set of a layer's last QP, by constraint key, to warm-start the next one."""
+
+    def __init__(self) -> None:
+        self._keys = np.zeros(0, dtype=np.int64)
+        self._sense = np.zeros(0, dtype=np.int32)
+
+    def clear(self) -> None:
+        self._keys = np.zeros(0, dtype=np.int64)
+        self._sense = np.zeros(0, dtype=np.int32)
+
+    def shift(self, steps: int) -> None:
+        """Re-time the stored set ``steps`` steps later (a warm start from the shifted plan):
+        what was active at step ``i`` is taken as active at ``i - steps``."""
+        if steps <= 0 or not self._keys.size:
+            return
+        step = (self._keys & _STEP_MASK) >> _STEP_SHIFT
+        stepped = self._keys >> 48 != _SLACK_KIND
+        keep = ~stepped | (step >= steps)
+        moved = np.where(stepped, self._keys - (np.int64(steps) << _STEP_SHIFT), self._keys)
+        order = np.argsort(moved[keep], kind="stable")
+        self._keys, self._sense = moved[keep][order], self._sense[keep][order]
+
+    def sense(self, keys: NDArray[np.int64]) -> NDArray[np.int32] | None:
+        """The stored flags of ``keys`` (0 where unknown), ``None`` if nothing is stored."""
+        if not self._keys.size:
+            return None
+        pos = np.minimum(np.searchsorted(self._keys, keys), self._keys.size - 1)
+        hit = self._keys[pos] == keys
+        return np.where(hit, self._sense[pos], 0).astype(np.int32)
+
+    def store(self, keys: NDArray[np.int64], active: NDArray[np.int32] | None) -> None:
+        if active is None:
+            return
+        on = active != 0
+        order = np.argsort(keys[on], kind="stable")
+        self._keys = keys[on][order]
+        self._sense = active[on][order]
+
+
+def assemble(
+    *,
+    h_inputs: FloatArray,
+    f_inputs: FloatArray,
+    lb_inputs: FloatArray,
+    ub_inputs: FloatArray,
+    blocks: list[Block],
+    rows: Rows,
+    row_jacobian: RowJacobian,
+    row_lower: FloatArray,
+    slack_weight: float,
+    active: ActiveSet,
+    n_steps: int,
+) -> LayerQP:
+    """A layer QP over ``[inputs, s]``: input rows ``blocks`` and the collision rows
+    ``n̄ᵀ(∂p/∂z) z + s ≥ row_lower`` (:class:`RowJacobian`), all relaxed by one slack
+    ``s ≥ 0`` (an elastic L-infinity relaxation: the QP pays :func:`~planner.scp.slack_penalty`
+    ``w_s (s + s²)`` for the largest linearized penetration, an exact penalty once ``w_s``
+    exceeds the rows' multipliers), warm-started from the layer's last active set."""
+    n_in = f_inputs.size
+    n = n_in + 1
+    h = np.zeros((n, n))
+    h[:n_in, :n_in] = h_inputs
+    h[n_in, n_in] = 2.0 * slack_weight  # the penalty w_s (s + s²): exact, strictly convex
+    h[np.diag_indices(n)] += REGULARIZATION
+    f = np.concatenate((f_inputs, [slack_weight]))
+    m = sum(b[0].shape[0] for b in blocks) + len(rows)
+    a = np.zeros((m, n))
+    lower = np.empty(m)
+    upper = np.empty(m)
+    r = 0
+    for mat, lo, hi, _ in blocks:
+        k = mat.shape[0]
+        a[r : r + k, :n_in] = mat
+        lower[r : r + k] = lo
+        upper[r : r + k] = hi
+        r += k
+    if len(rows):
+        jac = row_jacobian
+        normal = rows.normal
+        kernels.fill_rows(
+            a,
+            r,
+            rows.step,
+            np.ascontiguousarray(normal[:, 0]),
+            np.ascontiguousarray(normal[:, 1]),
+            jac.jx,
+            jac.jy,
+            jac.lever,
+            jac.t_theta,
+            n_in,
+        )
+        lower[r:] = row_lower
+        upper[r:] = np.inf
+    keys = constraint_keys(n_in, n_steps, blocks, rows)
+    s0 = max(float(row_lower.max(initial=0.0)), 0.0)
+    qp = DenseQP(
+        h=h,
+        f=f,
+        lb=np.concatenate((lb_inputs, [0.0])),
+        ub=np.concatenate((ub_inputs, [np.inf])),
+        a=a,
+        lower=lower,
+        upper=upper,
+        sense=active.sense(keys),
+    )
+    return LayerQP(qp, slack_penalty(slack_weight, s0) + 0.5 * REGULARIZATION * s0 * s0, rows, keys)
+
+
+@dataclass(frozen=True)
+class RowJacobian:
+    """What the collision rows' coefficients are made of: ``n̄ᵀ ∂p/∂z`` for the position
+    Jacobians ``jx, jy`` (``(N, n_inputs)``), plus ``lever`` times ``T_θ`` on the first ``N``
+    columns where the heading moves the circle about the reference point."""
+
+    jx: FloatArray
+    jy: FloatArray
+    lever: FloatArray  # (R,)
+    t_theta: FloatArray
+
+
+def row_jacobian(
+    scene: Scene, traj: Trajectory, rows: Rows, jx: FloatArray, jy: FloatArray, *, with_theta: bool
+) -> RowJacobian:
+    """The collision rows' :class:`RowJacobian` (with ``with_theta`` the ego circle's offset
+    along the heading adds ``off (-sin θ̄, cos θ̄) T_θ``)."""
+    lever = lever_bound(scene, traj, rows, signed=True) if with_theta else np.zeros(len(rows))
+    return RowJacobian(np.ascontiguousarray(jx), np.ascontiguousarray(jy), lever, scene.t_theta)
+
+
+def velocity_map(scene: Scene, traj: Trajectory) -> tuple[FloatArray, FloatArray]:
+    """``(G, g)`` with ``v[1..N] = G v_c + g`` (``tau-v``: its ``m_i`` at the guess's speeds)."""
+    v0 = float(scene.state[4])
+    if isinstance(scene.actuator, LinearActuator | FirstOrderActuator):
+        # a constant factor m: G depends on (m, N) only, g = v_0 m^i
+        m = float(scene.actuator.decay(np.zeros(1), scene.dt_s)[0])
+        key = (m, scene.n_steps)
+        if key not in _CONSTANT_MAPS:
+            _CONSTANT_MAPS[key] = scene.actuator.velocity_map(1.0, scene.n_steps, scene.dt_s)
+        gain, free = _CONSTANT_MAPS[key]
+        return gain, v0 * free
+    return scene.actuator.velocity_map(v0, scene.n_steps, scene.dt_s, traj.v_mps)
+
+
+#: (G, g at v_0 = 1) of the constant-factor actuators, by (m, N)
+_CONSTANT_MAPS: dict[tuple[float, int], tuple[FloatArray, FloatArray]] = {}
+
+
+def accel_rows(
+    scene: Scene, gain: FloatArray, v_lin: FloatArray, v_cmd: FloatArray
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """The acceleration bound's rows on ``δv_c``: ``(matrix, lower, upper)``.
+
+    ``a_min Δt ≤ (v_c,i or v_i) - v_{i-1} ≤ a_max Δt`` (``Limits.accel_bound``) around the
+    guess's commands ``v_cmd`` and linear-model speeds ``v_lin``.
+    """
+    lim, dt = scene.config.limits, scene.dt_s
+    n = scene.n_steps
+    prev_gain = np.vstack((np.zeros((1, n)), gain[:-1]))
+    prev = np.concatenate(([scene.state[4]], v_lin[:-1]))
+    if lim.accel_bound == "body":
+        mat, now = gain - prev_gain, v_lin
+    else:
+        mat, now = np.eye(n) - prev_gain, v_cmd
+    return mat, lim.accel_min_mps2 * dt - (now - prev), lim.accel_max_mps2 * dt - (now - prev)
+
+
+def jerk_terms(scene: Scene, v_cmd: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Hessian and gradient of the jerk cost in ``δv_c`` around ``v_cmd``."""
+    n, dt = scene.n_steps, scene.dt_s
+    d = jerk_matrix(n)
+    residual = d @ v_cmd
     if n >= 2:
-        # term 0: (v_prev - 2u_0 + u_1) -> d_0 = v_prev
-        q[0] = -2.0 * v_cmd_prev
-        q[1] = v_cmd_prev
-    return scale * q
+        residual[0] += scene.v_cmd_prev_mps
+    scale = 2.0 * scene.config.weights.jerk / dt**4
+    return scale * (d.T @ d), scale * (d.T @ residual)
+
+
+def velocity_spread(scene: Scene, traj: Trajectory) -> FloatArray:
+    """``(N,)``: how far any plan's body speed can be from the guess's at each step, times Δt
+    (the speed envelope of the acceleration bounds)."""
+    lo, hi = speed_envelope(scene)
+    v_bar = traj.v_mps[1:]
+    return np.asarray(np.maximum(np.maximum(hi - v_bar, v_bar - lo), 0.0) * scene.dt_s)
+
+
+def tightest_edge_rows(rows: Rows, n_circles: int) -> IntArray:
+    """Indices of the rows to keep when every ego circle moves alike (the velocity layer).
+
+    With the heading fixed all ego circles of a step translate by the same vector, so the
+    road-edge rows of one step and one edge segment are parallel half-planes: only the one of
+    least clearance can bind.
+    """
+    edge = rows.source >= n_circles
+    keep = np.nonzero(~edge)[0]
+    idx = np.nonzero(edge)[0]
+    if idx.size:
+        order = np.lexsort((rows.margin_m[idx], rows.source[idx], rows.step[idx]))
+        idx = idx[order]
+        first = np.ones(idx.size, dtype=bool)
+        first[1:] = (rows.step[idx][1:] != rows.step[idx][:-1]) | (
+            rows.source[idx][1:] != rows.source[idx][:-1]
+        )
+        keep = np.concatenate((keep, idx[first]))
+    return keep
 
 
 class AngularLayer:
-    """QP over ``z = [θ̈, θ̇, θ, x, y, s]`` (``N`` each) with ``v`` fixed."""
+    """The condensed QP over ``z = [δθ̈, s]`` with ``v`` fixed at the guess."""
 
     def __init__(self, config: PlannerConfig) -> None:
-        n, k, dt = config.horizon_steps, config.solver.collision_slots_per_step, config.dt_s
-        self.n, self.k = n, k
-        self.u, self.r, self.t, self.x, self.y, self.s = (b * n for b in range(6))
-        nv = 6 * n
-        a = QpPattern(nv, n)
-        i = np.arange(n)
-        self.row_rate = a.new_rows(n)
-        add_recursion(a, row0=self.row_rate, cur=self.r, prev=self.r, n=n)
-        a.add(self.row_rate + i, self.u + i, -dt)
-        self.row_theta = a.new_rows(n)
-        add_recursion(a, row0=self.row_theta, cur=self.t, prev=self.t, n=n)
-        a.add(self.row_theta + i[1:], self.r + i[1:] - 1, -dt)
-        a.add(self.row_theta + i, self.u + i, -0.5 * dt**2)
-        self.row_x = a.new_rows(n)
-        add_recursion(a, row0=self.row_x, cur=self.x, prev=self.x, n=n)
-        self.sl_x_theta = a.add(self.row_x + i, self.t + i)
-        self.row_y = a.new_rows(n)
-        add_recursion(a, row0=self.row_y, cur=self.y, prev=self.y, n=n)
-        self.sl_y_theta = a.add(self.row_y + i, self.t + i)
-        self.row_box = a.new_rows(nv)
-        a.add(self.row_box + np.arange(nv), np.arange(nv), 1.0)
-        self.row_slot, self.sl_sx, self.sl_sy, sl_st = add_slot_rows(
-            a, n=n, k=k, x=self.x, y=self.y, theta=self.t, s=self.s
-        )
-        if sl_st is None:  # pragma: no cover - add_slot_rows returns it when given θ
-            raise SolverError("slot rows without heading")
-        self.sl_st = sl_st
-        p = QpPattern(nv)
-        w = config.weights
-        diag = np.full(nv, STATE_REGULARIZATION)
-        diag[self.u : self.u + n] = 2.0 * w.yaw_accel
-        diag[self.s : self.s + n] = SLACK_QUADRATIC
-        diag[self.x + n - 1] += 2.0 * w.terminal_x
-        diag[self.y + n - 1] += 2.0 * w.terminal_y
-        diag[self.t + n - 1] += 2.0 * w.terminal_theta
-        p.add(np.arange(nv), np.arange(nv), diag)
-        self.sl_p_slack = slice(self.s, self.s + n)
-        self.p_vals = p.defaults()
-        self.a_vals = a.defaults()
-        self.m = a.m
-        self.qp = FixedQP(p, a, osqp_settings(config))
+        self.config = config
+        self.steps = np.arange(config.horizon_steps)
+        self.active = ActiveSet()
 
-    def solve(
-        self,
-        scene: Scene,
-        traj: Trajectory,
-        slack_weight: float,
-        rho: float,
-        dual0: FloatArray | None = None,
-    ) -> QpResult:
-        """Solve the layer around ``traj`` (trust region ``rho``); ``x[:N]`` is the new ``θ̈``.
-
-        ``dual0``: dual warm start (see :meth:`FixedQP.shifted_dual`).
-        """
-        n, k, dt = self.n, self.k, scene.dt_s
-        cfg = scene.config
-        lim, w = cfg.limits, cfg.weights
-        x0, y0, th0, thd0, _ = scene.state
-        th_bar, v_bar = traj.theta_rad[1:], traj.v_mps[1:]
-        sin_t, cos_t = np.sin(th_bar), np.cos(th_bar)
-        vals = self.a_vals
-        vals[self.sl_x_theta] = dt * v_bar * sin_t
-        vals[self.sl_y_theta] = -dt * v_bar * cos_t
-        slots = select_slots(scene, traj, k)
-        nx, ny, ct, slot_lower = slot_coefficients(traj, slots, with_theta=True)
-        vals[self.sl_sx], vals[self.sl_sy], vals[self.sl_st] = nx, ny, ct
-        eq_rate = np.zeros(n)
-        eq_rate[0] = thd0
-        eq_theta = np.zeros(n)
-        eq_theta[0] = th0 + dt * thd0
-        eq_x = dt * v_bar * (cos_t + sin_t * th_bar)
-        eq_x[0] += x0
-        eq_y = dt * v_bar * (sin_t - cos_t * th_bar)
-        eq_y[0] += y0
-        inf = np.inf
-        rate_lim = yaw_rate_limit(scene, v_bar)
-        free = np.full(n, inf)
-        box_lo = np.concatenate(
-            (
-                np.full(n, -lim.yaw_accel_max_radps2),
-                -rate_lim,
-                th_bar - rho,
-                -free,
-                -free,
-                np.zeros(n),
-            )
-        )
-        box_hi = np.concatenate(
-            (np.full(n, lim.yaw_accel_max_radps2), rate_lim, th_bar + rho, free, free, free)
-        )
-        lower = np.concatenate((eq_rate, eq_theta, eq_x, eq_y, box_lo, slot_lower))
-        upper = np.concatenate((eq_rate, eq_theta, eq_x, eq_y, box_hi, np.full(n * k, inf)))
-        q = np.zeros(6 * n)
+    def build(self, scene: Scene, traj: Trajectory, slack_weight: float, rho: float) -> LayerQP:
+        """The layer around ``traj`` with trust region ``rho`` on the heading."""
+        n, dt = scene.n_steps, scene.dt_s
+        lim, w = scene.config.limits, scene.config.weights
+        t_theta, t_rate = scene.t_theta, scene.t_rate
+        th, v = traj.theta_rad[1:], traj.v_mps[1:]
+        jx = np.cumsum((-dt * v * np.sin(th))[:, None] * t_theta, axis=0)
+        jy = np.cumsum((dt * v * np.cos(th))[:, None] * t_theta, axis=0)
         xf, yf, thf = scene.goal
-        q[self.x + n - 1] = -2.0 * w.terminal_x * xf
-        q[self.y + n - 1] = -2.0 * w.terminal_y * yf
-        q[self.t + n - 1] = -2.0 * w.terminal_theta * thf
-        self.p_vals[self.sl_p_slack] = 2.0 * slack_weight
-        guess = np.concatenate(
-            (
-                traj.theta_ddot_radps2,
-                traj.theta_dot_radps[1:],
-                th_bar,
-                traj.x_m[1:],
-                traj.y_m[1:],
-                np.zeros(n),
-            )
+        ex, ey, eth = traj.x_m[-1] - xf, traj.y_m[-1] - yf, traj.theta_rad[-1] - thf
+        u = traj.theta_ddot_radps2
+        h = 2.0 * (
+            w.yaw_accel * np.eye(n)
+            + w.terminal_x * np.outer(jx[-1], jx[-1])
+            + w.terminal_y * np.outer(jy[-1], jy[-1])
+            + w.terminal_theta * np.outer(t_theta[-1], t_theta[-1])
         )
-        return self.qp.solve(
-            p_vals=self.p_vals, q=q, a_vals=vals, lower=lower, upper=upper, x0=guess, dual0=dual0
+        f = 2.0 * (
+            w.yaw_accel * u
+            + w.terminal_x * ex * jx[-1]
+            + w.terminal_y * ey * jy[-1]
+            + w.terminal_theta * eth * t_theta[-1]
+        )
+        rate = traj.theta_dot_radps[1:]
+        rate_lim = yaw_rate_limit(scene, v)
+        scalar = rho * (np.cumsum(dt * np.abs(v))[:, None] + np.abs(scene.ego_offsets_m))
+        rows = collision_rows(scene, traj, scalar)
+        _, perp = heading_directions(traj)
+        reach = rho * (motion_bound(rows, perp, dt * np.abs(v)) + lever_bound(scene, traj, rows))
+        rows = rows.select(rows.margin_m <= reach)
+        coef = row_jacobian(scene, traj, rows, jx, jy, with_theta=True)
+        return assemble(
+            h_inputs=h,
+            f_inputs=f,
+            lb_inputs=-lim.yaw_accel_max_radps2 - u,
+            ub_inputs=lim.yaw_accel_max_radps2 - u,
+            blocks=[
+                (t_rate, -rate_lim - rate, rate_lim - rate, self.steps),
+                (t_theta, np.full(n, -rho), np.full(n, rho), self.steps),
+            ],
+            rows=rows,
+            row_jacobian=coef,
+            row_lower=-rows.margin_m,
+            slack_weight=slack_weight,
+            active=self.active,
+            n_steps=n,
         )
 
 
 class VelocityLayer:
-    """QP over ``z = [v_c, v, x, y, s]`` (``N`` each) with ``θ`` fixed."""
+    """The condensed QP over ``z = [δv_c, s]`` with ``θ`` fixed at the guess."""
 
     def __init__(self, config: PlannerConfig) -> None:
-        n, k, dt = config.horizon_steps, config.solver.collision_slots_per_step, config.dt_s
-        self.n, self.k = n, k
-        self.c, self.v, self.x, self.y, self.s = (b * n for b in range(5))
-        nv = 5 * n
-        a = QpPattern(nv, n)
-        i = np.arange(n)
-        self.row_v = a.new_rows(n)
-        _, self.sl_v_prev = add_recursion(a, row0=self.row_v, cur=self.v, prev=self.v, n=n)
-        self.sl_v_cmd = a.add(self.row_v + i, self.c + i)
-        self.row_x = a.new_rows(n)
-        add_recursion(a, row0=self.row_x, cur=self.x, prev=self.x, n=n)
-        self.sl_x_v = a.add(self.row_x + i, self.v + i)
-        self.row_y = a.new_rows(n)
-        add_recursion(a, row0=self.row_y, cur=self.y, prev=self.y, n=n)
-        self.sl_y_v = a.add(self.row_y + i, self.v + i)
-        self.row_acc = a.new_rows(n)
-        # a_min Δt ≤ (v_c,i or v_i) - v_{i-1} ≤ a_max Δt (Limits.accel_bound)
-        bounded = self.c if config.limits.accel_bound == "command" else self.v
-        add_recursion(a, row0=self.row_acc, cur=bounded, prev=self.v, n=n)
-        self.row_box = a.new_rows(nv)
-        a.add(self.row_box + np.arange(nv), np.arange(nv), 1.0)
-        self.row_slot, self.sl_sx, self.sl_sy, _ = add_slot_rows(
-            a, n=n, k=k, x=self.x, y=self.y, theta=None, s=self.s
-        )
-        w = config.weights
-        self.jerk_scale = 2.0 * w.jerk / dt**4
-        p = QpPattern(nv)
-        jerk_pattern(p, self.c, n, self.jerk_scale)  # its first n entries are the diagonal
-        rest = np.arange(self.v, nv)
-        diag = np.full(len(rest), STATE_REGULARIZATION)
-        diag[rest == self.x + n - 1] += 2.0 * w.terminal_x
-        diag[rest == self.y + n - 1] += 2.0 * w.terminal_y
-        diag[rest >= self.s] = SLACK_QUADRATIC
-        sl = p.add(rest, rest, diag)
-        self.sl_p_slack = slice(sl.start + self.s - self.v, sl.stop)
-        self.p_vals = p.defaults()
-        self.p_prox = np.zeros_like(self.p_vals)
-        self.p_prox[:n] = config.solver.velocity_proximal_weight
-        self.a_vals = a.defaults()
-        self.m = a.m
-        self.qp = FixedQP(p, a, osqp_settings(config))
+        self.config = config
+        self.steps = np.arange(config.horizon_steps)
+        self.active = ActiveSet()
 
-    def solve(
-        self, scene: Scene, traj: Trajectory, slack_weight: float, dual0: FloatArray | None = None
-    ) -> QpResult:
-        """Solve the layer around ``traj``; ``x[:N]`` of the result is the new ``v_c``."""
-        n, k, dt = self.n, self.k, scene.dt_s
-        cfg = scene.config
-        lim, w = cfg.limits, cfg.weights
-        x0, y0, _, thd0, v0 = scene.state
+    def build(self, scene: Scene, traj: Trajectory, slack_weight: float) -> LayerQP:
+        """The layer around ``traj``."""
+        n, dt = scene.n_steps, scene.dt_s
+        lim, w = scene.config.limits, scene.config.weights
         th = traj.theta_rad[1:]
-        # τ(v) (tau-v) is re-evaluated along the guess: m_i at v_{i-1} of the guess
-        m = scene.actuator.decay(traj.v_mps[:-1], dt)
-        vals = self.a_vals
-        vals[self.sl_v_prev] = -m[1:]
-        vals[self.sl_v_cmd] = -(1.0 - m)
-        vals[self.sl_x_v] = -dt * np.cos(th)
-        vals[self.sl_y_v] = -dt * np.sin(th)
-        slots = select_slots(scene, traj, k)
-        nx, ny, _, slot_lower = slot_coefficients(traj, slots, with_theta=False)
-        vals[self.sl_sx], vals[self.sl_sy] = nx, ny
-        eq_v = np.zeros(n)
-        eq_v[0] = m[0] * v0
-        eq_x = np.zeros(n)
-        eq_x[0] = x0
-        eq_y = np.zeros(n)
-        eq_y[0] = y0
-        acc_lo = np.full(n, lim.accel_min_mps2 * dt)
-        acc_hi = np.full(n, lim.accel_max_mps2 * dt)
-        acc_lo[0] += v0
-        acc_hi[0] += v0
+        gain, free = velocity_map(scene, traj)
+        v_cmd = traj.v_cmd_mps
+        v_lin = gain @ v_cmd + free
+        cx, cy = dt * np.cos(th), dt * np.sin(th)
+        mx = np.cumsum(cx[:, None] * gain, axis=0)
+        my = np.cumsum(cy[:, None] * gain, axis=0)
+        # the linear model's positions at zero step (the guess's, unless τ(v) moved them)
+        x_lin = np.cumsum(cx * v_lin)
+        y_lin = np.cumsum(cy * v_lin)
+        xf, yf, _ = scene.goal
+        h_jerk, f_jerk = jerk_terms(scene, v_cmd)
+        h = h_jerk + 2.0 * (
+            w.terminal_x * np.outer(mx[-1], mx[-1]) + w.terminal_y * np.outer(my[-1], my[-1])
+        )
+        f = f_jerk + 2.0 * (
+            w.terminal_x * (x_lin[-1] - xf) * mx[-1] + w.terminal_y * (y_lin[-1] - yf) * my[-1]
+        )
+        acc = (*accel_rows(scene, gain, v_lin, v_cmd), self.steps)
         # curvature on body v: κ v ≥ |θ̇| (less the decay allowance of an initial yaw rate)
         steps = np.arange(1, n + 1)
-        allowance = np.maximum(abs(thd0) - steps * dt * lim.yaw_accel_max_radps2, 0.0)
+        allowance = np.maximum(abs(scene.state[3]) - steps * dt * lim.yaw_accel_max_radps2, 0.0)
         floor = np.maximum(np.abs(traj.theta_dot_radps[1:]) - allowance, 0.0)
         floor /= lim.curvature_max_1pm
-        inf = np.inf
-        free = np.full(n, inf)
-        box_lo = np.concatenate((np.zeros(n), floor, -free, -free, np.zeros(n)))
-        box_hi = np.concatenate((np.full(n, lim.speed_max_mps), free, free, free, free))
-        lower = np.concatenate((eq_v, eq_x, eq_y, acc_lo, box_lo, slot_lower))
-        upper = np.concatenate((eq_v, eq_x, eq_y, acc_hi, box_hi, np.full(n * k, inf)))
-        q = np.zeros(5 * n)
-        q[self.c : self.c + n] = jerk_linear(n, scene.v_cmd_prev_mps, self.jerk_scale)
-        xf, yf, _ = scene.goal
-        q[self.x + n - 1] = -2.0 * w.terminal_x * xf
-        q[self.y + n - 1] = -2.0 * w.terminal_y * yf
-        self.p_vals[self.sl_p_slack] = 2.0 * slack_weight
-        guess = np.concatenate(
-            (traj.v_cmd_mps, traj.v_mps[1:], traj.x_m[1:], traj.y_m[1:], np.zeros(n))
+        need = floor > 0.0
+        blocks: list[Block] = [acc]
+        if np.any(need):
+            blocks.append(
+                (
+                    gain[need],
+                    floor[need] - v_lin[need],
+                    np.full(int(need.sum()), np.inf),
+                    self.steps[need],
+                )
+            )
+        spread = velocity_spread(scene, traj)
+        rows = collision_rows(scene, traj, np.cumsum(spread)[:, None])
+        along, _ = heading_directions(traj)
+        rows = rows.select(rows.margin_m <= motion_bound(rows, along, spread))
+        rows = rows.select(tightest_edge_rows(rows, scene.obstacle_centres.shape[1]))
+        coef = row_jacobian(scene, traj, rows, mx, my, with_theta=False)
+        i = rows.step
+        shift = rows.normal[:, 0] * (x_lin - traj.x_m[1:])[i]
+        shift += rows.normal[:, 1] * (y_lin - traj.y_m[1:])[i]
+        return assemble(
+            h_inputs=h,
+            f_inputs=f,
+            lb_inputs=-v_cmd,
+            ub_inputs=lim.speed_max_mps - v_cmd,
+            blocks=blocks,
+            rows=rows,
+            row_jacobian=coef,
+            row_lower=-rows.margin_m - shift,
+            slack_weight=slack_weight,
+            active=self.active,
+            n_steps=n,
         )
-        origin = np.zeros(5 * n)
-        # Speeds are solved for relative to the previous command: the jerk cost then has no
-        # linear term (Σ((Δ²v_c)/Δt²)² does not see a constant), so OSQP's relative tolerances
-        # (eps_rel·max(‖Pz‖, ‖q‖, ‖Aᵀy‖)) scale with the speed *changes* instead of with
-        # 2·w_jerk/Δt⁴·v_prev ≈ 5000. In absolute speeds a QP stopped ~10x short of its optimum
-        # and the SCP crawled (measured: 28 velocity QPs of 8 % cost decrease each on one
-        # straight-road tick, 2 with this origin).
-        origin[self.c : self.c + 2 * n] = scene.v_cmd_prev_mps
-        return self.qp.solve(
-            p_vals=self.p_vals,
-            q=q,
-            a_vals=vals,
-            lower=lower,
-            upper=upper,
-            x0=guess,
-            p_prox=self.p_prox,
-            origin=origin,
-            dual0=dual0,
-        )
+
+
+class Incumbent:
+    """The best iterate so far that keeps every true constraint (returned at the deadline)."""
+
+    def __init__(self, scene: Scene) -> None:
+        self.scene = scene
+        self.traj: Trajectory | None = None
+        self.cost = np.inf
+
+    def offer(self, traj: Trajectory) -> None:
+        s = self.scene
+        # the bounds are the QPs' own exact rows; the plan reports them (bound_violation)
+        if max_violation_m(s, traj) > s.config.solver.violation_tolerance_m:
+            return
+        cost = cost_terms(s, traj)["total"]
+        if cost < self.cost:
+            self.traj, self.cost = traj, cost
+
+
+def deadline_from(scene: Scene, t_start: float, deadline_at: float | None) -> float:
+    """The absolute ``time.perf_counter`` deadline of a solve (``inf``: none)."""
+    own = scene.config.solver.deadline_s
+    limit = np.inf if own is None else t_start + own
+    return float(min(limit, np.inf if deadline_at is None else deadline_at))
 
 
 class AmSolver:
-    """The AM solver for one :class:`PlannerConfig` (horizon and slot count fix the pattern)."""
+    """The AM solver for one :class:`PlannerConfig`."""
 
     name = "am"
 
     def __init__(self, config: PlannerConfig) -> None:
+        kernels.warm_up()
         self.config = config
         self.angular = AngularLayer(config)
         self.velocity = VelocityLayer(config)
@@ -357,99 +510,160 @@ class AmSolver:
         self,
         scene: Scene,
         guess: tuple[FloatArray, FloatArray] | None = None,
-        shift_steps: int | None = None,
+        *,
+        deadline_at: float | None = None,
+        shift_steps: int = 0,
     ) -> Plan:
         """Run Algorithm 1 from ``guess = (θ̈, v_c)`` (``solver.cold_guess`` if ``None``).
 
-        ``shift_steps``: the guess is the previous tick's plan shifted by that many steps; each
-        layer's first QP then starts from its previous dual shifted alike
-        (``solver.dual_warm_start``), not only from the shifted primal.
+        ``deadline_at`` (``time.perf_counter`` seconds) caps the solve below its own
+        ``solver.deadline_s``; ``shift_steps``: the guess is the previous solve's plan shifted
+        by that many steps, and so are the layers' active sets it warm-starts from.
         """
         if scene.config != self.config:
             raise SolverError("the scene was made for another PlannerConfig than this solver")
         t_start = time.perf_counter()
+        deadline = deadline_from(scene, t_start, deadline_at)
         n = self.config.horizon_steps
         s = scene.config.solver
+        # a cold start keeps nothing of an earlier solve; a warm one its active sets re-timed
+        if guess is None:
+            self.angular.active.clear()
+        else:
+            self.angular.active.shift(shift_steps)
+        if guess is None:
+            self.velocity.active.clear()
+        else:
+            self.velocity.active.shift(shift_steps)
         theta_ddot, v_cmd = reachable_guess(scene, *(cold_guess(scene) if guess is None else guess))
         traj = roll(scene, np.asarray(theta_ddot, float), np.asarray(v_cmd, float))
-        j_vel_prev = cost_terms(scene, traj)["total"]
+        best = Incumbent(scene)
+        best.offer(traj)
         rho_max = s.trust_region_theta_rad
         rho_min = rho_max * s.trust_region_min_fraction
         rho = rho_max
         status, message = "max_iterations", ""
-        inaccurate = False
         it_ang = it_vel = 0
         slack = 0.0
-        failures = 0
-        y_ang = y_vel = None
-        if shift_steps is not None and s.dual_warm_start:
-            y_ang = self.angular.qp.shifted_dual(shift_steps)
-            y_vel = self.velocity.qp.shifted_dual(shift_steps)
+        stats = SolveStats()
         schedule = SlackSchedule(s, violation_prev_m=max_violation_m(scene, traj))
+        longest = 0.0  # the longest iteration so far: the next is not started past the deadline
         for _ in range(s.max_iterations):
-            res = self.angular.solve(scene, traj, schedule.weight, rho, y_ang)
+            t_iter = time.perf_counter()
+            if t_iter + longest >= deadline:
+                status = "deadline"
+                break
+            t_build = time.perf_counter()
+            layer = self.angular.build(scene, traj, schedule.weight, rho)
+            build_s = time.perf_counter() - t_build
+            res = solve_qp(layer.qp, s)
+            stats.add(res, build_s)
+            self.angular.active.store(layer.keys, res.active)
             it_ang += 1
             if res.infeasible:
-                status, message = "infeasible", f"angular layer: OSQP {res.status}"
+                status, message = "infeasible", "angular layer: QP infeasible"
                 break
             angular_done = False
             if res.ok:
-                inaccurate |= res.inaccurate
-                slack = float(res.x[self.angular.s :].max(initial=0.0))
-                # positions are only linearized in θ: keep the step if the true merit did not
-                # grow, else halve the trust region
-                step = take_step(
-                    scene, traj, roll(scene, res.x[:n], traj.v_cmd_mps), schedule.weight
-                )
+                slack = float(res.x[n:].max(initial=0.0))
+                candidate = roll(scene, traj.theta_ddot_radps2 + res.x[:n], traj.v_cmd_mps)
+                predicted = layer.objective_at_guess - res.objective
+                step = take_step(scene, traj, candidate, schedule.weight, predicted)
                 traj, angular_done = step.traj, step.stationary
                 if step.accepted:
-                    rho = min(rho / s.trust_region_shrink, rho_max)
+                    best.offer(traj)
+                    if step.ratio >= s.trust_region_expand_ratio:
+                        rho = min(rho / s.trust_region_shrink, rho_max)
                 else:
                     rho *= s.trust_region_shrink
             else:
-                # an unsolved QP (iteration cap) is a rejected step: counted and reported
-                failures += 1
-                message = f"angular layer: OSQP {res.status} ({failures} unsolved QPs)"
+                message = f"angular layer: QP {res.status}"
                 rho *= s.trust_region_shrink
             angular_done |= rho < rho_min
-            res = self.velocity.solve(scene, traj, schedule.weight, y_vel)
-            y_ang = y_vel = None  # later iterations continue from the QPs' own duals
+            t_build = time.perf_counter()
+            layer = self.velocity.build(scene, traj, schedule.weight)
+            build_s = time.perf_counter() - t_build
+            res = solve_qp(layer.qp, s)
+            stats.add(res, build_s)
+            self.velocity.active.store(layer.keys, res.active)
             it_vel += 1
             if res.infeasible:
-                status, message = "infeasible", f"velocity layer: OSQP {res.status}"
+                status, message = "infeasible", "velocity layer: QP infeasible"
                 break
+            velocity_done = False
             if res.ok:
-                inaccurate |= res.inaccurate
-                slack = max(slack, float(res.x[self.velocity.s :].max(initial=0.0)))
-                # exact in v_c: no trust region, the step is always taken (Algorithm 1)
-                traj = roll(scene, traj.theta_ddot_radps2, res.x[:n])
+                slack = max(slack, float(res.x[n:].max(initial=0.0)))
+                predicted = layer.objective_at_guess - res.objective
+                for fraction in VELOCITY_STEP_FRACTIONS:
+                    candidate = roll(
+                        scene, traj.theta_ddot_radps2, traj.v_cmd_mps + fraction * res.x[:n]
+                    )
+                    step = take_step(scene, traj, candidate, schedule.weight, fraction * predicted)
+                    if step.accepted:
+                        break
+                traj, velocity_done = step.traj, step.stationary or not step.accepted
+                if step.accepted:
+                    best.offer(traj)
             else:
-                failures += 1
-                message = f"velocity layer: OSQP {res.status} ({failures} unsolved QPs)"
-            # the outer iteration (both layers) changed the true cost by at most ε
-            j_vel = cost_terms(scene, traj)["total"]
-            velocity_done = res.ok and abs(j_vel - j_vel_prev) <= cost_tolerance(s, j_vel_prev)
-            j_vel_prev = j_vel
+                message = f"velocity layer: QP {res.status}"
             violation = max_violation_m(scene, traj)
             violated = violation > s.violation_tolerance_m
             if angular_done and velocity_done and not violated:
-                status = "solved_inaccurate" if inaccurate or failures else "solved"
+                status = "solved"
                 break
             stop = schedule.after(stationary=angular_done and velocity_done, violation_m=violation)
             if stop is not None:
                 status, message = "infeasible", stop
                 break
-        return make_plan(
+            longest = max(longest, time.perf_counter() - t_iter)
+        return finish(
             scene,
             traj,
+            best,
             status=status,
+            message=message,
             it_ang=it_ang,
             it_vel=it_vel,
             t_start=t_start,
             solver=self.name,
-            message=message,
             max_slack_m=slack,
+            stats=stats,
         )
+
+
+def finish(
+    scene: Scene,
+    traj: Trajectory,
+    best: Incumbent,
+    *,
+    status: str,
+    message: str,
+    it_ang: int,
+    it_vel: int,
+    t_start: float,
+    solver: str,
+    max_slack_m: float,
+    stats: SolveStats,
+) -> Plan:
+    """The plan of a stopped SCP; at the deadline its best feasible iterate, if it has one."""
+    if status == "deadline":
+        if best.traj is not None:
+            traj = best.traj
+            message = "deadline: the best iterate that keeps every constraint"
+        else:
+            status, message = "max_iterations", "deadline reached with no feasible iterate"
+    return make_plan(
+        scene,
+        traj,
+        status=status,
+        it_ang=it_ang,
+        it_vel=it_vel,
+        t_start=t_start,
+        solver=solver,
+        message=message,
+        max_slack_m=max_slack_m,
+        stats=stats,
+    )
 
 
 def make_plan(
@@ -463,14 +677,16 @@ def make_plan(
     solver: str,
     message: str = "",
     max_slack_m: float = 0.0,
+    stats: SolveStats | None = None,
 ) -> Plan:
     """Package a trajectory as a :class:`Plan` with its true cost and violations."""
     n = scene.n_steps
     violation = max_violation_m(scene, traj)
-    if status in ("solved", "solved_inaccurate") and violation > (
+    if status in ("solved", "solved_inaccurate", "deadline") and violation > (
         scene.config.solver.violation_tolerance_m
     ):
         status, message = "infeasible", f"collision constraint violated by {violation:.3f} m"
+    stats = SolveStats() if stats is None else stats
     return Plan(
         t_s=np.arange(n + 1, dtype=float) * scene.dt_s,
         x_m=traj.x_m + scene.origin[0],
@@ -490,4 +706,7 @@ def make_plan(
         solver=solver,
         message=message,
         max_slack_m=max_slack_m,
+        qp_solves=stats.qp_solves,
+        qp_time_s=stats.qp_time_s,
+        build_time_s=stats.build_time_s,
     )

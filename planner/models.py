@@ -29,6 +29,7 @@ from typing import ClassVar
 import numpy as np
 from numpy.typing import NDArray
 
+from planner import kernels
 from planner.errors import PlannerInputError
 
 FloatArray = NDArray[np.float64]
@@ -268,13 +269,17 @@ def rollout(
 ) -> Trajectory:
     """Roll the full nonlinear model out from ``state = (x, y, θ, θ̇, v)``."""
     x0, y0, th0, thd0, v0 = (float(s) for s in state)
-    theta_ddot = np.asarray(theta_ddot_radps2, dtype=float)
-    v_cmd = np.asarray(v_cmd_mps, dtype=float)
-    theta, rate = rollout_heading(th0, thd0, theta_ddot, dt_s)
+    theta_ddot = np.ascontiguousarray(theta_ddot_radps2, dtype=float)
+    v_cmd = np.ascontiguousarray(v_cmd_mps, dtype=float)
     if isinstance(actuator, TauOfSpeedActuator):
+        theta, rate = rollout_heading(th0, thd0, theta_ddot, dt_s)
         v = actuator.rollout(v0, v_cmd, dt_s)
     else:
-        gain, free = actuator.velocity_map(v0, len(v_cmd), dt_s)
-        v = np.concatenate(([v0], gain @ v_cmd + free))
+        # a constant factor m: the whole recursion in one compiled loop
+        m = float(actuator.decay(np.array([v0]), dt_s)[0])
+        x, y, th, rate, v = kernels.rollout_constant(
+            x0, y0, th0, thd0, v0, theta_ddot, v_cmd, m, dt_s
+        )
+        return Trajectory(x, y, th, rate, v, theta_ddot.copy(), v_cmd.copy())
     x, y = rollout_positions(x0, y0, theta, v, dt_s)
     return Trajectory(x, y, theta, rate, v, theta_ddot.copy(), v_cmd.copy())

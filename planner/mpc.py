@@ -5,7 +5,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any, Literal
 
 import numpy as np
@@ -17,9 +17,25 @@ from planner.joint import JointSolver
 from planner.models import angular_maps
 from planner.plan import Plan
 from planner.problem import AnyObstacle, EgoState, Goal, PlannerConfig, StaticCircles
-from planner.scp import Scene, braking_guess, cold_guess, make_scene, roll
+from planner.scp import (
+    Scene,
+    braking_guess,
+    cold_guess,
+    goal_arc_guess,
+    make_scene,
+    roll,
+    straight_guess,
+)
 
 FloatArray = NDArray[np.float64]
+
+
+#: the guesses ``solver.extra_guesses`` can name
+EXTRA_GUESSES: dict[str, Callable[[Scene], tuple[FloatArray, FloatArray]]] = {
+    "straight": straight_guess,
+    "goal_arc": goal_arc_guess,
+    "braking": braking_guess,
+}
 
 
 def shift_inputs(plan: Plan, elapsed_s: float, dt_s: float) -> tuple[FloatArray, FloatArray]:
@@ -73,7 +89,10 @@ def realign_heading(
     )
     kp, kd = omega**2, 2.0 * omega
     theta, rate = float(state[2]), float(state[3])
-    out = np.empty(n)
+    out = [0.0] * n
+    # plain floats: a loop over numpy scalars costs several times more
+    theta_ref, rate_ref, rate_max = theta_ref.tolist(), rate_ref.tolist(), rate_max.tolist()
+    theta_ddot = theta_ddot.tolist()
     for k in range(n):
         # the heading error wrapped: a measured heading wrapped to (-π, π] against a plan's
         # continuous one must not read as a turn of 2π
@@ -88,7 +107,48 @@ def realign_heading(
         out[k] = a
         theta += dt * rate + 0.5 * dt**2 * a  # the heading recursion of planner.models
         rate += dt * a
-    return out
+    return np.asarray(out, dtype=float)
+
+
+def still_describes(config: PlannerConfig, prev: Plan, elapsed_s: float, ego: EgoState) -> bool:
+    """Whether the car is where ``prev`` has it ``elapsed_s`` in: speed and position within
+    ``solver.warm_start_max_speed_error_mps`` and ``..._position_error_m``."""
+    settings = config.solver
+    t = prev.t_s
+    speed = float(np.interp(elapsed_s, t, prev.v_mps))
+    dx = float(np.interp(elapsed_s, t, prev.x_m)) - ego.x_m
+    dy = float(np.interp(elapsed_s, t, prev.y_m)) - ego.y_m
+    return (
+        abs(speed - ego.v_mps) <= settings.warm_start_max_speed_error_mps
+        and math.hypot(dx, dy) <= settings.warm_start_max_position_error_m
+    )
+
+
+def warm_guess(
+    config: PlannerConfig, prev: Plan, prev_stamp_s: float, ego: EgoState, stamp_s: float
+) -> tuple[tuple[FloatArray, FloatArray], float] | None:
+    """The warm start at ``stamp_s`` from plan ``prev`` made at ``prev_stamp_s``.
+
+    ``((θ̈, v_c), previous command)``: ``prev`` shifted by the elapsed time, its heading
+    re-aligned to ``ego`` (:func:`realign_heading`), and its command in force; ``None`` unless
+    ``prev`` is finite, not older than its horizon and still describes the car
+    (:func:`still_describes`).
+    """
+    dt = config.dt_s
+    elapsed = stamp_s - prev_stamp_s
+    usable = (
+        math.isfinite(elapsed)
+        and 0.0 <= elapsed < config.horizon_steps * dt
+        and bool(np.all(np.isfinite(prev.v_cmd_mps)))
+        and bool(np.all(np.isfinite(prev.theta_ddot_radps2)))
+        and still_describes(config, prev, elapsed, ego)
+    )
+    if not usable:
+        return None
+    theta_ddot, v_cmd = shift_inputs(prev, elapsed, dt)
+    theta_ddot = realign_heading(prev, elapsed, theta_ddot, ego.as_tuple(), config)
+    k = int(np.clip(round(elapsed / dt) - 1, 0, len(prev.v_cmd_mps) - 1))
+    return (theta_ddot, v_cmd), float(prev.v_cmd_mps[k])
 
 
 def _reason(plan: Plan) -> str:
@@ -154,26 +214,19 @@ class MpcPlanner:
             tree_cache=self._trees,
         )
 
-    def _still_describes(self, prev: Plan, elapsed_s: float, ego: EgoState) -> bool:
-        """Whether the car is where ``prev`` has it ``elapsed_s`` in: speed and position within
-        ``solver.warm_start_max_speed_error_mps`` and ``..._position_error_m``."""
-        settings = self.config.solver
-        t = prev.t_s
-        speed = float(np.interp(elapsed_s, t, prev.v_mps))
-        dx = float(np.interp(elapsed_s, t, prev.x_m)) - ego.x_m
-        dy = float(np.interp(elapsed_s, t, prev.y_m)) - ego.y_m
-        return (
-            abs(speed - ego.v_mps) <= settings.warm_start_max_speed_error_mps
-            and math.hypot(dx, dy) <= settings.warm_start_max_position_error_m
-        )
-
     def _solve(
-        self, scene: Scene, guess: tuple[FloatArray, FloatArray] | None, shift_steps: int | None
+        self,
+        scene: Scene,
+        guess: tuple[FloatArray, FloatArray] | None,
+        deadline_at: float | None = None,
+        shift_steps: int = 0,
     ) -> Plan:
         """One solve; a :class:`SolverError` becomes a plan with status ``error``."""
         t0 = time.perf_counter()  # an error plan's time includes the solve that raised
         try:
-            return self._solver.solve(scene, guess, shift_steps)
+            return self._solver.solve(
+                scene, guess, deadline_at=deadline_at, shift_steps=shift_steps
+            )
         except SolverError as e:
             fallback = guess if guess is not None else cold_guess(scene)
             return make_plan(
@@ -187,23 +240,58 @@ class MpcPlanner:
                 message=str(e),
             )
 
-    def _retry_braking(self, scene: Scene, failed: Plan) -> Plan:
+    def _retry_braking(self, scene: Scene, failed: Plan, deadline_at: float) -> Plan:
         """The failed cold start solved again from :func:`planner.scp.braking_guess`.
 
         Its plan if that succeeds, else the first failure with both reasons; either way marked
         ``braking_retry`` and with the time of both solves and the guess, which is what the
-        tick took. Not retried where both guesses command the same speeds (at a standstill).
+        tick took. Not retried where both guesses command the same speeds (at a standstill),
+        nor once the tick's deadline has passed.
         """
         t0 = time.perf_counter()
         guess = braking_guess(scene)
-        if np.array_equal(guess[1], cold_guess(scene)[1]):
+        if np.array_equal(guess[1], cold_guess(scene)[1]) or t0 >= deadline_at:
             return failed
-        retry = self._solve(scene, guess, None)
+        retry = self._solve(scene, guess, deadline_at)
         took_s = failed.solve_time_s + (time.perf_counter() - t0)
         if retry.ok:
-            return dataclasses.replace(retry, solve_time_s=took_s, braking_retry=True)
+            return dataclasses.replace(
+                retry, solve_time_s=took_s, braking_retry=True, guesses=failed.guesses + 1
+            )
         message = f"{_reason(failed)}; from the braking guess: {_reason(retry)}"
-        return dataclasses.replace(failed, solve_time_s=took_s, message=message, braking_retry=True)
+        return dataclasses.replace(
+            failed,
+            solve_time_s=took_s,
+            message=message,
+            braking_retry=True,
+            guesses=failed.guesses + 1,
+        )
+
+    def _extra_guesses(self, scene: Scene, first: Plan, t0: float, deadline_at: float) -> Plan:
+        """``solver.extra_guesses`` solved while the tick has time; the best feasible plan.
+
+        Each guess is a basin the SCP may settle in (behind a slow lead, or past it); the plan
+        of lowest true cost among those that are ``ok`` is kept, else the first plan.
+        """
+        best = first
+        tried = first.guesses
+        for name in self.config.solver.extra_guesses:
+            if time.perf_counter() >= deadline_at:
+                break
+            guess = EXTRA_GUESSES[name](scene)
+            plan = self._solve(scene, guess, deadline_at)
+            tried += 1
+            if plan.ok and (not best.ok or plan.cost < best.cost):
+                best = plan
+        return dataclasses.replace(best, solve_time_s=time.perf_counter() - t0, guesses=tried)
+
+    def warm_guess(
+        self, ego: EgoState, stamp_s: float
+    ) -> tuple[tuple[FloatArray, FloatArray], float] | None:
+        """The warm start at ``stamp_s`` from the last good plan (see :func:`warm_guess`)."""
+        if self._last is None:
+            return None
+        return warm_guess(self.config, self._last, self._last_stamp_s, ego, stamp_s)
 
     def plan(
         self,
@@ -228,35 +316,33 @@ class MpcPlanner:
         The previous command (for the jerk cost) defaults to the previous plan's command now
         in force, else the current speed. Bad inputs raise (``ValueError`` subclasses); a failed
         solve is *returned* with ``ok == False`` and the reason in ``status``/``message``.
+
+        Deadline: the tick (scene, every guess, every solve) never runs past
+        ``solver.deadline_s``; a solve stopped there returns its best iterate that keeps every
+        true constraint (status ``deadline``, usable) or fails. ``solver.extra_guesses`` are
+        solved while time is left and the feasible plan of lowest cost is kept. The plan's
+        ``solve_time_s`` is the whole tick's.
         """
-        dt = self.config.dt_s
+        t0 = time.perf_counter()
         guess = None
-        prev = self._last
-        elapsed = stamp_s - self._last_stamp_s
-        horizon_s = self.config.horizon_steps * dt
-        usable = (
-            warm_start
-            and prev is not None
-            and math.isfinite(elapsed)
-            and 0.0 <= elapsed < horizon_s
-            and bool(np.all(np.isfinite(prev.v_cmd_mps)))
-            and bool(np.all(np.isfinite(prev.theta_ddot_radps2)))
-            and self._still_describes(prev, elapsed, ego)
-        )
-        shift_steps = None
-        if usable and prev is not None:
-            theta_ddot, v_cmd = shift_inputs(prev, elapsed, dt)
-            state = ego.as_tuple()
-            guess = (realign_heading(prev, elapsed, theta_ddot, state, self.config), v_cmd)
-            shift_steps = round(elapsed / dt)
-            if v_cmd_prev_mps is None:
-                k = int(np.clip(round(elapsed / dt) - 1, 0, len(prev.v_cmd_mps) - 1))
-                v_cmd_prev_mps = float(prev.v_cmd_mps[k])
+        shift = 0
+        if warm_start:
+            warm = self.warm_guess(ego, stamp_s)
+            if warm is not None:
+                guess, v_prev = warm
+                v_cmd_prev_mps = v_prev if v_cmd_prev_mps is None else v_cmd_prev_mps
+                shift = round((stamp_s - self._last_stamp_s) / self.config.dt_s)
+        own = self.config.solver.deadline_s
+        deadline_at = math.inf if own is None else t0 + own
         scene = self.scene(ego, goal, obstacles, v_cmd_prev_mps)
-        plan = self._solve(scene, guess, shift_steps)
+        plan = self._solve(scene, guess, deadline_at, shift)
         if guess is None and not plan.ok and self.config.solver.cold_retry_braking:
-            plan = self._retry_braking(scene, plan)
-        plan = dataclasses.replace(plan, warm_started=guess is not None)
+            plan = self._retry_braking(scene, plan, deadline_at)
+        if self.config.solver.extra_guesses:
+            plan = self._extra_guesses(scene, plan, t0, deadline_at)
+        plan = dataclasses.replace(
+            plan, warm_started=guess is not None, solve_time_s=time.perf_counter() - t0
+        )
         if plan.ok:
             self._last = plan
             self._last_stamp_s = stamp_s

@@ -9,8 +9,9 @@ from numpy.typing import NDArray
 
 FloatArray = NDArray[np.float64]
 
-#: statuses of a plan; only the first two are usable (``Plan.ok``)
-STATUSES = ("solved", "solved_inaccurate", "max_iterations", "infeasible", "error")
+#: statuses of a plan; only the first three are usable (``Plan.ok``): ``deadline`` is the best
+#: iterate that keeps every true constraint when the solve ran out of time
+STATUSES = ("solved", "solved_inaccurate", "deadline", "max_iterations", "infeasible", "error")
 
 
 @dataclass(frozen=True)
@@ -26,7 +27,8 @@ class Plan:
     theta_ddot_radps2, v_cmd_mps
         ``(N,)`` inputs; input ``k`` acts over ``(t_s[k], t_s[k+1]]``.
     status
-        ``"solved" | "solved_inaccurate" | "max_iterations" | "infeasible" | "error"``.
+        ``"solved" | "solved_inaccurate" | "deadline" | "max_iterations" | "infeasible" |
+        "error"``.
     iterations_angular, iterations_velocity
         QP solves of each layer (the joint solver counts its QPs in both).
     solve_time_s
@@ -69,11 +71,15 @@ class Plan:
     max_slack_m: float = 0.0
     warm_started: bool = False
     braking_retry: bool = False
+    qp_solves: int = 0
+    qp_time_s: float = 0.0
+    build_time_s: float = 0.0
+    guesses: int = 1
 
     @property
     def ok(self) -> bool:
-        """Whether the plan may be executed (``solved`` or ``solved_inaccurate``)."""
-        return self.status in ("solved", "solved_inaccurate")
+        """Whether the plan may be executed (``solved``, ``solved_inaccurate``, ``deadline``)."""
+        return self.status in ("solved", "solved_inaccurate", "deadline")
 
     @property
     def iterations(self) -> int:

@@ -9,7 +9,8 @@ once); its ``actuator`` section is the one ``sysid`` writes as ``actuator.toml``
 
 Per tick the planner gets an :class:`EgoState`, a :class:`Goal` and a tuple of
 :class:`Obstacle` (circles with a predicted trajectory over the horizon; see
-:func:`constant_velocity_obstacle` and :func:`road_edge_obstacles`). Every model is frozen and a
+:func:`constant_velocity_obstacle`), :class:`StaticCircles` and :class:`RoadEdge` (a polyline
+the ego stays on one side of). Every model is frozen and a
 bad value raises a ``ValidationError`` (a ``ValueError``) naming the field.
 """
 
@@ -149,6 +150,15 @@ class SolverSettings(_Frozen):
     """Settings of the SCP solvers (AM and joint share them, so the comparison is fair)."""
 
     max_iterations: int = Field(30, gt=0)
+    # the QP solver of every layer and of the joint QP: "daqp" (a dense dual active-set
+    # method, exact at its optimum) or "osqp" (ADMM, to osqp_eps_* accuracy)
+    qp_solver: Literal["daqp", "osqp"] = "daqp"
+    # a tick never runs past this (seconds after it starts; None: no deadline, so that a
+    # result does not depend on the machine's speed). At the deadline the solver returns its
+    # best iterate that keeps the true constraints (status "deadline"), or a failed plan if it
+    # has none. The MPC's extra guesses and the braking retry share the same deadline. The
+    # car's daemon sets 0.06 s (drive.config.PRODUCT_DEADLINE_S) unless configured.
+    deadline_s: float | None = Field(None, gt=0.0)
     # cold start (no previous plan): "straight" = a straight line at the current speed (the
     # brief's); "goal_arc" = the arc from the current pose through the goal, which on a curved
     # road follows the lane (see planner.scp.goal_arc_guess)
@@ -156,47 +166,43 @@ class SolverSettings(_Frozen):
     # a cold start that fails from that guess is solved once more from the braking guess
     # (planner.scp.braking_guess): the same tick, so a failing cold tick takes both solves
     cold_retry_braking: bool = True
+    # MPC: more guesses solved in the same tick when time is left before the deadline
+    # ("straight", "goal_arc", "braking"); the feasible plan of lowest true cost is kept
+    extra_guesses: tuple[Literal["straight", "goal_arc", "braking"], ...] = ()
     # MPC warm start only while the previous plan still describes the car: its speed and
     # position at the elapsed time within these of the measured state (else a cold start;
     # inf: no check). NaN is refused by gt.
     warm_start_max_speed_error_mps: float = Field(2.0, gt=0.0)
     warm_start_max_position_error_m: float = Field(2.0, gt=0.0)
-    # ε of Algorithm 1: converged when a step changes the true cost J by at most
-    # max(cost_tolerance·|J|, cost_tolerance_abs). A smaller absolute floor (1e-4, 1e-6) was
-    # measured: on scenes of small cost (J ~ 1e-2) the ADMM-accurate velocity QPs then crawl a
-    # few % per iteration up to max_iterations instead of reaching IPOPT's cost
+    # ε of Algorithm 1: a layer has converged when its step changes the true cost J by at most
+    # max(cost_tolerance·|J|, cost_tolerance_abs)
     cost_tolerance: float = Field(1e-3, gt=0.0, allow_inf_nan=False)
-    cost_tolerance_abs: float = Field(1e-3, gt=0.0, allow_inf_nan=False)
+    cost_tolerance_abs: float = Field(1e-6, gt=0.0, allow_inf_nan=False)
     trust_region_theta_rad: float = Field(0.2, gt=0.0, allow_inf_nan=False)
     trust_region_v_mps: float = Field(3.0, gt=0.0, allow_inf_nan=False)
-    # MPC warm start of the QPs' duals too: each QP's first solve of a tick starts from its
-    # previous dual re-timed by the elapsed steps (the primal guess is the shifted plan)
-    dual_warm_start: bool = False
+    # actual-vs-predicted decrease of the merit: a step below accept_ratio is rejected (the
+    # trust region shrinks), one above expand_ratio lets it grow back
+    trust_region_accept_ratio: float = Field(0.1, ge=0.0, lt=1.0, allow_inf_nan=False)
+    trust_region_expand_ratio: float = Field(0.75, gt=0.0, le=1.0, allow_inf_nan=False)
     # MPC warm start: the shifted plan's θ̈ re-aligned to the measured heading and yaw rate by a
     # critically damped feedback of this bandwidth onto the previous plan's heading (0: the
     # plain shift). Replayed from a different θ̇₀ the plain shift keeps the yaw-rate error for
-    # the whole horizon (measured in the bench's curve: 0.045 rad/s behind the plan, the guess
-    # ran 5 m wide into the road edge and the tick failed from it)
+    # the whole horizon, and a guess along a bend runs wide into the road edge
     warm_start_heading_bandwidth_radps: float = Field(3.0, ge=0.0, allow_inf_nan=False)
-    velocity_proximal_weight: float = Field(0.0, ge=0.0, allow_inf_nan=False)
     trust_region_shrink: float = Field(0.5, gt=0.0, lt=1.0, allow_inf_nan=False)
     trust_region_min_fraction: float = Field(1.0 / 64.0, gt=0.0, le=1.0, allow_inf_nan=False)
     slack_weight: float = Field(100.0, gt=0.0, allow_inf_nan=False)
     slack_growth: float = Field(10.0, gt=1.0, allow_inf_nan=False)
     slack_weight_max: float = Field(1e4, gt=0.0, allow_inf_nan=False)
-    collision_slots_per_step: int = Field(6, gt=0)
     violation_tolerance_m: float = Field(1e-3, gt=0.0, allow_inf_nan=False)
+    # the QPs' collision and road-edge rows keep this much more distance than the true
+    # constraint, so that the plant's tracking and an inexact QP stay outside it
     collision_backoff_m: float = Field(0.02, ge=0.0, allow_inf_nan=False)
-    # ADMM tolerances: looser ones (1e-3, with polishing) were measured faster but stop the SCP
-    # early at visibly worse plans (the steps crawl), so accuracy comes first
-    osqp_eps_abs: float = Field(1e-4, gt=0.0, allow_inf_nan=False)
-    osqp_eps_rel: float = Field(1e-4, gt=0.0, allow_inf_nan=False)
-    osqp_max_iter: int = Field(4000, gt=0)
-    osqp_polishing: bool = False
-    # how often OSQP checks its termination criteria (OSQP's default)
-    osqp_check_termination: int = Field(25, gt=0)
-    osqp_step_form: bool = False
-    osqp_scaled_termination: bool = False
+    # OSQP (qp_solver = "osqp"): ADMM tolerances and iteration cap
+    osqp_eps_abs: float = Field(1e-6, gt=0.0, allow_inf_nan=False)
+    osqp_eps_rel: float = Field(1e-6, gt=0.0, allow_inf_nan=False)
+    osqp_max_iter: int = Field(20000, gt=0)
+    osqp_polishing: bool = True
 
 
 class PlannerConfig(_Frozen):
@@ -306,50 +312,81 @@ def constant_velocity_obstacle(
     )
 
 
-def road_edge_obstacles(
-    edge_x_m: Sequence[float] | FloatArray,
-    edge_y_m: Sequence[float] | FloatArray,
-    *,
-    outward_normal_sign: float,
-    radius_m: float = 2.0,
-    spacing_m: float = 1.0,
-) -> StaticCircles:
-    """A road edge as one static obstacle: a row of imaginary circles just outside the edge.
+class RoadEdge(_Frozen):
+    """A road edge: a polyline the ego's circles must stay on one side of.
 
-    The polyline ``(edge_x_m, edge_y_m)`` is resampled every ``spacing_m``; each circle is
-    centred ``radius_m`` beyond the edge along the outward normal (``+1``: left of the
-    polyline's direction, ``-1``: right), so its boundary touches the edge.
+    ``road_side`` says on which side of the polyline's direction the road is (``"left"`` for
+    the right-hand edge of a road drawn in its driving direction). The solvers constrain every
+    ego circle, at every step, to the road side of the edge segment nearest to it, its radius
+    included: two half-planes per step and ego circle (the edges on its left and right), not
+    rows of circles.
     """
-    ex = np.asarray(edge_x_m, dtype=float)
-    ey = np.asarray(edge_y_m, dtype=float)
-    if ex.shape != ey.shape or ex.ndim != 1 or ex.size < 2:
-        raise ValueError("edge_y_m: must match edge_x_m, with at least two points")
-    seg = np.hypot(np.diff(ex), np.diff(ey))
-    s = np.concatenate(([0.0], np.cumsum(seg)))
-    s_new = np.arange(0.0, s[-1] + 1e-9, spacing_m)
-    px, py = np.interp(s_new, s, ex), np.interp(s_new, s, ey)
-    tx, ty = np.gradient(px), np.gradient(py)
-    norm = np.hypot(tx, ty)
-    nx, ny = -ty / norm * outward_normal_sign, tx / norm * outward_normal_sign
-    cx, cy = px + radius_m * nx, py + radius_m * ny
-    return StaticCircles(
-        centre_x_m=cx, centre_y_m=cy, radius_m=radius_m, free_side_x=-nx, free_side_y=-ny
+
+    x_m: Vector
+    y_m: Vector
+    road_side: Literal["left", "right"]
+
+    @model_validator(mode="after")
+    def _consistent(self) -> RoadEdge:
+        if len(self.x_m) != len(self.y_m) or len(self.x_m) < 2:
+            raise ValueError(
+                f"y_m: a road edge needs matching x_m and y_m with at least two points "
+                f"(got {len(self.x_m)} and {len(self.y_m)})"
+            )
+        if np.any(np.hypot(np.diff(self.x_m), np.diff(self.y_m)) <= 1e-9):
+            raise ValueError("x_m: a road edge's consecutive points must differ")
+        return self
+
+    def segments(self) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """``(start, end, inward normal)`` of every segment, each ``(S, 2)``."""
+        pts = np.stack([self.x_m, self.y_m], axis=-1)
+        a, b = pts[:-1], pts[1:]
+        d = b - a
+        d /= np.hypot(d[:, 0], d[:, 1])[:, None]
+        left = np.stack([-d[:, 1], d[:, 0]], axis=-1)
+        return a, b, left if self.road_side == "left" else -left
+
+
+def road_edge_from_circle_row(
+    x_m: float,
+    y_m: float,
+    theta_rad: float,
+    circle_offsets_m: Sequence[float],
+    *,
+    radius_m: float,
+    road_side: Literal["left", "right"],
+) -> RoadEdge:
+    """The edge a row of static circles stands for: the row moved by its radius to the road.
+
+    A map or perception that sends a road edge as circles placed just outside it (circle ``k``
+    at ``circle_offsets_m[k]`` along ``theta_rad`` from ``(x_m, y_m)``, their surfaces touching
+    the edge) gives the polyline of the edge itself; ``road_side`` is relative to the row's
+    heading. A row of one circle becomes its tangent, 1 m either side.
+    """
+    off = np.asarray(sorted(circle_offsets_m), dtype=float)
+    if off.size == 1:
+        off = np.array([off[0] - 1.0, off[0] + 1.0])
+    else:
+        keep = np.concatenate(([True], np.diff(off) > 1e-6))
+        off = off[keep]
+        if off.size == 1:
+            off = np.array([off[0] - 1.0, off[0] + 1.0])
+    c, s = math.cos(theta_rad), math.sin(theta_rad)
+    sign = 1.0 if road_side == "left" else -1.0
+    nx, ny = -s * sign, c * sign
+    return RoadEdge(
+        x_m=x_m + off * c + radius_m * nx,
+        y_m=y_m + off * s + radius_m * ny,
+        road_side=road_side,
     )
 
 
 class StaticCircles(_Frozen):
-    """A static obstacle made of circles of one radius at given centres (e.g. a road edge).
-
-    ``free_side_x/_y`` (optional, one unit vector per circle) point from each circle towards
-    the drivable side: a road edge is a wall, and a guess that left the road through it must be
-    pulled back, not pushed further out (see :func:`planner.scp.select_slots`).
-    """
+    """A static obstacle made of circles of one radius at given centres."""
 
     centre_x_m: Vector
     centre_y_m: Vector
     radius_m: float = Field(gt=0.0, allow_inf_nan=False)
-    free_side_x: Vector | None = None
-    free_side_y: Vector | None = None
 
     @model_validator(mode="after")
     def _consistent(self) -> StaticCircles:
@@ -358,12 +395,6 @@ class StaticCircles(_Frozen):
                 f"centre_y_m: has {len(self.centre_y_m)} entries, centre_x_m has "
                 f"{len(self.centre_x_m)} (the arrays must have the same length)"
             )
-        if (self.free_side_x is None) != (self.free_side_y is None):
-            raise ValueError("free_side_y: give both free_side_x and free_side_y, or neither")
-        if self.free_side_x is not None and self.free_side_y is not None:
-            for name in ("free_side_x", "free_side_y"):
-                if len(getattr(self, name)) != len(self.centre_x_m):
-                    raise ValueError(f"{name}: needs one entry per circle")
         return self
 
     def centres(self, n_samples: int) -> FloatArray:
@@ -373,7 +404,7 @@ class StaticCircles(_Frozen):
 
 
 #: anything the planner avoids
-AnyObstacle = Obstacle | StaticCircles
+AnyObstacle = Obstacle | StaticCircles | RoadEdge
 
 
 def check_horizon(obstacles: Sequence[AnyObstacle], n_steps: int) -> None:

@@ -6,10 +6,16 @@ constraints as true circles ``‖p - o‖² ≥ R²``, the exact Hessian from Ca
 differentiation, warm-started from the same guess the SCP solvers get.
 
 To keep the NLP small the solver keeps, for every step, ego circle and obstacle, the
-``circles_per_pair`` obstacle circles nearest to the guess (road edges have hundreds of circles);
-after the solve the true violation is checked against *all* circles and, if any is violated, the
-selection is redone around the solution and the NLP solved again (``max_rounds``). The NLP is
+``circles_per_pair`` obstacle circles nearest to the guess, and for every road edge side the
+half-plane of the segment nearest to the guess (as the SCPs do); after the solve the true
+violation is checked against *all* circles and segments and, if any is violated, the selection
+is redone around the solution and the NLP solved again (``max_rounds``). The radii carry the
+SCPs' back-off (``solver.collision_backoff_m``), so all three solve the same problem. The NLP is
 built once per obstacle count and reused with new parameters, as a user of CasADi would.
+
+Warm start (:meth:`ReferenceSolver.solve` with ``warm``): the primal guess, and the multipliers
+of the previous solve re-timed by the elapsed steps, with ``warm_start_init_point`` and a small
+``mu_init`` so that IPOPT starts near the central path instead of from scratch.
 
 ``casadi`` is imported lazily: it is not a runtime dependency of the planner.
 """
@@ -31,6 +37,7 @@ from planner.problem import PlannerConfig
 from planner.scp import (
     Scene,
     cold_guess,
+    edge_clearance,
     max_violation_m,
     nearest_per_group,
     roll,
@@ -49,8 +56,8 @@ _STATUS = {
 }
 
 
-#: (nlpsol function, lbx, ubx, lbg, ubg)
-_Built = tuple[Any, FloatArray, FloatArray, FloatArray, FloatArray]
+#: (nlpsol function, its warm-start twin, lbx, ubx, lbg, ubg, constraints per step)
+_Built = tuple[Any, Any, FloatArray, FloatArray, FloatArray, FloatArray, int]
 
 
 def _import_casadi() -> Any:
@@ -70,7 +77,7 @@ class ReferenceSolver:
         self,
         config: PlannerConfig,
         *,
-        circles_per_pair: int = 2,
+        circles_per_pair: int = 1,
         max_rounds: int = 3,
         tol: float = 1e-6,
         max_iter: int = 500,
@@ -90,6 +97,15 @@ class ReferenceSolver:
             "ipopt.hessian_approximation": "exact",
         }
         self._cache: dict[tuple[int, str], _Built] = {}
+        self._warm_options = {
+            **self._options,
+            "ipopt.warm_start_init_point": "yes",
+            "ipopt.mu_init": 1e-4,
+            "ipopt.warm_start_bound_push": 1e-6,
+            "ipopt.warm_start_mult_bound_push": 1e-6,
+        }
+        #: (lam_x, lam_g) of the last solve, for the next warm start
+        self._duals: tuple[FloatArray, FloatArray] | None = None
 
     # ------------------------------------------------------------------ NLP
     def _build(self, scene: Scene, n_groups: int) -> _Built:
@@ -120,7 +136,11 @@ class ReferenceSolver:
         p_ox = ca.SX.sym("ox", n * n_ego * n_obs)
         p_oy = ca.SX.sym("oy", n * n_ego * n_obs)
         p_or = ca.SX.sym("orad", n * n_ego * n_obs)
-        params = ca.vertcat(p_state, p_goal, p_vprev, p_reach, p_ox, p_oy, p_or)
+        # road edges: per step, ego circle and side the half-plane ex·p_x + ey·p_y ≥ ec
+        p_ex = ca.SX.sym("ex", n * n_ego * 2)
+        p_ey = ca.SX.sym("ey", n * n_ego * 2)
+        p_ec = ca.SX.sym("ec", n * n_ego * 2)
+        params = ca.vertcat(p_state, p_goal, p_vprev, p_reach, p_ox, p_oy, p_or, p_ex, p_ey, p_ec)
         actuator = scene.actuator
 
         def decay(speed: Any) -> Any:
@@ -167,6 +187,11 @@ class ReferenceSolver:
                     g.append((cx - p_ox[k]) ** 2 + (cy - p_oy[k]) ** 2 - p_or[k] ** 2)
                     lbg.append(0.0)
                     ubg.append(ca.inf)
+                for side in range(2):
+                    k = (i * n_ego + e) * 2 + side
+                    g.append(p_ex[k] * cx + p_ey[k] * cy - p_ec[k])
+                    lbg.append(0.0)
+                    ubg.append(ca.inf)
             prev = [x[i], y[i], th[i], rate[i], v[i]]
         d2 = ca.vertcat(p_vprev, vc)
         jerk = ca.sumsqr((d2[:-2] - 2 * d2[1:-1] + d2[2:]) / dt**2)
@@ -180,6 +205,7 @@ class ReferenceSolver:
         nlp = {"x": z, "p": params, "f": cost, "g": ca.vertcat(*g)}
         try:
             solver = ca.nlpsol("reference", "ipopt", nlp, self._options)
+            warm = ca.nlpsol("reference_warm", "ipopt", nlp, self._warm_options)
         except RuntimeError as e:
             raise SolverError(f"casadi could not build the NLP: {e}") from e
         inf = np.inf
@@ -206,7 +232,15 @@ class ReferenceSolver:
                 big,
             )
         )
-        built = (solver, lbx, ubx, np.asarray(lbg, dtype=float), np.asarray(ubg, dtype=float))
+        built = (
+            solver,
+            warm,
+            lbx,
+            ubx,
+            np.asarray(lbg, dtype=float),
+            np.asarray(ubg, dtype=float),
+            len(g) // n,
+        )
         self._cache[key] = built
         return built
 
@@ -227,19 +261,47 @@ class ReferenceSolver:
         shape = (n, n_ego, n_groups * per)
         ox = np.where(valid, centres[steps, index, 0], _FAR_M).reshape(shape)
         oy = np.where(valid, centres[steps, index, 1], _FAR_M).reshape(shape)
-        orad = np.where(valid, scene.obstacle_radius_m[index], 0.0).reshape(shape)
+        backoff = scene.config.solver.collision_backoff_m
+        orad = np.where(valid, scene.obstacle_radius_m[index] + backoff, 0.0).reshape(shape)
         return ox.ravel(), oy.ravel(), orad.ravel()
 
+    def _select_edges(self, scene: Scene, traj: Any) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """Per (step, ego circle, side) the half-plane of the nearest edge segment."""
+        n, n_ego = scene.n_steps, len(scene.ego_offsets_m)
+        ex = np.zeros((n, n_ego, 2))
+        ey = np.zeros((n, n_ego, 2))
+        ec = np.full((n, n_ego, 2), -_FAR_M)
+        if len(scene.edge_start):
+            clear, seg = edge_clearance(scene, traj)
+            found = np.isfinite(clear)
+            normal = scene.edge_normal[seg]
+            offset = np.sum(normal * scene.edge_start[seg], axis=-1)
+            offset += scene.ego_radius_m + scene.config.solver.collision_backoff_m
+            ex = np.where(found, normal[..., 0], 0.0)
+            ey = np.where(found, normal[..., 1], 0.0)
+            ec = np.where(found, offset, -_FAR_M)
+        return ex.ravel(), ey.ravel(), ec.ravel()
+
     # ------------------------------------------------------------------ solve
-    def solve(self, scene: Scene, guess: tuple[FloatArray, FloatArray] | None = None) -> Plan:
-        """Solve the exact NLP from ``guess = (θ̈, v_c)`` (``solver.cold_guess`` if ``None``)."""
+    def solve(
+        self,
+        scene: Scene,
+        guess: tuple[FloatArray, FloatArray] | None = None,
+        *,
+        shift_steps: int | None = None,
+    ) -> Plan:
+        """Solve the exact NLP from ``guess = (θ̈, v_c)`` (``solver.cold_guess`` if ``None``).
+
+        ``shift_steps``: the guess is the previous solve's plan shifted by that many steps;
+        its multipliers, shifted alike, warm-start IPOPT's duals (``None``: a cold start).
+        """
         if scene.config != self.config:
             raise SolverError("the scene was made for another PlannerConfig than this solver")
         t_start = time.perf_counter()
         n, dt = scene.n_steps, scene.dt_s
         lim = scene.config.limits
         n_groups = len(scene.group_slices)
-        solver, lbx, ubx, lbg, ubg = self._build(scene, n_groups)
+        cold_solver, warm_solver, lbx, ubx, lbg, ubg, per_step = self._build(scene, n_groups)
         theta_ddot, v_cmd = cold_guess(scene) if guess is None else guess
         traj = roll(scene, np.asarray(theta_ddot, float), np.asarray(v_cmd, float))
         steps = np.arange(1, n + 1)
@@ -249,9 +311,13 @@ class ReferenceSolver:
         ubx = ubx.copy()
         lbx[2 * n : 3 * n] = -rate_max
         ubx[2 * n : 3 * n] = rate_max
+        duals = None
+        if shift_steps is not None and self._duals is not None:
+            duals = _shift_duals(self._duals, shift_steps, n, per_step)
         status, message, iterations = "error", "", 0
         for _ in range(self.max_rounds):
             ox, oy, orad = self._select(scene, traj)
+            ex, ey, ec = self._select_edges(scene, traj)
             params = np.concatenate(
                 (
                     np.asarray(scene.state),
@@ -261,6 +327,9 @@ class ReferenceSolver:
                     ox,
                     oy,
                     orad,
+                    ex,
+                    ey,
+                    ec,
                 )
             )
             x0 = np.concatenate(
@@ -274,8 +343,14 @@ class ReferenceSolver:
                     traj.y_m[1:],
                 )
             )
+            args: dict[str, Any] = {"x0": x0, "p": params, "lbx": lbx, "ubx": ubx}
+            args.update(lbg=lbg, ubg=ubg)
+            solver = cold_solver
+            if duals is not None:
+                solver = warm_solver
+                args.update(lam_x0=duals[0], lam_g0=duals[1])
             try:
-                sol = solver(x0=x0, p=params, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
+                sol = solver(**args)
             except RuntimeError as e:
                 raise SolverError(f"IPOPT failed: {e}") from e
             stats = solver.stats()
@@ -287,9 +362,14 @@ class ReferenceSolver:
             if not np.all(np.isfinite(z)):
                 status, message = "error", "IPOPT returned non-finite values"
                 break
+            duals = (
+                np.asarray(sol["lam_x"], dtype=float).ravel(),
+                np.asarray(sol["lam_g"], dtype=float).ravel(),
+            )
             traj = roll(scene, z[:n], z[n : 2 * n])
             if max_violation_m(scene, traj) <= scene.config.solver.violation_tolerance_m:
                 break
+        self._duals = duals if status in ("solved", "solved_inaccurate") else None
         return make_plan(
             scene,
             traj,
@@ -300,3 +380,16 @@ class ReferenceSolver:
             solver=self.name,
             message=message,
         )
+
+
+def _shift_duals(
+    duals: tuple[FloatArray, FloatArray], steps: int, n: int, per_step: int
+) -> tuple[FloatArray, FloatArray] | None:
+    """Multipliers re-timed ``steps`` later: each per-step block moved up, its last kept."""
+    lam_x, lam_g = duals
+    if lam_x.size % n or lam_g.size != n * per_step:
+        return None
+    src = np.minimum(np.arange(n) + steps, n - 1)
+    lam_x = lam_x.reshape(-1, n)[:, src].ravel()
+    lam_g = lam_g.reshape(n, per_step)[src].ravel()
+    return lam_x, lam_g

@@ -1,4 +1,4 @@
-"""Pieces shared by the AM and joint SCP solvers: geometry, cost, OSQP with a fixed pattern.
+"""Pieces shared by the AM and joint SCP solvers: geometry, cost, collision rows, steps.
 
 Collision constraints. The ego is a union of circles on its axis, every obstacle a union of
 circles. For an ego circle centre ``p`` and an obstacle circle centre ``o`` with combined radius
@@ -11,12 +11,14 @@ instead (the two agree at ``d̄ = R``; the paper's form is unbounded as ``d̄ �
 guess is deep inside (``d̄ < R/2``) and on the other side of the obstacle than the ego is now,
 the normal ``n`` of the current relative position (step 0) is used: a cold guess driving
 through a lead vehicle would otherwise get a normal pointing through it. The QP radius carries
-a small back-off (``solver.collision_backoff_m``) for inexact solves.
+a small back-off (``solver.collision_backoff_m``).
 
-To keep the QP's sparsity fixed, each step has ``K`` collision *slots* (rows). Every iteration
-the slots are filled with the ``K`` (ego circle, obstacle) pairs of smallest true clearance at
-that step along the guess (per pair the obstacle's nearest circle); unused slots are disabled
-by infinite bounds. The true violation is always checked over *all* circles.
+Every (ego circle, obstacle circle) pair at every step gets its row unless it provably cannot
+bind: each layer bounds how far an ego circle can move from the guess within its own
+constraints (:func:`collision_rows`' ``reach_m``), and a row whose clearance at the guess is
+larger is redundant in that QP. Road edges (:class:`~planner.problem.RoadEdge`) are half-planes:
+per step and ego circle the nearest edge segment on its left and on its right.
+The true violation is always checked against every circle and every edge segment.
 """
 
 from __future__ import annotations
@@ -30,13 +32,22 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
-from planner.models import ActuatorModel, Trajectory, angular_maps, rollout
+from planner import kernels
+from planner.models import (
+    ActuatorModel,
+    FirstOrderActuator,
+    LinearActuator,
+    Trajectory,
+    angular_maps,
+    rollout,
+)
 from planner.problem import (
     AnyObstacle,
     EgoState,
     Goal,
     Limits,
     PlannerConfig,
+    RoadEdge,
     SolverSettings,
     StaticCircles,
     check_horizon,
@@ -67,8 +78,20 @@ class Scene:
     # a scipy cKDTree for static obstacles (in world coordinates, i.e. before subtracting
     # ``origin``, so one tree serves every tick), else None
     group_trees: tuple[Any, ...]
-    free_side: FloatArray  # (C, 2) unit vector towards the drivable side, 0 if none
+    # road edge segments relative to ``origin``: start, end, unit normal towards the road
+    # (each (S, 2)) and the edge each belongs to (S,)
+    edge_start: FloatArray
+    edge_end: FloatArray
+    edge_normal: FloatArray
+    edge_group: IntArray
+    edge_length2: FloatArray  # (S,) squared lengths
+    edge_dir: FloatArray  # (S, 2) end - start
+    edge_inv_length2: FloatArray  # (S,)
+    edge_end_reach: FloatArray  # (S,) EDGE_END_M as a fraction of each segment's length
     ego_offsets_m: FloatArray  # (E,)
+    ego_radius_m: float
+    #: how far any plan's ego circle can be from any other plan's at the same step
+    reach_m: float
     t_theta: FloatArray
     t_rate: FloatArray
     #: nearest circles of the few trajectories an iteration looks at more than once
@@ -76,6 +99,22 @@ class Scene:
     _nearest: dict[int, tuple[Trajectory, tuple[FloatArray, IntArray]]] = field(
         default_factory=dict, init=False, compare=False, repr=False
     )
+    _costs: dict[int, tuple[Trajectory, dict[str, float]]] = field(
+        default_factory=dict, init=False, compare=False, repr=False
+    )
+    _cache: dict[tuple[str, int], tuple[Trajectory, Any]] = field(
+        default_factory=dict, init=False, compare=False, repr=False
+    )
+
+    @property
+    def moving_columns(self) -> IntArray:
+        """Columns of the circles of obstacles without a k-d tree (the moving ones)."""
+        cols = [
+            np.arange(sl.start, sl.stop)
+            for sl, tree in zip(self.group_slices, self.group_trees, strict=True)
+            if tree is None
+        ]
+        return np.concatenate(cols) if cols else np.zeros(0, dtype=np.intp)
 
     @property
     def n_steps(self) -> int:
@@ -97,27 +136,42 @@ def make_scene(
     maps: tuple[FloatArray, FloatArray] | None = None,
     tree_cache: dict[int, tuple[StaticCircles, Any]] | None = None,
 ) -> Scene:
-    """Validate the horizon of the obstacles and flatten them into circle arrays.
+    """Validate the horizon of the obstacles and flatten them into circle and segment arrays.
 
     ``tree_cache`` (kept by the caller across ticks) holds the k-d tree of every static
-    obstacle object seen, so a road edge passed again is not re-indexed every tick.
+    obstacle object seen, so a large static obstacle passed again is not re-indexed every tick.
+    Road edge segments farther from the ego than it can travel within the horizon are left out
+    (they cannot bind).
     """
     n = config.horizon_steps
     check_horizon(obstacles, n)
-    centres, radii, groups, slices, trees, sides = [], [], [], [], [], []
+    origin = np.array([ego.x_m, ego.y_m])
+    centres, radii, groups, slices, trees = [], [], [], [], []
+    seg_a: list[FloatArray] = []
+    seg_b: list[FloatArray] = []
+    seg_n: list[FloatArray] = []
+    seg_g: list[IntArray] = []
+    reach = travel_bound_m(config, ego.v_mps) + float(np.max(np.abs(config.ego.circle_offsets_m)))
     start = 0
-    for k, obs in enumerate(obstacles):
-        c = obs.centres(n + 1) - np.array([ego.x_m, ego.y_m])
+    k = 0
+    for obs in obstacles:
+        if isinstance(obs, RoadEdge):
+            a, b, normal = obs.segments()
+            a, b = a - origin, b - origin
+            near = _segment_distance(np.zeros((1, 2)), a, b)[0] <= reach + 1.0
+            seg_a.append(a[near])
+            seg_b.append(b[near])
+            seg_n.append(normal[near])
+            seg_g.append(np.full(int(near.sum()), len(seg_g)))
+            continue
+        c = obs.centres(n + 1) - origin
         trees.append(_static_tree(obs, tree_cache) if isinstance(obs, StaticCircles) else None)
-        if isinstance(obs, StaticCircles) and obs.free_side_x is not None:
-            sides.append(np.stack([obs.free_side_x, np.asarray(obs.free_side_y)], axis=-1))
-        else:
-            sides.append(np.zeros((c.shape[1], 2)))
         centres.append(c)
         radii.append(np.full(c.shape[1], obs.radius_m))
         groups.append(np.full(c.shape[1], k))
         slices.append(slice(start, start + c.shape[1]))
         start += c.shape[1]
+        k += 1
     if centres:
         all_centres = np.concatenate(centres, axis=1)
         all_radii = np.concatenate(radii)
@@ -126,6 +180,12 @@ def make_scene(
         all_centres = np.zeros((n + 1, 0, 2))
         all_radii = np.zeros(0)
         all_groups = np.zeros(0, dtype=np.intp)
+
+    def cat(parts: list[FloatArray], shape: tuple[int, ...]) -> FloatArray:
+        return np.concatenate(parts) if parts else np.zeros(shape)
+
+    edge_a, edge_b = cat(seg_a, (0, 2)), cat(seg_b, (0, 2))
+    length2 = np.maximum(np.sum((edge_b - edge_a) ** 2, axis=-1), 1e-18)
     # the goal heading is taken as the representative nearest the current heading
     dth = math.remainder(goal.theta_rad - ego.theta_rad, 2 * math.pi)
     if maps is None:
@@ -142,11 +202,53 @@ def make_scene(
         obstacle_group=all_groups.astype(np.intp),
         group_slices=tuple(slices),
         group_trees=tuple(trees),
-        free_side=np.concatenate(sides) if sides else np.zeros((0, 2)),
+        edge_start=edge_a,
+        edge_end=edge_b,
+        edge_normal=cat(seg_n, (0, 2)),
+        edge_group=np.concatenate(seg_g).astype(np.intp) if seg_g else np.zeros(0, np.intp),
+        edge_length2=length2,
+        edge_dir=edge_b - edge_a,
+        edge_inv_length2=1.0 / length2,
+        edge_end_reach=EDGE_END_M / np.sqrt(length2),
         ego_offsets_m=np.asarray(config.ego.circle_offsets_m, dtype=float),
+        ego_radius_m=config.ego.circle_radius_m,
+        reach_m=2.0 * reach,
         t_theta=maps[0],
         t_rate=maps[1],
     )
+
+
+def travel_bound_m(config: PlannerConfig, v0_mps: float) -> float:
+    """How far the ego's reference point can get within the horizon under the speed bounds."""
+    lim = config.limits
+    t = np.arange(1, config.horizon_steps + 1) * config.dt_s
+    speed = np.minimum(max(lim.speed_max_mps, v0_mps), v0_mps + lim.accel_max_mps2 * t)
+    return float(np.sum(speed) * config.dt_s)
+
+
+def speed_envelope(scene: Scene) -> tuple[FloatArray, FloatArray]:
+    """Lowest and highest body speed ``v[1..N]`` any plan can have (the acceleration bounds).
+
+    Under either acceleration bound the body speed changes by at most ``[a_min, a_max] Δt`` a
+    step (with the bound on the command, by ``1 - m`` of that), and it stays in
+    ``[0, max(v_max, v_0)]``.
+    """
+    lim = scene.config.limits
+    v0 = float(scene.state[4])
+    t = np.arange(1, scene.n_steps + 1) * scene.dt_s
+    lo = np.maximum(v0 + lim.accel_min_mps2 * t, 0.0)
+    hi = np.minimum(v0 + lim.accel_max_mps2 * t, max(lim.speed_max_mps, v0))
+    return lo, hi
+
+
+def _segment_distance(p: FloatArray, a: FloatArray, b: FloatArray) -> FloatArray:
+    """Distance of each point ``p[..., 2]`` to each segment ``a→b`` (``(S, 2)``): ``(..., S)``."""
+    d = b - a
+    length2 = np.maximum(np.sum(d * d, axis=-1), 1e-18)
+    rel = p[..., None, :] - a
+    t = np.clip(np.sum(rel * d, axis=-1) / length2, 0.0, 1.0)
+    closest = rel - t[..., None] * d
+    return np.asarray(np.hypot(closest[..., 0], closest[..., 1]), dtype=float)
 
 
 #: static obstacles whose trees a planner keeps (a scene has a handful: the road edges)
@@ -168,10 +270,37 @@ def _static_tree(obs: StaticCircles, cache: dict[int, tuple[StaticCircles, Any]]
 
 def ego_centres(traj: Trajectory, offsets_m: FloatArray) -> FloatArray:
     """Ego circle centres ``(N+1, E, 2)``."""
-    c, s = np.cos(traj.theta_rad), np.sin(traj.theta_rad)
-    cx = traj.x_m[:, None] + offsets_m[None, :] * c[:, None]
-    cy = traj.y_m[:, None] + offsets_m[None, :] * s[:, None]
-    return np.stack([cx, cy], axis=-1)
+    return kernels.ego_centres(traj.x_m, traj.y_m, traj.theta_rad, offsets_m)
+
+
+def scene_ego_centres(scene: Scene, traj: Trajectory) -> FloatArray:
+    """:func:`ego_centres` of ``traj``, computed once per trajectory and scene."""
+    return _cached(scene, "ego", traj, lambda: ego_centres(traj, scene.ego_offsets_m))
+
+
+def _cached(scene: Scene, name: str, traj: Trajectory, make: Any) -> Any:
+    """A per-trajectory value kept by the scene (keyed by identity: trajectories are not
+    changed once made); the few an SCP iteration looks at more than once."""
+    key = (name, id(traj))
+    hit = scene._cache.get(key)
+    if hit is not None and hit[0] is traj:
+        return hit[1]
+    value = make()
+    if len(scene._cache) >= 4 * _NEAREST_CACHE:
+        scene._cache.pop(next(iter(scene._cache)))
+    scene._cache[key] = (traj, value)
+    return value
+
+
+def circle_clearance(scene: Scene, traj: Trajectory) -> FloatArray:
+    """``(N,)``: the smallest true clearance ``‖p - o‖ - R`` of any ego and obstacle circle
+    at each step ``1..N`` (``+inf`` without obstacles). Computed once per trajectory."""
+
+    def make() -> FloatArray:
+        ego = scene_ego_centres(scene, traj)[1:]
+        return kernels.circle_clearance(ego, scene.obstacle_centres[1:], scene.obstacle_radius_m)
+
+    return np.asarray(_cached(scene, "circles", traj, make), dtype=float)
 
 
 def nearest_per_group(scene: Scene, traj: Trajectory, k: int = 1) -> tuple[FloatArray, IntArray]:
@@ -207,7 +336,7 @@ def nearest_per_group(scene: Scene, traj: Trajectory, k: int = 1) -> tuple[Float
 
 
 #: trajectories whose nearest circles a scene keeps (an SCP iteration needs two or three)
-_NEAREST_CACHE = 4
+_NEAREST_CACHE = 8
 
 
 def nearest_circles(scene: Scene, traj: Trajectory) -> tuple[FloatArray, IntArray]:
@@ -227,96 +356,178 @@ def nearest_circles(scene: Scene, traj: Trajectory) -> tuple[FloatArray, IntArra
     return result
 
 
+def edge_clearance(scene: Scene, traj: Trajectory) -> tuple[FloatArray, IntArray]:
+    """Signed clearance of every ego circle to the nearest road edge on its right and left.
+
+    A segment counts where the circle's projection falls on it or within ``EDGE_END_M`` of its
+    ends. Returns ``(clearance, segment)`` of shape ``(N, E, 2)`` for steps ``1..N``: the
+    distance of the circle to the nearest edge segment whose road side faces it from the
+    right (``[..., 0]``) or the left (``[..., 1]``) of its heading, negative on the wrong side,
+    less the ego radius; ``+inf``/``0`` where there is no such edge. Computed once per
+    trajectory.
+    """
+
+    def make() -> tuple[FloatArray, IntArray]:
+        return kernels.edge_clearance(
+            scene_ego_centres(scene, traj)[1:],
+            scene.edge_start,
+            scene.edge_dir,
+            scene.edge_normal,
+            scene.edge_inv_length2,
+            scene.edge_end_reach,
+            np.ascontiguousarray(traj.theta_rad[1:]),
+            scene.ego_radius_m,
+        )
+
+    return _cached(scene, "edges", traj, make)
+
+
+#: how far past the ends of its segments a road edge still constrains the ego (bridges the
+#: gaps between the pieces of an edge sent as rows of circles, 2 m apart in the simulator)
+EDGE_END_M = 2.5
+
+
+def step_penetration_m(scene: Scene, traj: Trajectory) -> FloatArray:
+    """Largest penetration of any true constraint (circles, road edges) at each step ``1..N``."""
+    worst = np.zeros(scene.n_steps)
+    if scene.group_slices:
+        worst = np.maximum(worst, -circle_clearance(scene, traj))
+    if len(scene.edge_start):
+        edge, _ = edge_clearance(scene, traj)
+        worst = np.maximum(worst, -edge.min(axis=(1, 2)))
+    return worst
+
+
 def max_violation_m(scene: Scene, traj: Trajectory) -> float:
-    """Largest penetration of the true collision constraints (``0`` if none)."""
-    if not scene.group_slices:
-        return 0.0
-    clear, _ = nearest_circles(scene, traj)
-    return float(max(0.0, -np.min(clear)))
+    """Largest penetration of the true collision and road-edge constraints (``0`` if none)."""
+    return float(step_penetration_m(scene, traj).max(initial=0.0))
 
 
 def merit(scene: Scene, traj: Trajectory, slack_weight: float) -> float:
-    """True cost plus the slack penalty the QPs use, on the true per-step penetration."""
-    total = cost_terms(scene, traj)["total"]
-    if not scene.group_slices:
-        return total
-    clear, _ = nearest_circles(scene, traj)
-    penetration = np.maximum(-clear.min(axis=(1, 2, 3)), 0.0)
-    return total + slack_weight * float(penetration @ penetration)
+    """True cost plus the slack penalty the QPs use, on the largest true penetration."""
+    return cost_terms(scene, traj)["total"] + slack_penalty(
+        slack_weight, max_violation_m(scene, traj)
+    )
+
+
+def slack_penalty(weight: float, slack_m: float) -> float:
+    """``w_s (s + s²)``: the price of a penetration ``s`` (an exact L-infinity penalty: its slope at
+    zero is ``w_s``, so once ``w_s`` exceeds the constraints' multipliers a solution keeps
+    them; the square keeps the QPs strictly convex)."""
+    return weight * (slack_m + slack_m * slack_m)
 
 
 @dataclass(frozen=True)
-class Slots:
-    """The filled collision slots, flattened to ``N*K`` rows (row ``r`` is step ``r // K``)."""
+class Rows:
+    """Linearized collision and road-edge rows: ``normalᵀ(p - p̄) + s ≥ -margin``.
 
-    active: NDArray[np.bool_]
-    step: IntArray  # 0-based input index (state index step+1)
-    ego_offset_m: FloatArray
-    normal: FloatArray  # (N*K, 2)
-    margin_m: FloatArray  # (d̄² - R²)/(2 d̄)
+    ``p`` is the centre of ego circle ``ego`` at state ``step + 1``; ``margin`` is the row's
+    clearance at the guess (back-off included); ``source`` the obstacle circle's column, or
+    ``C +`` the edge segment's index for a road-edge row.
+    """
+
+    step: IntArray
+    ego: IntArray
+    source: IntArray
+    normal: FloatArray  # (R, 2)
+    margin_m: FloatArray
+
+    def __len__(self) -> int:
+        return int(self.step.size)
+
+    def select(self, keep: NDArray[np.bool_] | IntArray) -> Rows:
+        """The rows where ``keep`` (a mask or indices)."""
+        return Rows(
+            self.step[keep],
+            self.ego[keep],
+            self.source[keep],
+            self.normal[keep],
+            self.margin_m[keep],
+        )
 
 
-def select_slots(scene: Scene, traj: Trajectory, k_slots: int) -> Slots:
-    """Fill each step's ``k_slots`` rows with the closest (ego circle, obstacle) pairs."""
-    n = scene.n_steps
-    n_ego = len(scene.ego_offsets_m)
-    rows = n * k_slots
-    active = np.zeros(rows, dtype=bool)
-    step = np.repeat(np.arange(n), k_slots)
-    ego_off = np.zeros(rows)
-    normal = np.zeros((rows, 2))
-    margin = np.zeros(rows)
-    if not scene.group_slices:
-        return Slots(active, step, ego_off, normal, margin)
-    # nearest circle of every obstacle for every (step, ego circle): (N, E, G)
-    best_clear, best_c = (a[..., 0] for a in nearest_circles(scene, traj))
-    n_pairs = n_ego * len(scene.group_slices)
-    flat_clear = best_clear.reshape(n, n_pairs)
-    flat_c = best_c.reshape(n, n_pairs)
-    flat_e = np.broadcast_to(np.arange(n_ego)[:, None], (n_ego, len(scene.group_slices)))
-    flat_e = np.broadcast_to(flat_e.reshape(1, n_pairs), (n, n_pairs))
-    take = min(k_slots, n_pairs)
-    if n_pairs > k_slots:
-        order = np.argpartition(flat_clear, take - 1, axis=1)[:, :take]
-    else:
-        order = np.broadcast_to(np.arange(n_pairs), (n, n_pairs))
-    c_sel = np.take_along_axis(flat_c, order, axis=1)
-    e_sel = np.take_along_axis(flat_e, order, axis=1)
-    steps = np.broadcast_to(np.arange(n)[:, None], (n, take))
-    all_ego = ego_centres(traj, scene.ego_offsets_m)
-    p = all_ego[1:][steps, e_sel]  # (N, take, 2)
-    o = scene.obstacle_centres[1:][steps, c_sel]
-    # the QPs keep a small back-off so that the residual of an inexact (ADMM) solve and of the
-    # quadratic slack penalty stays inside it; the true check uses the real radius
-    radius = scene.obstacle_radius_m[c_sel] + scene.config.solver.collision_backoff_m
-    diff = p - o
-    dist = np.maximum(np.hypot(diff[..., 0], diff[..., 1]), 1e-6)
-    unit = diff / dist[..., None]
-    # A guess deep inside a circle (d̄ < R/2) past the obstacle's centre gives a normal pointing
-    # *through* it (opposite to the side the ego is on now, step 0). There the current side is
-    # kept instead, with the tangent half-plane n₀ᵀ(p - o) ≥ R (a valid restriction too).
-    diff0 = all_ego[0][e_sel] - scene.obstacle_centres[0][c_sel]
-    dist0 = np.hypot(diff0[..., 0], diff0[..., 1])
-    unit0 = diff0 / np.maximum(dist0, 1e-6)[..., None]
-    inside = dist < radius
-    use0 = (dist < 0.5 * radius) & (dist0 >= radius) & (np.sum(unit * unit0, axis=-1) < 0.0)
-    unit = np.where(use0[..., None], unit0, unit)
-    # a guess beyond a road edge (on the far side of the wall of circles) keeps the normal
-    # towards the road, so the restriction pulls it back instead of pushing it further out
-    side = scene.free_side[c_sel]
-    wrong_side = np.sum(unit * side, axis=-1) < 0.0
-    unit = np.where(wrong_side[..., None], side, unit)
-    row_idx = (steps * k_slots + np.arange(take)[None, :]).ravel()
-    active[row_idx] = True
-    ego_off[row_idx] = scene.ego_offsets_m[e_sel].ravel()
-    normal[row_idx] = unit.reshape(-1, 2)
-    # outside: the paper's linearization of -‖p - o‖² + R² ≤ 0 scaled by 1/(2 d̄); inside it
-    # would demand (R² - d̄²)/(2 d̄) → ∞ as d̄ → 0, so the tangent half-plane is used (the two
-    # agree at d̄ = R)
-    paper = (dist**2 - radius**2) / (2 * dist)
-    tangent = np.sum(unit * diff, axis=-1) - radius
-    margin[row_idx] = np.where(inside | wrong_side, tangent, paper).ravel()
-    return Slots(active, step, ego_off, normal, margin)
+def motion_bound(rows: Rows, directions: FloatArray, spread: FloatArray) -> FloatArray:
+    """A bound on ``|normalᵀ(p - p̄)|`` of every row within a QP's own constraints.
+
+    The ego circle's linearized displacement at step ``i`` is ``Σ_{j≤i} d_j δ_j`` with unit
+    directions ``d_j`` (``directions``, ``(N, 2)``) and ``|δ_j| ≤ spread_j`` (``(N,)``,
+    metres); projected on each row's normal this is at most ``Σ_{j≤i} spread_j |nᵀd_j|``.
+    """
+    return kernels.motion_bound(
+        rows.step,
+        np.ascontiguousarray(rows.normal[:, 0]),
+        np.ascontiguousarray(rows.normal[:, 1]),
+        np.ascontiguousarray(directions),
+        np.ascontiguousarray(spread, dtype=float),
+    )
+
+
+def lever_bound(scene: Scene, traj: Trajectory, rows: Rows, *, signed: bool = False) -> FloatArray:
+    """``|off| |nᵀ d⊥_i|``: how much a unit heading change moves each row's circle about the
+    reference point (its offset along the heading); ``signed``: ``off nᵀ d⊥_i`` itself, the
+    row's coefficient on ``θ_i``."""
+    th = traj.theta_rad[1:][rows.step]
+    off = scene.ego_offsets_m[rows.ego]
+    lever = off * (-rows.normal[:, 0] * np.sin(th) + rows.normal[:, 1] * np.cos(th))
+    return np.asarray(lever if signed else np.abs(lever), dtype=float)
+
+
+def heading_directions(traj: Trajectory) -> tuple[FloatArray, FloatArray]:
+    """Unit vectors along and to the left of the guess's heading at steps ``1..N``."""
+    th = traj.theta_rad[1:]
+    c, s = np.cos(th), np.sin(th)
+    return np.stack([c, s], axis=-1), np.stack([-s, c], axis=-1)
+
+
+def collision_rows(scene: Scene, traj: Trajectory, reach_m: FloatArray | None = None) -> Rows:
+    """The collision and road-edge rows of the guess ``traj``, with their clearances.
+
+    Every (ego circle, obstacle circle) pair at every step gets its own row, road edges one
+    row per side, except where the clearance exceeds ``reach_m`` (``(N, E)``: how far the
+    circle can move in the QP at hand; default: anywhere within the horizon's travel). A QP
+    refines that with :func:`motion_bound`: a row it leaves out provably cannot be active.
+    """
+    backoff = scene.config.solver.collision_backoff_m
+    reach = np.full((scene.n_steps, len(scene.ego_offsets_m)), scene.reach_m)
+    if reach_m is not None:
+        reach = np.minimum(reach, reach_m)
+    all_ego = scene_ego_centres(scene, traj)
+    steps, egos, sources, normals, margins = [], [], [], [], []
+    n_circles = scene.obstacle_centres.shape[1]
+    if n_circles:
+        # every pair, the paper's margin (d̄² - R²)/(2 d̄) outside, the tangent's d̄ - R inside;
+        # a guess deep inside a circle (d̄ < R/2) past its centre keeps the side the ego is on
+        # now (state 0), with the tangent half-plane n₀ᵀ(p - o) ≥ R (a valid restriction too)
+        i, e, c, ux, uy, m = kernels.circle_rows(
+            all_ego, scene.obstacle_centres, scene.obstacle_radius_m + backoff, reach
+        )
+        steps.append(i)
+        egos.append(e)
+        sources.append(c)
+        normals.append(np.stack((ux, uy), axis=-1))
+        margins.append(m)
+    if len(scene.edge_start):
+        clear, seg = edge_clearance(scene, traj)
+        # the half-plane of the nearest segment's line: nᵀ(p - a) ≥ r + back-off
+        normal = scene.edge_normal[seg]  # (N, E, 2, 2)
+        rel = all_ego[1:][:, :, None, :] - scene.edge_start[seg]
+        margin = (rel * normal).sum(axis=-1) - (scene.ego_radius_m + backoff)
+        i, e, side = np.nonzero(np.isfinite(clear) & (margin <= reach[:, :, None]))
+        steps.append(i)
+        egos.append(e)
+        sources.append(n_circles + seg[i, e, side])
+        normals.append(normal[i, e, side])
+        margins.append(margin[i, e, side])
+    if not steps:
+        empty = np.zeros(0, dtype=np.intp)
+        return Rows(empty, empty, empty, np.zeros((0, 2)), np.zeros(0))
+    return Rows(
+        np.concatenate(steps).astype(np.intp),
+        np.concatenate(egos).astype(np.intp),
+        np.concatenate(sources).astype(np.intp),
+        np.concatenate(normals),
+        np.concatenate(margins),
+    )
 
 
 def jerk_matrix(n_steps: int) -> FloatArray:
@@ -330,7 +541,10 @@ def jerk_matrix(n_steps: int) -> FloatArray:
 
 
 def cost_terms(scene: Scene, traj: Trajectory) -> dict[str, float]:
-    """The true cost of a trajectory, split into its terms."""
+    """The true cost of a trajectory, split into its terms (computed once per trajectory)."""
+    hit = scene._costs.get(id(traj))
+    if hit is not None and hit[0] is traj:
+        return hit[1]
     w = scene.config.weights
     dt = scene.dt_s
     yaw = w.yaw_accel * float(np.sum(traj.theta_ddot_radps2**2))
@@ -342,12 +556,16 @@ def cost_terms(scene: Scene, traj: Trajectory) -> dict[str, float]:
         + w.terminal_y * (traj.y_m[-1] - yf) ** 2
         + w.terminal_theta * (traj.theta_rad[-1] - thf) ** 2
     )
-    return {
+    terms = {
         "yaw_accel": yaw,
         "jerk": jerk,
         "terminal": float(terminal),
         "total": yaw + jerk + float(terminal),
     }
+    if len(scene._costs) >= _NEAREST_CACHE:
+        scene._costs.pop(next(iter(scene._costs)))
+    scene._costs[id(traj)] = (traj, terms)
+    return dict(terms)
 
 
 def bound_violation(scene: Scene, traj: Trajectory) -> float:
@@ -442,17 +660,21 @@ def reachable_guess(
     lim, dt = scene.config.limits, scene.dt_s
     lo_a, hi_a = lim.accel_min_mps2 * dt, lim.accel_max_mps2 * dt
     body = lim.accel_bound == "body"
-    v_cmd = np.array(v_cmd, dtype=float)
+    out = np.asarray(v_cmd, dtype=float).tolist()
     v_prev = float(scene.state[4])
-    for i in range(v_cmd.size):
-        m = float(scene.actuator.decay(np.array([v_prev]), dt)[0])
+    constant = isinstance(scene.actuator, LinearActuator | FirstOrderActuator)
+    m = float(scene.actuator.decay(np.array([v_prev]), dt)[0])
+    v_max = lim.speed_max_mps
+    for i, wanted in enumerate(out):
+        if not constant:
+            m = float(scene.actuator.decay(np.array([v_prev]), dt)[0])
         # "body": v_i = m v_{i-1} + (1 - m) v_c,i, so the bound on v_c,i is 1/(1 - m) wider
         gain = 1.0 / max(1.0 - m, 1e-9) if body else 1.0
-        lo = min(max(v_prev + gain * lo_a, 0.0), lim.speed_max_mps)
-        hi = max(min(v_prev + gain * hi_a, lim.speed_max_mps), lo)
-        v_cmd[i] = min(max(v_cmd[i], lo), hi)
-        v_prev = m * v_prev + (1.0 - m) * v_cmd[i]
-    return np.asarray(theta_ddot, dtype=float), v_cmd
+        lo = min(max(v_prev + gain * lo_a, 0.0), v_max)
+        hi = max(min(v_prev + gain * hi_a, v_max), lo)
+        out[i] = vc = min(max(wanted, lo), hi)
+        v_prev = m * v_prev + (1.0 - m) * vc
+    return np.asarray(theta_ddot, dtype=float), np.asarray(out, dtype=float)
 
 
 def cold_guess(scene: Scene) -> tuple[FloatArray, FloatArray]:
@@ -498,27 +720,6 @@ def roll(scene: Scene, theta_ddot: FloatArray, v_cmd: FloatArray) -> Trajectory:
     return rollout(scene.state, theta_ddot, v_cmd, scene.actuator, scene.dt_s)
 
 
-def slot_coefficients(
-    traj: Trajectory, slots: Slots, with_theta: bool
-) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
-    """Coefficients of the slot rows on ``(x_i, y_i, θ_i)`` and their lower bounds.
-
-    Row: ``n̄x x_i + n̄y y_i + c_θ θ_i + s_i ≥ n̄ᵀ p̄_lin - h̄`` with ``c_θ`` the derivative of
-    the ego circle's centre offset along the heading (zero when ``θ`` is fixed). Disabled slots
-    have zero coefficients and a ``-inf`` bound.
-    """
-    i = slots.step + 1
-    nx = slots.normal[:, 0] * slots.active
-    ny = slots.normal[:, 1] * slots.active
-    th = traj.theta_rad[i]
-    if with_theta:
-        ct = slots.ego_offset_m * (-nx * np.sin(th) + ny * np.cos(th))
-    else:
-        ct = np.zeros_like(nx)
-    rhs = nx * traj.x_m[i] + ny * traj.y_m[i] + ct * th - slots.margin_m
-    return nx, ny, ct, np.where(slots.active, rhs, -np.inf)
-
-
 def cost_tolerance(settings: SolverSettings, cost: float) -> float:
     """The ε of Algorithm 1 at cost ``cost``: relative, with an absolute floor."""
     return max(settings.cost_tolerance * abs(cost), settings.cost_tolerance_abs)
@@ -526,12 +727,14 @@ def cost_tolerance(settings: SolverSettings, cost: float) -> float:
 
 @dataclass(frozen=True)
 class Step:
-    """The outcome of one QP step of an SCP (AM's angular layer or the joint QP)."""
+    """The outcome of one QP step of an SCP (a layer of AM or the joint QP)."""
 
     traj: Trajectory  # the trajectory kept: the candidate if accepted, else the guess
     accepted: bool
     #: accepted, and the true cost changed by at most ε: the SCP has converged in this layer
     stationary: bool
+    #: actual over predicted decrease of the merit (1 where the model predicts none)
+    ratio: float = 1.0
 
 
 #: a violation that shrank by less than this fraction in an iteration counts as not shrinking
@@ -606,17 +809,39 @@ class SlackSchedule:
         return None
 
 
-def take_step(scene: Scene, traj: Trajectory, candidate: Trajectory, slack_weight: float) -> Step:
-    """Keep ``candidate`` if the true merit (cost + slack penalty) did not grow.
+def take_step(
+    scene: Scene,
+    traj: Trajectory,
+    candidate: Trajectory,
+    slack_weight: float,
+    predicted_decrease: float | None = None,
+) -> Step:
+    """Keep ``candidate`` if the true merit (cost + slack penalty) fell as the QP predicted.
 
-    The step acceptance of every QP solved on a linearized model (AM's angular layer, the
-    joint QP); the caller shrinks its trust region when a step is rejected.
+    ``predicted_decrease`` is the QP model's decrease of the merit from the guess to its
+    optimum. A step whose actual decrease is below ``solver.trust_region_accept_ratio`` of it
+    is rejected (the caller shrinks its trust region); where the model predicts no decrease
+    (or none is given) the step is kept if the merit did not grow. The step acceptance of
+    every QP solved on a linearized model (AM's angular layer, the joint QP) and the merit
+    check of the velocity layer (exact for a fixed ``τ``, frozen at the guess for ``tau-v``).
     """
     before = merit(scene, traj, slack_weight)
-    accepted = merit(scene, candidate, slack_weight) <= before + 1e-9 * max(1.0, before)
-    if not accepted:
-        return Step(traj, False, False)
+    actual = before - merit(scene, candidate, slack_weight)
+    tiny = 1e-9 * max(1.0, abs(before))
     j_before = cost_terms(scene, traj)["total"]
+    eps = cost_tolerance(scene.config.solver, j_before)
+    if predicted_decrease is not None and predicted_decrease <= eps:
+        # the model itself sees less than ε to gain: the layer is stationary at the guess
+        # (a step is still kept if it does not make the merit worse)
+        accepted = actual >= -tiny
+        return Step(candidate if accepted else traj, accepted, True, 1.0)
+    if predicted_decrease is None:
+        accepted = actual >= -tiny
+        ratio = 1.0 if accepted else 0.0
+    else:
+        ratio = actual / predicted_decrease
+        accepted = actual >= -tiny and ratio >= scene.config.solver.trust_region_accept_ratio
+    if not accepted:
+        return Step(traj, False, False, ratio)
     j_after = cost_terms(scene, candidate)["total"]
-    stationary = abs(j_after - j_before) <= cost_tolerance(scene.config.solver, j_before)
-    return Step(candidate, True, stationary)
+    return Step(candidate, True, abs(j_after - j_before) <= eps, ratio)

@@ -55,3 +55,27 @@ def test_every_solver_gets_one_cold_guess() -> None:
         assert config.solver.warm_start_max_speed_error_mps == math.inf
         assert config.solver.warm_start_max_position_error_m == math.inf
         assert config.solver.cold_guess == scene.cold_guess
+
+
+def test_growth_fit_recovers_a_known_line_and_power() -> None:
+    from drive.bench.planner_suite import _fit
+
+    fit = _fit([1, 3, 10], [2.0 + 0.5 * k for k in (1, 3, 10)])
+    assert fit["slope_ms"] == pytest.approx(0.5)
+    assert fit["intercept_ms"] == pytest.approx(2.0)
+    square = _fit([25, 50, 100], [1e-3 * n**2 for n in (25, 50, 100)])
+    assert square["loglog_exponent"] == pytest.approx(2.0)
+
+
+def test_scaling_sweep_reports_every_cell_and_the_growth() -> None:
+    from drive.bench.planner_suite import format_scaling, run_scaling
+
+    doc = run_scaling(ticks=3, vehicles=(0, 1, 3), horizons=(10, 20), log=lambda _: None)
+    cells = {(r["horizon_steps"], r["vehicles"]) for r in doc["rows"]}
+    assert cells == {(n, k) for n in (10, 20) for k in (0, 1, 3)}
+    for row in doc["rows"]:
+        for solver in ("am", "joint"):
+            assert row[solver]["solves"] == 2  # the first, cold tick is left out
+            assert row[solver]["p50_ms"] > 0
+    assert set(doc["growth"]) == {"am", "joint"}
+    assert "per vehicle" in format_scaling(doc)

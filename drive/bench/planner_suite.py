@@ -27,12 +27,12 @@ from planner import (
     MpcPlanner,
     Plan,
     PlannerConfig,
+    RoadEdge,
     constant_velocity_obstacle,
-    road_edge_obstacles,
 )
 from planner.models import rollout
-from planner.mpc import realign_heading, shift_inputs
-from planner.problem import AnyObstacle, StaticCircles
+from planner.mpc import shift_inputs, warm_guess
+from planner.problem import AnyObstacle
 from planner.reference import ReferenceSolver
 
 LANE_WIDTH_M = 3.5
@@ -64,7 +64,7 @@ class Scenario:
     speed_des_mps: float
     lane_y_m: float
     vehicles: tuple[Vehicle, ...] = ()
-    edges: tuple[StaticCircles, ...] = ()
+    edges: tuple[RoadEdge, ...] = ()
     curve_radius_m: float | None = None  # lane centre is a left curve of this radius
     # cold start of every solver on this scene (``solver.cold_guess``): the straight roads use
     # the brief's straight line at the current speed; the curved road the arc through the goal
@@ -72,19 +72,23 @@ class Scenario:
     cold_guess: Literal["straight", "goal_arc"] = "straight"
 
     def config(self, base: PlannerConfig) -> PlannerConfig:
-        """``base`` with this scene's cold guess, no second cold start, always warm.
+        """``base`` with this scene's cold guess, no second cold start, always warm, no deadline.
 
         The MPC's retry of a failed cold start from the braking guess
-        (``solver.cold_retry_braking``) is off: every solver, IPOPT too, gets the one guess,
-        so the benchmark compares solvers, not numbers of attempts. The MPC's check that the
-        car is still on the previous plan (``solver.warm_start_max_*``) is off as well: warm
-        mode warm-starts every tick from the previous plan, as :func:`run_ipopt` does (the
-        suite's closed loop leaves its plans in the controlled stop).
+        (``solver.cold_retry_braking``) and its extra guesses are off: every solver, IPOPT
+        too, gets the one guess, so the benchmark compares solvers, not numbers of attempts.
+        The MPC's check that the car is still on the previous plan (``solver.warm_start_max_*``)
+        is off as well: warm mode warm-starts every tick from the previous plan, as
+        :func:`run_ipopt` does (the suite's closed loop leaves its plans in the controlled
+        stop). The deadline is off: the benchmark measures whole solves (the closed-loop bench
+        measures the deadline).
         """
         solver = base.solver.model_copy(
             update={
                 "cold_guess": self.cold_guess,
                 "cold_retry_braking": False,
+                "extra_guesses": (),
+                "deadline_s": None,
                 "warm_start_max_speed_error_mps": math.inf,
                 "warm_start_max_position_error_m": math.inf,
             }
@@ -119,23 +123,23 @@ class Scenario:
         return out
 
 
-def _straight_edges(length_m: float) -> tuple[StaticCircles, ...]:
+def _straight_edges(length_m: float) -> tuple[RoadEdge, ...]:
     xs = [-20.0, length_m]
-    right = road_edge_obstacles(xs, [-LANE_WIDTH_M / 2] * 2, outward_normal_sign=-1.0)
-    left = road_edge_obstacles(xs, [1.5 * LANE_WIDTH_M] * 2, outward_normal_sign=1.0)
+    right = RoadEdge(x_m=xs, y_m=[-LANE_WIDTH_M / 2] * 2, road_side="left")
+    left = RoadEdge(x_m=xs, y_m=[1.5 * LANE_WIDTH_M] * 2, road_side="right")
     return right, left
 
 
-def _curved_edges(radius_m: float, arc_m: float) -> tuple[StaticCircles, ...]:
+def _curved_edges(radius_m: float, arc_m: float) -> tuple[RoadEdge, ...]:
     phi = np.linspace(-20.0 / radius_m, arc_m / radius_m, 200)
     out = []
-    for offset, sign in ((-LANE_WIDTH_M / 2, -1.0), (1.5 * LANE_WIDTH_M, 1.0)):
+    sides: tuple[tuple[float, Literal["left", "right"]], ...] = (
+        (-LANE_WIDTH_M / 2, "left"),
+        (1.5 * LANE_WIDTH_M, "right"),
+    )
+    for offset, side in sides:
         r = radius_m - offset
-        out.append(
-            road_edge_obstacles(
-                r * np.sin(phi), radius_m - r * np.cos(phi), outward_normal_sign=sign
-            )
-        )
+        out.append(RoadEdge(x_m=r * np.sin(phi), y_m=radius_m - r * np.cos(phi), road_side=side))
     return tuple(out)
 
 
@@ -293,6 +297,9 @@ class Run:
     """One solver on one scenario in one mode."""
 
     plans: list[Plan] = field(default_factory=list)
+    #: per tick the guess the solve started from (``None``: the scene's cold guess) and the
+    #: previous command it assumed: what IPOPT is given for the same-guess comparison
+    guesses: list[tuple[tuple[Any, Any] | None, float | None]] = field(default_factory=list)
 
     def times_ms(self) -> list[float]:
         return [p.solve_time_s * 1e3 for p in self.plans]
@@ -304,6 +311,8 @@ def run_mpc(
     planner = MpcPlanner(config, "am" if solver == "am" else "joint")
     run = Run()
     for inst in instances:
+        start = planner.warm_guess(inst.ego, inst.stamp_s) if warm else None
+        run.guesses.append((None, None) if start is None else start)
         run.plans.append(
             planner.plan(inst.ego, inst.goal, inst.obstacles, stamp_s=inst.stamp_s, warm_start=warm)
         )
@@ -313,35 +322,81 @@ def run_mpc(
 def run_ipopt(
     ref: ReferenceSolver, planner: MpcPlanner, instances: Sequence[Instance], *, warm: bool
 ) -> Run:
+    """IPOPT in closed chain: warm mode starts each tick from its own previous plan shifted
+    and re-aligned as :meth:`MpcPlanner.warm_guess` does for AM and the joint SCP, and from its
+    previous multipliers shifted alike."""
     run = Run()
     prev: Plan | None = None
     prev_stamp = 0.0
+    dt = planner.config.dt_s
     for inst in instances:
         guess = None
         v_prev = None
+        shift = None
         if warm and prev is not None:
             elapsed = inst.stamp_s - prev_stamp
-            # the same warm start as MpcPlanner.plan gives AM and the joint SCP
-            theta_ddot, v_cmd = shift_inputs(prev, elapsed, planner.config.dt_s)
-            theta_ddot = realign_heading(
-                prev, elapsed, theta_ddot, inst.ego.as_tuple(), planner.config
-            )
-            guess = (theta_ddot, v_cmd)
-            k = int(np.clip(round(elapsed / planner.config.dt_s) - 1, 0, len(prev.v_cmd_mps) - 1))
-            v_prev = float(prev.v_cmd_mps[k])
+            start = warm_guess(planner.config, prev, prev_stamp, inst.ego, inst.stamp_s)
+            if start is not None:
+                guess, v_prev = start
+                shift = round(elapsed / dt)
         scene = planner.scene(inst.ego, inst.goal, inst.obstacles, v_prev)
-        plan = ref.solve(scene, guess)
+        plan = ref.solve(scene, guess, shift_steps=shift)
         run.plans.append(plan)
-        prev, prev_stamp = plan, inst.stamp_s
+        run.guesses.append((guess, v_prev))
+        if plan.ok or prev is None:
+            prev, prev_stamp = plan, inst.stamp_s
     return run
+
+
+def run_ipopt_from(
+    ref: ReferenceSolver, planner: MpcPlanner, instances: Sequence[Instance], run: Run
+) -> Run:
+    """IPOPT on every tick from the very guess another solver's run started from (primal only:
+    that guess is not IPOPT's own chain, so it has no multipliers for it)."""
+    out = Run()
+    for inst, (guess, v_prev) in zip(instances, run.guesses, strict=True):
+        scene = planner.scene(inst.ego, inst.goal, inst.obstacles, v_prev)
+        out.plans.append(ref.solve(scene, guess))
+        out.guesses.append((guess, v_prev))
+    return out
 
 
 def _pct(values: Sequence[float], q: float) -> float:
     return float(np.percentile(values, q)) if len(values) else float("nan")
 
 
-def summarize(runs: dict[str, dict[str, list[Run]]]) -> dict[str, Any]:
-    """Per-solver statistics over all scenarios."""
+def _mode_stats(plans: Sequence[Plan]) -> dict[str, Any]:
+    """Times, iterations, where the time went, statuses and violations of some plans."""
+    times = [p.solve_time_s * 1e3 for p in plans]
+    qp = [p.qp_time_s * 1e3 for p in plans]
+    build = [p.build_time_s * 1e3 for p in plans]
+    return {
+        "p50_ms": _pct(times, 50),
+        "p99_ms": _pct(times, 99),
+        "mean_ms": float(np.mean(times)),
+        "max_ms": float(np.max(times)),
+        "iterations_mean": float(np.mean([p.iterations for p in plans])),
+        "qp_solves_mean": float(np.mean([p.qp_solves for p in plans])),
+        # where the time goes: in the QP solver, building the condensed QPs, the rest
+        "qp_solve_ms_mean": float(np.mean(qp)),
+        "qp_build_ms_mean": float(np.mean(build)),
+        "python_ms_mean": float(np.mean(times) - np.mean(qp) - np.mean(build)),
+        "solves": len(plans),
+        "ok": sum(p.ok for p in plans),
+        "statuses": _counts(p.status for p in plans),
+        "max_violation_m": max(p.max_violation_m for p in plans),
+        "max_violation_ok_m": max((p.max_violation_m for p in plans if p.ok), default=0.0),
+    }
+
+
+def summarize(
+    runs: dict[str, dict[str, list[Run]]], same_guess: dict[str, list[Run]]
+) -> dict[str, Any]:
+    """Per-solver statistics over all scenarios.
+
+    ``same_guess[solver]``: per scene, IPOPT from every guess that solver's warm run started
+    from (the gap of the solver's method, without the drift of its own warm chain).
+    """
     out: dict[str, Any] = {}
     ref_warm = [p for r in runs["ipopt"]["warm"] for p in r.plans]
     ref_cold = [p for r in runs["ipopt"]["cold"] for p in r.plans]
@@ -351,26 +406,19 @@ def summarize(runs: dict[str, dict[str, list[Run]]]) -> dict[str, Any]:
         for mode in ("cold", "warm"):
             plans = [p for r in modes[mode] for p in r.plans]
             all_plans += plans
-            times = [p.solve_time_s * 1e3 for p in plans]
-            iters = [p.iterations for p in plans]
-            entry[mode] = {
-                "p50_ms": _pct(times, 50),
-                "p99_ms": _pct(times, 99),
-                "mean_ms": float(np.mean(times)),
-                "max_ms": float(np.max(times)),
-                "iterations_mean": float(np.mean(iters)),
-                "solves": len(plans),
-                "ok": sum(p.ok for p in plans),
-                "statuses": _counts(p.status for p in plans),
-                "max_violation_m": max(p.max_violation_m for p in plans),
-                "max_violation_ok_m": max((p.max_violation_m for p in plans if p.ok), default=0.0),
-            }
+            entry[mode] = _mode_stats(plans)
             ref = ref_warm if mode == "warm" else ref_cold
             entry[mode].update(_gap(plans, ref))
         entry["iterations_mean"] = float(np.mean([p.iterations for p in all_plans]))
         entry["iterations_mean_warm"] = entry["warm"]["iterations_mean"]
         entry["iterations_mean_cold"] = entry["cold"]["iterations_mean"]
         entry["cost_gap_pct"] = entry["warm"]["cost_gap_pct"]
+        if solver in same_guess:
+            warm = [p for r in modes["warm"] for p in r.plans]
+            ref_same = [p for r in same_guess[solver] for p in r.plans]
+            entry["cost_gap_same_guess_pct"] = _gap(warm, ref_same)["cost_gap_pct"]
+        else:
+            entry["cost_gap_same_guess_pct"] = 0.0
         # over every returned plan, failed ones included (a daemon would not execute those)
         entry["max_violation_m"] = max(p.max_violation_m for p in all_plans)
         entry["max_violation_ok_m"] = max(
@@ -416,6 +464,7 @@ def run_suite(
     runs: dict[str, dict[str, list[Run]]] = {
         s: {"cold": [], "warm": []} for s in ("am", "joint", "ipopt")
     }
+    same_guess: dict[str, list[Run]] = {"am": [], "joint": []}
     problems = []
     refs: dict[str, ReferenceSolver] = {}
     t0 = time.perf_counter()
@@ -447,14 +496,20 @@ def run_suite(
                     "p50_ms": _pct(times, 50),
                     "p99_ms": _pct(times, 99),
                     "iterations_mean": float(np.mean([p.iterations for p in run.plans])),
+                    "qp_solves_mean": float(np.mean([p.qp_solves for p in run.plans])),
                     "cost_total": float(sum(p.cost for p in run.plans)),
                     "ok": sum(p.ok for p in run.plans),
                     "max_violation_m": max(p.max_violation_m for p in run.plans),
                 }
-        for solver in ("am", "joint"):  # the gap per scene (the aggregate is the overtake's)
+        for solver in ("am", "joint"):
+            # the gap per scene (the aggregate is the overtake's), and from the same guesses
             for mode in ("cold", "warm"):
                 ref_plans = runs["ipopt"][mode][-1].plans
                 per_problem[solver][mode].update(_gap(runs[solver][mode][-1].plans, ref_plans))
+            same = run_ipopt_from(ref, scene_maker, instances, runs[solver]["warm"][-1])
+            same_guess[solver].append(same)
+            gap = _gap(runs[solver]["warm"][-1].plans, same.plans)["cost_gap_pct"]
+            per_problem[solver]["warm"]["cost_gap_same_guess_pct"] = gap
         problems.append(per_problem)
         log(f"  {scenario.name}: done ({time.perf_counter() - t0:.0f} s)")
     return {
@@ -466,7 +521,7 @@ def run_suite(
             "solver": config.solver.model_dump(),
             "threads": 1,
         },
-        "solvers": summarize(runs),
+        "solvers": summarize(runs, same_guess),
         "problems": problems,
         "wall_time_s": time.perf_counter() - t0,
     }
@@ -476,7 +531,8 @@ def format_table(doc: dict[str, Any]) -> str:
     """A plain-text table of the per-solver summary."""
     head = (
         f"{'solver':<7}{'cold p50':>10}{'cold p99':>10}{'warm p50':>10}{'warm p99':>10}"
-        f"{'it cold':>9}{'it warm':>9}{'gap %':>8}{'viol ok m':>11}{'viol all m':>12}{'ok':>9}"
+        f"{'it cold':>9}{'it warm':>9}{'QPs warm':>10}{'gap %':>8}{'same %':>8}"
+        f"{'viol ok m':>11}{'viol all m':>12}{'ok':>9}"
     )
     lines = [head, "-" * len(head)]
     for name, s in doc["solvers"].items():
@@ -486,21 +542,33 @@ def format_table(doc: dict[str, Any]) -> str:
             f"{name:<7}{s['cold']['p50_ms']:>10.2f}{s['cold']['p99_ms']:>10.2f}"
             f"{s['warm']['p50_ms']:>10.2f}{s['warm']['p99_ms']:>10.2f}"
             f"{s['iterations_mean_cold']:>9.2f}{s['iterations_mean_warm']:>9.2f}"
-            f"{s['cost_gap_pct']:>8.2f}{s['max_violation_ok_m']:>11.4f}{s['max_violation_m']:>12.4f}"
+            f"{s['warm']['qp_solves_mean']:>10.2f}"
+            f"{s['cost_gap_pct']:>8.2f}{s['cost_gap_same_guess_pct']:>8.2f}"
+            f"{s['max_violation_ok_m']:>11.4f}{s['max_violation_m']:>12.4f}"
             f"{f'{ok}/{total}':>9}"
         )
     lines.append(
-        "times in ms; gap = warm cost vs IPOPT warm on the same instances; viol = largest"
-        " collision penetration of the solved plans (ok) and of every returned plan (all)"
+        "times in ms (the whole tick); gap = warm cost vs IPOPT warm on the same instances,"
+        " each from its own chain; same = vs IPOPT from the very guess the solver started from;"
+        " viol = largest collision penetration of the solved plans (ok) and of every plan (all)"
     )
+    lines.append("")
+    lines.append(f"{'warm, ms a tick':<16}{'QP solve':>10}{'QP build':>10}{'rest':>10}")
+    for name, s in doc["solvers"].items():
+        w = s["warm"]
+        lines.append(
+            f"{name:<16}{w['qp_solve_ms_mean']:>10.2f}{w['qp_build_ms_mean']:>10.2f}"
+            f"{w['python_ms_mean']:>10.2f}"
+        )
+    lines.append("means; rest = rollouts, step checks, guesses and scene (IPOPT: all in rest)")
     return "\n".join(lines)
 
 
 def format_scenes(doc: dict[str, Any]) -> str:
-    """Warm-started p50 (ms), plans solved and cost gap vs IPOPT (%) per scene."""
+    """Warm-started p50 (ms), plans solved and cost gaps vs IPOPT (%) per scene."""
     solvers = ("am", "joint", "ipopt")
     head = f"{'scene (warm)':<20}" + "".join(f"{s + ' p50':>11}{s + ' ok':>9}" for s in solvers)
-    head += f"{'am gap %':>10}{'joint gap %':>13}"
+    head += f"{'am gap %':>10}{'same %':>8}{'joint gap %':>13}{'same %':>8}"
     lines = [head, "-" * len(head)]
     for prob in doc["problems"]:
         row = f"{prob['name']:<20}"
@@ -508,7 +576,124 @@ def format_scenes(doc: dict[str, Any]) -> str:
             warm = prob[s]["warm"]
             solved = f"{warm['ok']}/{prob['ticks']}"
             row += f"{warm['p50_ms']:>11.2f}{solved:>9}"
-        gaps = (prob["am"]["warm"]["cost_gap_pct"], prob["joint"]["warm"]["cost_gap_pct"])
-        lines.append(row + f"{gaps[0]:>10.1f}{gaps[1]:>13.1f}")
-    lines.append("gap = summed cost vs IPOPT on the ticks both solved")
+        am, joint = prob["am"]["warm"], prob["joint"]["warm"]
+        row += f"{am['cost_gap_pct']:>10.1f}{am['cost_gap_same_guess_pct']:>8.1f}"
+        row += f"{joint['cost_gap_pct']:>13.1f}{joint['cost_gap_same_guess_pct']:>8.1f}"
+        lines.append(row)
+    lines.append(
+        "gap = summed cost vs IPOPT on the ticks both solved (each from its own chain);"
+        " same = vs IPOPT from the same guesses"
+    )
+    return "\n".join(lines)
+
+
+#: the scaling sweep: vehicles on the road and horizon lengths
+SCALING_VEHICLES = (0, 1, 3, 10)
+SCALING_HORIZONS = (25, 50, 100)
+
+
+def traffic_scenario(n_vehicles: int) -> Scenario:
+    """A straight two-lane road with ``n_vehicles`` others (seeded), ahead and behind in both
+    lanes, the ego in the right lane at 13 m/s wanting 15 m/s."""
+    rng = np.random.default_rng(SEED + n_vehicles)
+    vehicles = []
+    for k in range(n_vehicles):
+        lane = LANE_WIDTH_M * (k % 2)
+        x = 25.0 + 18.0 * (k // 2) + float(rng.uniform(-3.0, 3.0)) - (30.0 if k % 2 else 0.0)
+        speed = (10.0 if lane == 0.0 else 14.0) + float(rng.uniform(-1.5, 1.5))
+        vehicles.append(Vehicle(x, lane, 0.0, speed))
+    return Scenario(
+        f"traffic_{n_vehicles}",
+        EgoState(x_m=0, y_m=0, theta_rad=0, v_mps=13),
+        15.0,
+        0.0,
+        vehicles=tuple(vehicles),
+        edges=_straight_edges(600),
+    )
+
+
+def _fit(xs: Sequence[float], ys: Sequence[float]) -> dict[str, float]:
+    """Least-squares line ``y = a + b x`` and the log-log slope (the growth exponent)."""
+    x, y = np.asarray(xs, dtype=float), np.asarray(ys, dtype=float)
+    b, a = np.polyfit(x, y, 1)
+    positive = (x > 0) & (y > 0)
+    exponent = (
+        float(np.polyfit(np.log(x[positive]), np.log(y[positive]), 1)[0])
+        if positive.sum() >= 2
+        else float("nan")
+    )
+    return {"intercept_ms": float(a), "slope_ms": float(b), "loglog_exponent": exponent}
+
+
+def run_scaling(
+    *,
+    ticks: int = 30,
+    log: Callable[[str], None] = print,
+    config: PlannerConfig | None = None,
+    vehicles: Sequence[int] = SCALING_VEHICLES,
+    horizons: Sequence[int] = SCALING_HORIZONS,
+) -> dict[str, Any]:
+    """Warm p50/p99 of AM and the joint SCP over vehicles x horizon lengths (the same
+    instances for both: a closed loop of AM on each scene), with fitted growth."""
+    base = PlannerConfig() if config is None else config
+    rows = []
+    t0 = time.perf_counter()
+    for horizon in horizons:
+        for n_vehicles in vehicles:
+            scenario = traffic_scenario(n_vehicles)
+            scene_config = scenario.config(base.model_copy(update={"horizon_steps": horizon}))
+            instances = closed_loop(scenario, scene_config, ticks)
+            row: dict[str, Any] = {"horizon_steps": horizon, "vehicles": n_vehicles}
+            for solver in ("am", "joint"):
+                run = run_mpc(solver, scene_config, instances, warm=True)
+                plans = run.plans[1:]  # the first tick is a cold start
+                row[solver] = {
+                    "p50_ms": _pct([p.solve_time_s * 1e3 for p in plans], 50),
+                    "p99_ms": _pct([p.solve_time_s * 1e3 for p in plans], 99),
+                    "iterations_mean": float(np.mean([p.iterations for p in plans])),
+                    "ok": sum(p.ok for p in plans),
+                    "solves": len(plans),
+                }
+            rows.append(row)
+            log(
+                f"  N={horizon} vehicles={n_vehicles}: am {row['am']['p50_ms']:.2f} ms, "
+                f"joint {row['joint']['p50_ms']:.2f} ms ({time.perf_counter() - t0:.0f} s)"
+            )
+    growth: dict[str, Any] = {}
+    for solver in ("am", "joint"):
+        # growth in the vehicles at the middle horizon, in N at the middle vehicle count
+        mid_n, mid_k = horizons[len(horizons) // 2], vehicles[len(vehicles) // 2]
+        at_n = [r for r in rows if r["horizon_steps"] == mid_n]
+        at_k = [r for r in rows if r["vehicles"] == mid_k]
+        growth[solver] = {
+            "horizon_steps": mid_n,
+            "vehicles": mid_k,
+            "vs_vehicles": _fit([r["vehicles"] for r in at_n], [r[solver]["p50_ms"] for r in at_n]),
+            "vs_horizon": _fit(
+                [r["horizon_steps"] for r in at_k], [r[solver]["p50_ms"] for r in at_k]
+            ),
+        }
+    return {"ticks": ticks, "rows": rows, "growth": growth}
+
+
+def format_scaling(doc: dict[str, Any]) -> str:
+    """The scaling table and the fitted growth."""
+    head = f"{'N':>4}{'vehicles':>10}" + "".join(
+        f"{s + ' p50':>12}{s + ' p99':>12}" for s in ("am", "joint")
+    )
+    lines = [head, "-" * len(head)]
+    for r in doc["rows"]:
+        line = f"{r['horizon_steps']:>4}{r['vehicles']:>10}"
+        for s in ("am", "joint"):
+            line += f"{r[s]['p50_ms']:>12.2f}{r[s]['p99_ms']:>12.2f}"
+        lines.append(line)
+    lines.append("warm solve times in ms (the whole tick)")
+    for s, g in doc["growth"].items():
+        v, n = g["vs_vehicles"], g["vs_horizon"]
+        lines.append(
+            f"{s}: p50 = {v['intercept_ms']:.2f} + {v['slope_ms']:.2f} ms per vehicle"
+            f" (N = {g['horizon_steps']}, log-log exponent {v['loglog_exponent']:.2f});"
+            f" vs N at {g['vehicles']} vehicles: log-log exponent"
+            f" {n['loglog_exponent']:.2f} ({n['slope_ms']:.3f} ms per step)"
+        )
     return "\n".join(lines)

@@ -99,6 +99,7 @@ def bench_config(
     *,
     aeb: bool = True,
     accel_bound: str = PRODUCT_ACCEL_BOUND,
+    deadline: bool = True,
 ) -> DriveConfig:
     """The daemon's config of a run: the ``virtual`` bus on ``channel``, the car's geometry
     and pedal calibration as the simulator has it (a calibrated car), the ego footprint of the
@@ -107,7 +108,9 @@ def bench_config(
     gate's autonomous emergency braking (``safety.aeb.enabled``; on in the product);
     ``accel_bound`` is the planner's ``limits.accel_bound`` (:class:`planner.problem.Limits`:
     ``"body"`` on ``v_i - v_{i-1}``, the product's default, or ``"command"``, the paper's bound
-    on ``v_c,i - v_{i-1}``).
+    on ``v_c,i - v_{i-1}``). ``deadline`` keeps the product's planner deadline
+    (``planner.solver.deadline_s``); off, a solve runs to its end whatever the machine's
+    speed, as a run with a fixed planner latency needs to be deterministic.
 
     The calibration maps are the simulated car's (:func:`drive.bench.loop_vehicle.
     sim_calibration`), not the car defaults of ``[control]``: those are a different car's, and
@@ -127,6 +130,7 @@ def bench_config(
             "planner": {
                 "actuator": dict(actuator),
                 "limits": {"accel_bound": accel_bound},
+                **({} if deadline else {"solver": {"deadline_s": None}}),
                 "ego": {
                     "circle_offsets_m": [float(o) for o in fp.offsets_m],
                     "circle_radius_m": fp.radius_m,
@@ -249,7 +253,17 @@ def run_lockstep(
     # the safety driver presses ENGAGE once amdrive is ready (below), not on a script
     world_params = world_params or WorldParams(engage_at_s=None)
     channel = f"amdrive-bench-{uuid.uuid4().hex[:12]}"
-    cfg = bench_config(channel, actuator, scenario, world_params, aeb=aeb, accel_bound=accel_bound)
+    # a fixed latency stands for the solve's time: the solve itself then runs to its end, so
+    # that the run does not depend on the machine; with the measured latency the deadline holds
+    cfg = bench_config(
+        channel,
+        actuator,
+        scenario,
+        world_params,
+        aeb=aeb,
+        accel_bound=accel_bound,
+        deadline=latency_s is None,
+    )
     out_dir.mkdir(parents=True, exist_ok=True)
     log_path = out_dir / f"{stem}.log"
 

@@ -22,6 +22,12 @@ def add_subparser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser
         "--quick", action="store_true", help="a short run (2 scenarios, 8 ticks) to check the setup"
     )
     parser.add_argument("--ticks", type=int, default=None, help="ticks per scenario (default 50)")
+    parser.add_argument(
+        "--scaling",
+        action="store_true",
+        help="instead: warm solve times of AM and the joint SCP for 0, 1, 3, 10 vehicles and"
+        " N = 25, 50, 100, with the fitted growth (writes planner_scaling.json)",
+    )
     parser.set_defaults(func=_run)
 
 
@@ -29,18 +35,29 @@ def _run(args: argparse.Namespace) -> int:
     for var in _THREAD_VARS:
         os.environ.setdefault(var, "1")
     from drive.bench.planner_suite import format_scenes, format_table, run_suite
+    from sysid.files import write_atomic
 
     ticks = args.ticks if args.ticks is not None else (8 if args.quick else 50)
     if ticks < 2:
         raise ValueError(f"--ticks: must be >= 2, got {ticks}")
+    if args.scaling:
+        from drive.bench.planner_suite import format_scaling, run_scaling
+
+        ticks = args.ticks if args.ticks is not None else (6 if args.quick else 30)
+        print(f"planner scaling: {ticks} ticks per scene, single thread", file=sys.stderr)
+        scaling = run_scaling(ticks=ticks, log=lambda m: print(m, file=sys.stderr))
+        args.out.mkdir(parents=True, exist_ok=True)
+        path = args.out / "planner_scaling.json"
+        write_atomic(path, json.dumps(scaling, indent=2, allow_nan=True) + "\n")
+        print(format_scaling(scaling))
+        print(f"wrote {path}")
+        return 0
     names = ("straight_1", "lane_change_slow") if args.quick else None
     print(f"planner benchmark: {ticks} ticks per scenario, single thread", file=sys.stderr)
     doc = run_suite(ticks=ticks, names=names, log=lambda m: print(m, file=sys.stderr))
     doc["quick"] = bool(args.quick)
     args.out.mkdir(parents=True, exist_ok=True)
     path = args.out / "planner.json"
-    from sysid.files import write_atomic
-
     write_atomic(path, json.dumps(doc, indent=2, allow_nan=True) + "\n")
     print(format_scenes(doc))
     print()

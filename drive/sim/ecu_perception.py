@@ -11,7 +11,9 @@ module builds exactly those messages from the simulated world:
   tracker publishes; the daemon resamples it onto the plan grid);
 - the road edges (the map's, not perception's: they are known in advance) become rows of
   static circles placed just outside each edge line, so that their surfaces touch the edge and
-  never reach into the lane; only the part within ``road_edge_range_m`` of the ego is sent.
+  never reach into the lane, each marked with the side the road is on (``road_side``: the
+  planner turns a row into a half-plane, the AEB checks its circles); only the part within
+  ``road_edge_range_m`` of the ego is sent.
   Each row is a short chord (``road_edge_circles`` circles), so on a curve the circles stray
   from the edge by the chord's sagitta (0.16 m for a 10 m chord on an 80 m radius);
 - the goal is the route point ``goal_lookahead_m`` ahead of the ego (a receding-horizon goal,
@@ -31,7 +33,7 @@ import logging
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
@@ -105,6 +107,7 @@ class _EdgeRow:
     heading_rad: float
     offsets_m: tuple[float, ...]
     centres: FloatArray
+    road_side: Literal["left", "right"]
 
 
 def _resample(points: FloatArray, spacing_m: float) -> tuple[FloatArray, FloatArray]:
@@ -141,7 +144,9 @@ def road_edge_rows(scenario: Scenario, params: PerceptionOutputParams) -> list[_
                 heading = math.atan2(-normal[k, 0], normal[k, 1])  # the road direction
             c, s = math.cos(heading), math.sin(heading)
             offsets = tuple(float((x - x0) * c + (y - y0) * s) for x, y in chunk)
-            rows.append(_EdgeRow(x0, y0, heading, offsets, chunk.copy()))
+            # the row runs along the road: the road is left of the right edge, right of the left
+            road_side: Literal["left", "right"] = "left" if side < 0.0 else "right"
+            rows.append(_EdgeRow(x0, y0, heading, offsets, chunk.copy(), road_side))
     return rows
 
 
@@ -179,6 +184,7 @@ class PerceptionOutput:
                     id=f"edge-{i}",
                     radius_m=p.road_edge_radius_m,
                     circle_offsets_m=list(row.offsets_m),
+                    road_side=row.road_side,
                     trajectory=[
                         PredictedPoint(
                             t_s=0.0,

@@ -101,6 +101,9 @@ def test_systemd_unit() -> None:
     assert service["Restart"] == "on-failure"
     assert service["RestartPreventExitStatus"] == "2"
     assert "amdrive run --config" in service["ExecStart"]
+    # the planner's compiled kernels are cached where the service user may write
+    assert service["CacheDirectory"] == "amdrive"
+    assert "NUMBA_CACHE_DIR=/var/cache/amdrive/" in service["Environment"]
     assert unit["Install"]["WantedBy"] == "multi-user.target"
     analyze = shutil.which("systemd-analyze")
     if analyze is not None:

@@ -118,7 +118,7 @@ def test_no_retry_of_the_same_speeds_at_a_standstill(yaw_rate: float) -> None:
     failed = dataclasses.replace(
         AmSolver(config).solve(scene, cold_guess(scene)), status="max_iterations"
     )
-    assert mpc._retry_braking(scene, failed) is failed
+    assert mpc._retry_braking(scene, failed, math.inf) is failed
 
 
 @pytest.mark.parametrize("bound", ["body", "command"])

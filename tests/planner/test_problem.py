@@ -6,6 +6,7 @@ import tomllib
 
 import numpy as np
 import pytest
+from numpy.testing import assert_allclose
 from pydantic import ValidationError
 
 from planner import (
@@ -16,10 +17,11 @@ from planner import (
     Obstacle,
     PlannerConfig,
     PlannerInputError,
+    RoadEdge,
     StaticCircles,
     TauOfSpeedActuator,
     constant_velocity_obstacle,
-    road_edge_obstacles,
+    road_edge_from_circle_row,
 )
 
 
@@ -128,9 +130,39 @@ def test_constant_velocity_prediction() -> None:
     np.testing.assert_allclose(centres[0, :, 1], 2.0 + np.array([-1.0, 1.0, 3.0]), atol=1e-12)
 
 
-def test_road_edge_circles_touch_the_edge() -> None:
-    edge = road_edge_obstacles(
-        [0.0, 10.0], [-1.75, -1.75], outward_normal_sign=-1.0, radius_m=2.0, spacing_m=1.0
+def test_road_edge_normals_point_to_the_road() -> None:
+    right = RoadEdge(x_m=[0.0, 10.0, 20.0], y_m=[-1.75, -1.75, -1.0], road_side="left")
+    start, end, normal = right.segments()
+    assert start.shape == end.shape == normal.shape == (2, 2)
+    assert_allclose(normal[0], [0.0, 1.0], atol=1e-12)  # up, towards the road
+    assert_allclose(np.hypot(normal[:, 0], normal[:, 1]), 1.0)
+    left = RoadEdge(x_m=[0.0, 10.0], y_m=[5.25, 5.25], road_side="right")
+    assert_allclose(left.segments()[2][0], [0.0, -1.0], atol=1e-12)
+
+
+def test_road_edge_needs_two_distinct_points() -> None:
+    with pytest.raises(ValidationError, match="y_m"):
+        RoadEdge(x_m=[0.0], y_m=[0.0], road_side="left")
+    with pytest.raises(ValidationError, match="differ"):
+        RoadEdge(x_m=[0.0, 0.0], y_m=[1.0, 1.0], road_side="left")
+    with pytest.raises(ValidationError, match="road_side"):
+        RoadEdge(x_m=[0.0, 1.0], y_m=[0.0, 0.0], road_side="up")
+
+
+def test_a_row_of_edge_circles_stands_for_the_edge_they_touch() -> None:
+    # circles of radius 2 centred 2 m right of the edge y = -1.75, the road on their left
+    edge = road_edge_from_circle_row(
+        10.0, -3.75, 0.0, (0.0, 2.0, 4.0), radius_m=2.0, road_side="left"
     )
-    assert len(edge.centre_x_m) == 11
-    np.testing.assert_allclose(edge.centre_y_m, -3.75)
+    assert_allclose(edge.x_m, [10.0, 12.0, 14.0])
+    assert_allclose(edge.y_m, -1.75)
+    assert_allclose(edge.segments()[2][0], [0.0, 1.0], atol=1e-12)
+    # a row heading the other way with the road on its right is the same edge
+    back = road_edge_from_circle_row(
+        14.0, -3.75, np.pi, (0.0, 2.0, 4.0), radius_m=2.0, road_side="right"
+    )
+    assert_allclose(sorted(back.x_m), [10.0, 12.0, 14.0])
+    assert_allclose(back.y_m, -1.75, atol=1e-12)
+    single = road_edge_from_circle_row(0.0, -3.75, 0.0, (0.0,), radius_m=2.0, road_side="left")
+    assert_allclose(single.y_m, -1.75)
+    assert single.x_m[1] - single.x_m[0] == pytest.approx(2.0)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+import pytest
 from numpy.testing import assert_array_equal
 from planner_cases import EGO, GOAL_BEHIND_OBSTACLE, GOAL_CONFIG, static_obstacle
 
@@ -12,6 +13,7 @@ from planner import PlannerConfig
 from planner.am import AmSolver
 from planner.problem import SolverSettings
 from planner.scp import (
+    _NEAREST_CACHE,
     Scene,
     cost_terms,
     cost_tolerance,
@@ -40,10 +42,10 @@ def test_cost_tolerance_is_relative_with_an_absolute_floor() -> None:
     assert cost_tolerance(s, 200.0) == 0.2
     assert cost_tolerance(s, -200.0) == 0.2
     assert cost_tolerance(s, 1e-3) == 1e-5
-    # the defaults keep session 1's rule: ε · max(1, |J|)
+    # the default floor is far below the smallest per-tick costs (~0.006): relative there too
     d = SolverSettings()
-    for j in (1e-4, 0.5, 1.0, 7.0, 3e3):
-        assert cost_tolerance(d, j) == d.cost_tolerance * max(1.0, j)
+    for j in (6e-3, 0.5, 1.0, 7.0, 3e3):
+        assert cost_tolerance(d, j) == pytest.approx(d.cost_tolerance * j)
 
 
 def test_nearest_circles_is_computed_once_per_trajectory() -> None:
@@ -66,7 +68,7 @@ def test_nearest_circles_cache_stays_small() -> None:
     for k in range(20):
         t = dataclasses.replace(traj, y_m=traj.y_m + 0.01 * k)
         assert_array_equal(nearest_circles(scene, t)[0], nearest_per_group(scene, t)[0])
-    assert len(scene._nearest) <= 4
+    assert len(scene._nearest) <= _NEAREST_CACHE
 
 
 def test_take_step_keeps_a_better_candidate_and_rejects_a_worse_one() -> None:

@@ -1,27 +1,26 @@
 """A scene with no collision-free plan: the SCPs stop and say so instead of running to the cap.
 
-``tests/data/planner/sudden_braking_unavoidable.npz`` is one planning request of the closed-loop
-bench (``amdrive bench scenarios --scenario sudden-braking --actuator first-order --latency 0.1
---aeb off``, seed 0, tick at 4.1 s after the start, tau 0.93 s identified by the bench): the
-lead 21.5 m ahead, braking, is at 8.4 m/s, the ego at 14.9 m/s, and the first-order
-model with the acceleration bound on ``(v_c,i - v_{i-1})/Δt`` cannot decelerate enough. The
-exact NLP (IPOPT, :mod:`planner.reference`) reports ``Infeasible_Problem_Detected`` on it with
-a 2.49 m violation left. Before: AM ran all 30 iterations (most QPs at thousands of OSQP
-iterations) and returned ``max_iterations: angular layer: OSQP maximum iterations reached``;
-the joint SCP stops on a QP that OSQP (and qpOASES) find primal infeasible at a trust region of
-1/128: a hard bound the warm-start guess breaks (the acceleration row at step 0, by 0.12 m/s)
-that the small trust region does not let it repair; it still does (not changed here). The
-guess is the warm start the daemon's planner used (the last good plan, 0.2 s old, shifted).
+The known-unavoidable scene: the ego at 15 m/s in a single lane between two road edges, a
+stopped car 10 m ahead. It cannot stop in time (15²/(2·6) = 18.75 m at the hardest braking)
+and cannot pass (the lane leaves its circles 0.65 m each side of the centre, passing needs
+2.2 m). ``tests/data/planner/sudden_braking_unavoidable.npz`` is a planning request of the
+closed-loop bench (``amdrive bench scenarios --scenario sudden-braking --actuator first-order
+--latency 0.1 --aeb off``, seed 0, 4.1 s in): the lead 21.5 m ahead braking at 8.4 m/s, the ego
+at 14.9 m/s, the other lane free. It is *not* unavoidable: a change into the free lane misses
+the lead, which IPOPT confirms. A planner that constrained only a fixed number of nearest circle
+pairs per step (the road edges filled them) reported it as unavoidable.
 """
 
 from __future__ import annotations
 
 from typing import Any
 
+import pytest
 from planner_cases import saved_request
 
-from planner import MpcPlanner, PlannerConfig
+from planner import EgoState, Goal, MpcPlanner, PlannerConfig, RoadEdge, constant_velocity_obstacle
 from planner.am import AmSolver
+from planner.joint import JointSolver
 from planner.problem import SolverSettings
 from planner.scp import Scene, collision_unavoidable
 
@@ -32,15 +31,39 @@ def _saved_scene() -> tuple[PlannerConfig, Scene, tuple[Any, Any]]:
     return config, scene, (d["guess_theta_ddot"], d["guess_v_cmd"])
 
 
-def test_am_reports_an_unavoidable_collision_as_such_before_the_cap() -> None:
-    config, scene, guess = _saved_scene()
-    plan = AmSolver(config).solve(scene, guess)
+def _boxed_in() -> tuple[PlannerConfig, Scene]:
+    config = PlannerConfig(solver=SolverSettings(deadline_s=None))
+    obstacles = [
+        constant_velocity_obstacle(10.0, 0.0, 0.0, 0.0, n_steps=50, dt_s=0.1),
+        RoadEdge(x_m=[-20.0, 200.0], y_m=[-1.75, -1.75], road_side="left"),
+        RoadEdge(x_m=[-20.0, 200.0], y_m=[1.75, 1.75], road_side="right"),
+    ]
+    ego = EgoState(x_m=0.0, y_m=0.0, theta_rad=0.0, v_mps=15.0)
+    scene = MpcPlanner(config).scene(ego, Goal(x_m=75.0, y_m=0.0), obstacles)
+    return config, scene
+
+
+@pytest.mark.parametrize("solver_cls", [AmSolver, JointSolver])
+def test_an_unavoidable_collision_is_reported_as_such_before_the_cap(solver_cls: type) -> None:
+    config, scene = _boxed_in()
+    plan = solver_cls(config).solve(scene)
     assert plan.status == "infeasible"
     assert not plan.ok
     assert plan.message.startswith("collision unavoidable"), plan.message
     assert plan.iterations < config.solver.max_iterations
-    # the plan's own check agrees: a real collision of metres, not an ADMM residual
+    # the plan's own check agrees: a real collision of metres, not a solver residual
     assert plan.max_violation_m > 1.0
+
+
+def test_the_captured_braking_lead_is_avoided_in_the_free_lane() -> None:
+    pytest.importorskip("casadi")
+    from planner.reference import ReferenceSolver
+
+    config, scene, guess = _saved_scene()
+    for plan in (AmSolver(config).solve(scene, guess), ReferenceSolver(config).solve(scene, guess)):
+        assert plan.ok, plan.message
+        assert plan.max_violation_m <= config.solver.violation_tolerance_m
+        assert plan.y_m.max() > 1.5  # out of the lead's lane (its centre y = 0)
 
 
 def test_unavoidable_needs_max_weight_a_real_violation_and_no_progress() -> None:

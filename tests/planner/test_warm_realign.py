@@ -152,7 +152,7 @@ def test_bandwidth_zero_is_the_plain_shift() -> None:
     np.testing.assert_array_equal(out, shifted)
 
 
-def test_the_bench_curve_tick_solves_from_the_realigned_guess() -> None:
+def test_the_bench_curve_tick_solves_from_the_realigned_and_the_plain_guess() -> None:
     config, plan, elapsed, ego, goal, obstacles = _saved()
     scene = MpcPlanner(config).scene(ego, goal, obstacles)
     theta_ddot, v_cmd = shift_inputs(plan, elapsed, config.dt_s)
@@ -160,12 +160,13 @@ def test_the_bench_curve_tick_solves_from_the_realigned_guess() -> None:
     # the plain shift runs wide into the outer edge; the realigned guess stays near the lane
     assert max_violation_m(scene, roll(scene, theta_ddot, v_cmd)) > 2.0
     assert max_violation_m(scene, roll(scene, realigned, v_cmd)) < 1.0
+    # with the road edges as half-planes the SCP pulls even the plain shift back onto the
+    # road (when edges were rows of circles it stopped 1.1 m into the outer edge, stuck)
     plain = AmSolver(config).solve(scene, (theta_ddot, v_cmd))
-    assert not plain.ok
-    assert plain.message.startswith("collision unavoidable"), plain.message
     fixed = AmSolver(config).solve(scene, (realigned, v_cmd))
-    assert fixed.ok, fixed.message
-    assert fixed.max_violation_m <= config.solver.violation_tolerance_m
+    for plan in (plain, fixed):
+        assert plan.ok, plan.message
+        assert plan.max_violation_m <= config.solver.violation_tolerance_m
 
 
 def test_a_bandwidth_that_would_ring_is_refused() -> None:

@@ -109,6 +109,40 @@ def test_road_edge_circles_stay_outside_the_road(name: str) -> None:
             assert min(d_row) <= params.road_edge_range_m + 1e-6
 
 
+@pytest.mark.parametrize("name", SCENARIO_NAMES)
+def test_edge_rows_reach_the_planner_as_the_road_edges_they_stand_for(name: str) -> None:
+    # through the daemon's path (message -> plan grid -> adapter): each row is a RoadEdge on
+    # the edge line itself, its road side facing the lanes
+    from drive.planner_adapter import planner_obstacle
+    from drive.telemetry_builders import obstacle_arrays
+    from planner import RoadEdge
+
+    sc = build_scenario(name)
+    out = PerceptionOutput(sc)
+    ref = Path(sc.road_reference)
+    w = sc.lane_width_m
+    x, y, _ = Path(sc.route).to_xy(20.0)
+    msg = out.obstacles([], x, y, stamp_ns=0)
+    grid = np.arange(51) * 0.1
+    edges = [
+        planner_obstacle(obstacle_arrays(ob, age_s=0.0, t_grid_s=grid))
+        for ob in msg.obstacles
+        if ob.road_side is not None
+    ]
+    assert edges and all(isinstance(e, RoadEdge) for e in edges)
+    assert len(edges) == sum(ob.id.startswith("edge") for ob in msg.obstacles)
+    for edge in edges:
+        start, _, normal = edge.segments()
+        for (px, py), (nx, ny) in zip(start, normal, strict=True):
+            s_m, d = ref.project(px, py)
+            if not 0.0 < s_m < ref.length_m:
+                continue  # beside the road's reference line only
+            # on the edge line (a chord's sagitta off on a bend), the normal towards the road
+            assert abs(d + 0.5 * w) < 0.2 or abs(d - 1.5 * w) < 0.2, (px, py, d)
+            _, d_in = ref.project(px + nx, py + ny)
+            assert abs(d_in - 0.5 * w) < abs(d - 0.5 * w)
+
+
 def test_goal_is_the_route_point_ahead_or_the_final_goal() -> None:
     sc = build_scenario("lane-change")
     ahead = PerceptionOutput(sc, PerceptionOutputParams(goal_lookahead_m=50.0))
