@@ -14,10 +14,11 @@ The result is validated once; any bad value raises :class:`~drive.errors.ConfigE
 message names the field path and its source, e.g. ``control.command_rate_hz: must be > 0``.
 
 The ``planner`` section is passed through as a table: the planner validates it
-(``planner.PlannerConfig``), so this module never duplicates the planner's rules. Two product
+(``planner.PlannerConfig``), so this module never duplicates the planner's rules. Product
 defaults differ from the planner's: ``planner.limits.accel_bound`` is ``"body"`` unless set
-(:data:`PRODUCT_ACCEL_BOUND`; the paper's is ``"command"``), and ``planner.solver.deadline_s``
-is 0.06 s (:data:`PRODUCT_DEADLINE_S`; the library has no deadline).
+(:data:`PRODUCT_ACCEL_BOUND`; the paper's is ``"command"``), and ``planner.solver`` has the
+deadline, edge margin and extra guesses of :data:`PRODUCT_SOLVER_DEFAULTS` (the library has no
+deadline, no margin, one guess).
 """
 
 from __future__ import annotations
@@ -335,6 +336,17 @@ PRODUCT_ACCEL_BOUND = "body"
 #: ``planner.solver.deadline_s`` when the config does not set it: a plan 60 ms after its
 #: request at the 10 Hz plan rate, leaving the rest of the period to the transport
 PRODUCT_DEADLINE_S = 0.06
+#: ``planner.solver`` keys the car sets unless the config does (the library's are the
+#: paper's and deterministic): the deadline; a margin inside the road edges for the car's
+#: tracking error about its plan; the lane-change guesses beside the shifted plan (twice a
+#: second at 10 Hz), so that a slower car ahead is passed where the road is free rather than
+#: followed for ever
+PRODUCT_SOLVER_DEFAULTS: dict[str, Any] = {
+    "deadline_s": PRODUCT_DEADLINE_S,
+    "edge_margin_m": 0.3,
+    "extra_guesses": ["left", "right"],
+    "extra_guesses_every": 5,
+}
 
 
 class DriveConfig(_Section):
@@ -370,8 +382,8 @@ class DriveConfig(_Section):
         # On the car a tick never holds the plan for longer than the deadline; the planner
         # library has none, so that its answers do not depend on the machine.
         solver = section.get("solver", {})
-        if isinstance(solver, Mapping) and "deadline_s" not in solver:
-            section = {**section, "solver": {**solver, "deadline_s": PRODUCT_DEADLINE_S}}
+        if isinstance(solver, Mapping):
+            section = {**section, "solver": {**PRODUCT_SOLVER_DEFAULTS, **solver}}
         return section  # anything else is planner.PlannerConfig's to reject
 
     @model_validator(mode="after")

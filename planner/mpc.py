@@ -22,6 +22,7 @@ from planner.scp import (
     braking_guess,
     cold_guess,
     goal_arc_guess,
+    lateral_guess,
     make_scene,
     roll,
     straight_guess,
@@ -35,6 +36,8 @@ EXTRA_GUESSES: dict[str, Callable[[Scene], tuple[FloatArray, FloatArray]]] = {
     "straight": straight_guess,
     "goal_arc": goal_arc_guess,
     "braking": braking_guess,
+    "left": lambda scene: lateral_guess(scene, scene.config.solver.lateral_guess_offset_m),
+    "right": lambda scene: lateral_guess(scene, -scene.config.solver.lateral_guess_offset_m),
 }
 
 
@@ -183,6 +186,7 @@ class MpcPlanner:
         self.solver_name = solver
         self._last: Plan | None = None
         self._last_stamp_s = 0.0
+        self._ticks = 0
         self._trees: dict[int, tuple[StaticCircles, Any]] = {}
 
     def reset(self) -> None:
@@ -276,7 +280,8 @@ class MpcPlanner:
         best = first
         tried = first.guesses
         for name in self.config.solver.extra_guesses:
-            if time.perf_counter() >= deadline_at:
+            # a guess is not started unless a solve as long as the first one still fits
+            if time.perf_counter() + first.solve_time_s >= deadline_at:
                 break
             guess = EXTRA_GUESSES[name](scene)
             plan = self._solve(scene, guess, deadline_at)
@@ -320,8 +325,9 @@ class MpcPlanner:
         Deadline: the tick (scene, every guess, every solve) never runs past
         ``solver.deadline_s``; a solve stopped there returns its best iterate that keeps every
         true constraint (status ``deadline``, usable) or fails. ``solver.extra_guesses`` are
-        solved while time is left and the feasible plan of lowest cost is kept. The plan's
-        ``solve_time_s`` is the whole tick's.
+        solved (on a cold start and every ``solver.extra_guesses_every`` ticks) while a solve
+        as long as the first still fits, and the feasible plan of lowest cost is kept. The
+        plan's ``solve_time_s`` is the whole tick's.
         """
         t0 = time.perf_counter()
         guess = None
@@ -338,8 +344,11 @@ class MpcPlanner:
         plan = self._solve(scene, guess, deadline_at, shift)
         if guess is None and not plan.ok and self.config.solver.cold_retry_braking:
             plan = self._retry_braking(scene, plan, deadline_at)
-        if self.config.solver.extra_guesses:
+        settings = self.config.solver
+        due = guess is None or self._ticks % settings.extra_guesses_every == 0
+        if settings.extra_guesses and due:
             plan = self._extra_guesses(scene, plan, t0, deadline_at)
+        self._ticks += 1
         plan = dataclasses.replace(
             plan, warm_started=guess is not None, solve_time_s=time.perf_counter() - t0
         )

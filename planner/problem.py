@@ -167,8 +167,12 @@ class SolverSettings(_Frozen):
     # (planner.scp.braking_guess): the same tick, so a failing cold tick takes both solves
     cold_retry_braking: bool = True
     # MPC: more guesses solved in the same tick when time is left before the deadline
-    # ("straight", "goal_arc", "braking"); the feasible plan of lowest true cost is kept
-    extra_guesses: tuple[Literal["straight", "goal_arc", "braking"], ...] = ()
+    # ("straight", "goal_arc", "braking", "left"/"right": a lane change by
+    # lateral_guess_offset_m); the feasible plan of lowest true cost is kept
+    extra_guesses: tuple[Literal["straight", "goal_arc", "braking", "left", "right"], ...] = ()
+    # ... on every this many ticks (the basins change slowly; the other ticks stay cheap)
+    extra_guesses_every: int = Field(1, gt=0)
+    lateral_guess_offset_m: float = Field(3.5, gt=0.0, allow_inf_nan=False)
     # MPC warm start only while the previous plan still describes the car: its speed and
     # position at the elapsed time within these of the measured state (else a cold start;
     # inf: no check). NaN is refused by gt.
@@ -198,6 +202,10 @@ class SolverSettings(_Frozen):
     # the QPs' collision and road-edge rows keep this much more distance than the true
     # constraint, so that the plant's tracking and an inexact QP stay outside it
     collision_backoff_m: float = Field(0.02, ge=0.0, allow_inf_nan=False)
+    # road-edge rows keep the ego circles this much further inside the road (beyond the
+    # back-off): the car's tracking error about its plan (a plan on the edge line put the car
+    # over it, and the next tick started outside, infeasible); the true check is on the edge
+    edge_margin_m: float = Field(0.0, ge=0.0, allow_inf_nan=False)
     # OSQP (qp_solver = "osqp"): ADMM tolerances and iteration cap
     osqp_eps_abs: float = Field(1e-6, gt=0.0, allow_inf_nan=False)
     osqp_eps_rel: float = Field(1e-6, gt=0.0, allow_inf_nan=False)

@@ -276,7 +276,8 @@ class ReferenceSolver:
             found = np.isfinite(clear)
             normal = scene.edge_normal[seg]
             offset = np.sum(normal * scene.edge_start[seg], axis=-1)
-            offset += scene.ego_radius_m + scene.config.solver.collision_backoff_m
+            solver = scene.config.solver
+            offset += scene.ego_radius_m + solver.collision_backoff_m + solver.edge_margin_m
             ex = np.where(found, normal[..., 0], 0.0)
             ey = np.where(found, normal[..., 1], 0.0)
             ec = np.where(found, offset, -_FAR_M)

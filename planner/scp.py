@@ -511,7 +511,8 @@ def collision_rows(scene: Scene, traj: Trajectory, reach_m: FloatArray | None = 
         # the half-plane of the nearest segment's line: nᵀ(p - a) ≥ r + back-off
         normal = scene.edge_normal[seg]  # (N, E, 2, 2)
         rel = all_ego[1:][:, :, None, :] - scene.edge_start[seg]
-        margin = (rel * normal).sum(axis=-1) - (scene.ego_radius_m + backoff)
+        keep_out = scene.ego_radius_m + backoff + scene.config.solver.edge_margin_m
+        margin = (rel * normal).sum(axis=-1) - keep_out
         i, e, side = np.nonzero(np.isfinite(clear) & (margin <= reach[:, :, None]))
         steps.append(i)
         egos.append(e)
@@ -682,6 +683,29 @@ def cold_guess(scene: Scene) -> tuple[FloatArray, FloatArray]:
     if scene.config.solver.cold_guess == "goal_arc":
         return goal_arc_guess(scene)
     return straight_guess(scene)
+
+
+def lateral_guess(scene: Scene, offset_m: float) -> tuple[FloatArray, FloatArray]:
+    """A lane change by ``offset_m`` (left positive) at the current speed, then straight on.
+
+    The heading follows ``θ(t) = θ_0 + (d π / (2 v T)) sin(π t / T)`` over ``T`` (3 s or the
+    horizon), which moves the car sideways by ``d`` (its yaw rate reached from ``θ̇_0`` within
+    the yaw-acceleration bound, as the other guesses do). A basin the SCP cannot reach from a
+    guess behind a slower car: around it, a tangent half-plane of the car's circles faces the
+    guess, and the first-order model of a straight path sees no gain in turning.
+    """
+    lim = scene.config.limits
+    n, dt = scene.n_steps, scene.dt_s
+    v = min(max(scene.state[4], 1.0), lim.speed_max_mps)
+    span = min(3.0, n * dt)
+    t = (np.arange(n) + 1) * dt
+    rate = np.where(
+        t < span, offset_m * np.pi**2 / (2.0 * v * span**2) * np.cos(np.pi * t / span), 0.0
+    )
+    cap = min(lim.yaw_rate_max_radps, lim.curvature_max_1pm * v)
+    targets = np.clip(rate, -cap, cap)
+    v_cmd = np.full(n, min(max(scene.state[4], 0.0), lim.speed_max_mps))
+    return yaw_accel_towards(float(scene.state[3]), targets, lim, dt), v_cmd
 
 
 def braking_guess(scene: Scene) -> tuple[FloatArray, FloatArray]:

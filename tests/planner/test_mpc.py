@@ -6,7 +6,7 @@ import numpy as np
 from numpy.testing import assert_allclose
 from planner_cases import EGO, GOAL_BEHIND_OBSTACLE, GOAL_CONFIG, REACHABLE_GOAL, static_obstacle
 
-from planner import EgoState, MpcPlanner, Plan
+from planner import EgoState, Goal, MpcPlanner, Plan, PlannerConfig
 from planner.models import rollout
 from planner.mpc import shift_inputs
 from planner.problem import constant_velocity_obstacle
@@ -144,3 +144,43 @@ def test_after_a_failure_the_last_good_plan_stays_the_warm_start() -> None:
     ego = _advance(planner, _advance(planner, EGO, good), good)
     again = planner.plan(ego, REACHABLE_GOAL, stamp_s=0.2)
     assert again.ok and again.warm_started
+
+
+def test_a_lane_change_guess_moves_the_car_sideways_and_keeps_the_bounds() -> None:
+    from planner.scp import lateral_guess, make_scene, roll
+
+    config = PlannerConfig()
+    ego = EgoState(x_m=0.0, y_m=0.0, theta_rad=0.0, v_mps=13.0)
+    scene = make_scene(
+        config, config.actuator.build(), ego=ego, goal=Goal(x_m=75, y_m=0), obstacles=[]
+    )
+    lim = config.limits
+    for offset in (3.5, -3.5):
+        theta_ddot, v_cmd = lateral_guess(scene, offset)
+        traj = roll(scene, theta_ddot, v_cmd)
+        # measured 3.03 m after the 3 s manoeuvre: the yaw rate lags its target a little
+        assert 0.7 * abs(offset) < np.sign(offset) * traj.y_m[30] < 1.1 * abs(offset)
+        assert np.all(np.abs(theta_ddot) <= lim.yaw_accel_max_radps2 + 1e-12)
+        assert np.max(np.abs(traj.theta_dot_radps)) <= lim.yaw_rate_max_radps
+        assert abs(traj.theta_rad[-1]) < 0.05  # straight on again
+        assert_allclose(v_cmd, 13.0)
+
+
+def test_extra_guesses_find_the_pass_that_the_shifted_plan_cannot() -> None:
+    # a slower car ahead on an open road: from the straight guess the SCP stays behind it (the
+    # tangent half-planes face the guess); the lane-change guess finds the pass, far cheaper
+    ego = EgoState(x_m=0.0, y_m=0.0, theta_rad=0.0, v_mps=13.0)
+    lead = constant_velocity_obstacle(22.0, 0.0, 0.0, 8.0, n_steps=50, dt_s=0.1)
+    goal = Goal(x_m=75.0, y_m=0.0)
+    config = PlannerConfig()
+    one = MpcPlanner(config).plan(ego, goal, [lead], stamp_s=0.0)
+    solver = config.solver.model_copy(update={"extra_guesses": ("left", "right")})
+    many = MpcPlanner(config.model_copy(update={"solver": solver})).plan(
+        ego, goal, [lead], stamp_s=0.0
+    )
+    assert one.ok and many.ok
+    assert many.guesses == one.guesses + 2
+    # measured: cost 369 behind the car, 5.6 past it on its left
+    assert many.cost < 0.1 * one.cost
+    assert np.max(np.abs(one.y_m)) < 0.5 < np.max(many.y_m)
+    assert many.max_violation_m <= config.solver.violation_tolerance_m

@@ -1,0 +1,192 @@
+"""``docs/results.md`` from the benches' JSON: the measured figures, never typed by hand.
+
+``python -m drive.bench.results [--planner P] [--scaling S] [--scenarios SUMMARY ...] --out F``
+renders the planner benchmark (``planner.json``), its scaling sweep (``planner_scaling.json``)
+and any number of closed-loop summaries (``summary.json`` of ``amdrive bench scenarios``, each
+with the command that made it) as Markdown tables.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+
+def _num(value: Any, fmt: str = "{:.2f}") -> str:
+    if value is None or (isinstance(value, float) and not math.isfinite(value)):
+        return "-"
+    if isinstance(value, bool):
+        return "yes" if value else "no"
+    return fmt.format(value) if isinstance(value, int | float) else str(value)
+
+
+def _table(head: Sequence[str], rows: Sequence[Sequence[str]]) -> list[str]:
+    return [
+        "| " + " | ".join(head) + " |",
+        "|" + "|".join("---" for _ in head) + "|",
+        *("| " + " | ".join(r) + " |" for r in rows),
+    ]
+
+
+def planner_section(doc: dict[str, Any], command: str) -> list[str]:
+    """The per-solver and per-scene tables of ``amdrive bench planner``."""
+    out = ["## Planner benchmark", "", f"`{command}`", ""]
+    head = [
+        "solver",
+        "cold p50 ms",
+        "cold p99 ms",
+        "warm p50 ms",
+        "warm p99 ms",
+        "iterations cold / warm",
+        "QPs warm",
+        "QP solve / build / rest ms (warm)",
+        "gap % (own chain)",
+        "gap % (same guess)",
+        "largest violation, solved plans m",
+        "solved",
+    ]
+    rows = []
+    for name, s in doc["solvers"].items():
+        w, c = s["warm"], s["cold"]
+        rows.append(
+            [
+                name,
+                _num(c["p50_ms"]),
+                _num(c["p99_ms"]),
+                _num(w["p50_ms"]),
+                _num(w["p99_ms"]),
+                f"{_num(s['iterations_mean_cold'])} / {_num(s['iterations_mean_warm'])}",
+                _num(w.get("qp_solves_mean")),
+                " / ".join(
+                    _num(w.get(k))
+                    for k in ("qp_solve_ms_mean", "qp_build_ms_mean", "python_ms_mean")
+                ),
+                _num(s["cost_gap_pct"]),
+                _num(s.get("cost_gap_same_guess_pct")),
+                _num(s["max_violation_ok_m"], "{:.4f}"),
+                f"{c['ok'] + w['ok']}/{c['solves'] + w['solves']}",
+            ]
+        )
+    out += _table(head, rows)
+    out += ["", "Per scene (warm):", ""]
+    head = ["scene", "am p50 ms", "joint p50 ms", "ipopt p50 ms", "am / joint / ipopt solved"]
+    head += ["am gap % (same guess)", "joint gap % (same guess)"]
+    rows = []
+    for p in doc["problems"]:
+        rows.append(
+            [
+                p["name"],
+                *(_num(p[s]["warm"]["p50_ms"]) for s in ("am", "joint", "ipopt")),
+                " / ".join(f"{p[s]['warm']['ok']}" for s in ("am", "joint", "ipopt"))
+                + f" of {p['ticks']}",
+                f"{_num(p['am']['warm']['cost_gap_pct'])} "
+                f"({_num(p['am']['warm'].get('cost_gap_same_guess_pct'))})",
+                f"{_num(p['joint']['warm']['cost_gap_pct'])} "
+                f"({_num(p['joint']['warm'].get('cost_gap_same_guess_pct'))})",
+            ]
+        )
+    out += _table(head, rows)
+    return [*out, ""]
+
+
+def scaling_section(doc: dict[str, Any], command: str) -> list[str]:
+    """The scaling sweep and its fitted growth."""
+    out = ["## How the planner's time grows", "", f"`{command}`", ""]
+    head = ["N", "vehicles", "am p50 ms", "am p99 ms", "joint p50 ms", "joint p99 ms"]
+    rows = [
+        [
+            str(r["horizon_steps"]),
+            str(r["vehicles"]),
+            _num(r["am"]["p50_ms"]),
+            _num(r["am"]["p99_ms"]),
+            _num(r["joint"]["p50_ms"]),
+            _num(r["joint"]["p99_ms"]),
+        ]
+        for r in doc["rows"]
+    ]
+    out += _table(head, rows)
+    out.append("")
+    for name, g in doc["growth"].items():
+        v, n = g["vs_vehicles"], g["vs_horizon"]
+        out.append(
+            f"- {name}: {_num(v['slope_ms'])} ms per vehicle at N = {g['horizon_steps']} "
+            f"(log-log exponent {_num(v['loglog_exponent'])}); in N at {g['vehicles']} "
+            f"vehicles log-log exponent {_num(n['loglog_exponent'])}"
+        )
+    return [*out, ""]
+
+
+def scenarios_section(doc: dict[str, Any], command: str) -> list[str]:
+    """One closed-loop summary: every run's row."""
+    out = ["## Closed loop", "", f"`{command}`", ""]
+    head = ["scenario", "actuator", "seed", "AEB", "engaged %", "min gap m", "collision"]
+    head += ["edge gap m", "solve p50 ms", "solve p99 ms", "overruns", "AEB brakes"]
+    rows = [
+        [
+            str(r["scenario"]),
+            str(r["actuator"]),
+            str(r["seed"]),
+            _num(r.get("aeb")),
+            _num(r.get("engaged_pct"), "{:.0f}"),
+            _num(r.get("min_gap_m")),
+            _num(r.get("collision")),
+            _num(r.get("min_edge_gap_m")),
+            _num(r.get("solve_ms_p50"), "{:.1f}"),
+            _num(r.get("solve_ms_p99"), "{:.1f}"),
+            _num(r.get("planner_overruns"), "{}"),
+            _num(r.get("aeb_interventions"), "{}"),
+        ]
+        for r in doc["runs"]
+    ]
+    out += _table(head, rows)
+    return [*out, ""]
+
+
+def _load(spec: str) -> tuple[dict[str, Any], str]:
+    """``PATH`` or ``PATH=COMMAND`` (the command that produced it, shown above its table)."""
+    path, _, command = spec.partition("=")
+    return json.loads(Path(path).read_text()), command or f"(from {path})"
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="python -m drive.bench.results",
+        description="Write docs/results.md from the benches' JSON (each PATH[=COMMAND]).",
+    )
+    parser.add_argument("--planner", help="planner.json of amdrive bench planner")
+    parser.add_argument("--scaling", help="planner_scaling.json of --scaling")
+    parser.add_argument("--scenarios", action="append", default=[], help="a summary.json")
+    parser.add_argument("--machine", default="", help="what the figures were measured on")
+    parser.add_argument("--out", type=Path, default=Path("docs/results.md"))
+    args = parser.parse_args(argv)
+    lines = ["# Measured results", ""]
+    lines += [
+        "Generated by `python -m drive.bench.results` from the benches' JSON; every table "
+        "names the command that produced it.",
+        "",
+    ]
+    if args.machine:
+        lines += [f"Machine: {args.machine}", ""]
+    try:
+        if args.planner:
+            lines += planner_section(*_load(args.planner))
+        if args.scaling:
+            lines += scaling_section(*_load(args.scaling))
+        for spec in args.scenarios:
+            lines += scenarios_section(*_load(spec))
+    except (OSError, ValueError, KeyError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text("\n".join(lines))
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
