@@ -79,3 +79,14 @@ def test_scaling_sweep_reports_every_cell_and_the_growth() -> None:
             assert row[solver]["p50_ms"] > 0
     assert set(doc["growth"]) == {"am", "joint"}
     assert "per vehicle" in format_scaling(doc)
+
+
+def test_qp_solver_comparison_solves_the_same_qps_with_both() -> None:
+    from drive.bench.planner_suite import compare_qp_solvers
+
+    out = compare_qp_solvers(ticks=2, names=("straight_1",), log=lambda _: None)
+    assert set(out) == {"angular", "velocity"}
+    for layer in out.values():
+        assert layer["qps"] > 0
+        assert layer["daqp_solved"] == layer["qps"]  # the exact solver solves every one
+        assert layer["daqp_ms_p50"] > 0 and layer["osqp_ms_p50"] > 0

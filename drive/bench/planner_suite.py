@@ -697,3 +697,65 @@ def format_scaling(doc: dict[str, Any]) -> str:
             f" {n['loglog_exponent']:.2f} ({n['slope_ms']:.3f} ms per step)"
         )
     return "\n".join(lines)
+
+
+def compare_qp_solvers(
+    *, ticks: int = 20, names: Sequence[str] | None = None, log: Callable[[str], None] = print
+) -> dict[str, Any]:
+    """Every QP of AM's warm runs on the suite, solved by DAQP and by OSQP: time per layer
+    and how far OSQP's answer is from DAQP's (the exact active-set optimum)."""
+    import planner.am as am_module
+    from planner.qp import solve_qp
+
+    captured: list[tuple[str, Any]] = []
+    build_angular, build_velocity = am_module.AngularLayer.build, am_module.VelocityLayer.build
+
+    def keep(layer: str, build: Callable[..., Any]) -> Callable[..., Any]:
+        def wrapped(self: Any, *args: Any, **kwargs: Any) -> Any:
+            out = build(self, *args, **kwargs)
+            captured.append((layer, out.qp))
+            return out
+
+        return wrapped
+
+    config = PlannerConfig()
+    am_module.AngularLayer.build = keep("angular", build_angular)  # type: ignore[method-assign]
+    am_module.VelocityLayer.build = keep("velocity", build_velocity)  # type: ignore[method-assign]
+    try:
+        for scenario in (s for s in scenarios() if names is None or s.name in names):
+            scene_config = scenario.config(config)
+            instances = closed_loop(scenario, scene_config, ticks)
+            run_mpc("am", scene_config, instances, warm=True)
+    finally:
+        am_module.AngularLayer.build = build_angular  # type: ignore[method-assign]
+        am_module.VelocityLayer.build = build_velocity  # type: ignore[method-assign]
+    daqp_settings = config.solver
+    osqp_settings = config.solver.model_copy(update={"qp_solver": "osqp"})
+    out: dict[str, Any] = {}
+    for layer in ("angular", "velocity"):
+        qps = [qp for name, qp in captured if name == layer]
+        # cold: the warm active set belongs to the run that captured them, not to this one
+        qps = [dataclasses.replace(qp, sense=None) for qp in qps]
+        daqp = [solve_qp(qp, daqp_settings) for qp in qps]
+        osqp = [solve_qp(qp, osqp_settings) for qp in qps]
+        both = [(d, o) for d, o in zip(daqp, osqp, strict=True) if d.ok and o.ok]
+        out[layer] = {
+            "qps": len(qps),
+            "rows_mean": float(np.mean([qp.m for qp in qps])) if qps else float("nan"),
+            "daqp_ms_p50": _pct([r.solve_time_s * 1e3 for r in daqp], 50),
+            "osqp_ms_p50": _pct([r.solve_time_s * 1e3 for r in osqp], 50),
+            "daqp_solved": sum(r.ok for r in daqp),
+            "osqp_solved": sum(r.ok for r in osqp),
+            "max_abs_difference": max(
+                (float(np.max(np.abs(d.x - o.x))) for d, o in both), default=float("nan")
+            ),
+            "objective_gap_max": max(
+                (abs(o.objective - d.objective) / max(abs(d.objective), 1e-9) for d, o in both),
+                default=float("nan"),
+            ),
+        }
+        log(
+            f"  {layer}: {len(qps)} QPs ({out[layer]['rows_mean']:.0f} rows), DAQP p50 "
+            f"{out[layer]['daqp_ms_p50']:.3f} ms, OSQP p50 {out[layer]['osqp_ms_p50']:.3f} ms"
+        )
+    return out

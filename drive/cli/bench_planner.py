@@ -23,6 +23,12 @@ def add_subparser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser
     )
     parser.add_argument("--ticks", type=int, default=None, help="ticks per scenario (default 50)")
     parser.add_argument(
+        "--qp-solvers",
+        action="store_true",
+        help="instead: the QPs of AM's warm runs solved by DAQP and by OSQP, time per layer and"
+        " their difference (writes planner_qp.json)",
+    )
+    parser.add_argument(
         "--scaling",
         action="store_true",
         help="instead: warm solve times of AM and the joint SCP for 0, 1, 3, 10 vehicles and"
@@ -40,6 +46,26 @@ def _run(args: argparse.Namespace) -> int:
     ticks = args.ticks if args.ticks is not None else (8 if args.quick else 50)
     if ticks < 2:
         raise ValueError(f"--ticks: must be >= 2, got {ticks}")
+    if args.qp_solvers:
+        from drive.bench.planner_suite import compare_qp_solvers
+
+        ticks = args.ticks if args.ticks is not None else (4 if args.quick else 20)
+        names = ("straight_1", "lane_change_slow") if args.quick else None
+        result = compare_qp_solvers(
+            ticks=ticks, names=names, log=lambda m: print(m, file=sys.stderr)
+        )
+        args.out.mkdir(parents=True, exist_ok=True)
+        path = args.out / "planner_qp.json"
+        write_atomic(path, json.dumps(result, indent=2, allow_nan=True) + "\n")
+        for layer, r in result.items():
+            print(
+                f"{layer:<9} {r['qps']} QPs, {r['rows_mean']:.0f} rows: DAQP p50 "
+                f"{r['daqp_ms_p50']:.3f} ms ({r['daqp_solved']} solved), OSQP p50 "
+                f"{r['osqp_ms_p50']:.3f} ms ({r['osqp_solved']} solved); largest difference "
+                f"{r['max_abs_difference']:.2e}, objective {100 * r['objective_gap_max']:.3f} %"
+            )
+        print(f"wrote {path}")
+        return 0
     if args.scaling:
         from drive.bench.planner_suite import format_scaling, run_scaling
 
