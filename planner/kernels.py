@@ -4,13 +4,22 @@ Each SCP iteration looks at every (step, ego circle, obstacle circle or edge seg
 twice; in numpy that is a few dozen small-array operations whose dispatch, not their
 arithmetic, took most of a tick. These kernels do the same arithmetic in one compiled loop each
 and are tested against the plain formulas (``tests/planner/test_kernels.py``). Compiled code is
-cached beside the module (``cache=True``); :func:`warm_up` compiles them before a planner's
-first tick.
+cached beside the module (``cache=True``; ``NUMBA_CACHE_DIR`` elsewhere), for a generic CPU;
+:func:`warm_up` compiles or loads them before a planner's first tick.
 """
 
 from __future__ import annotations
 
 import math
+import os
+
+# The kernels are compiled for a generic x86-64 CPU unless NUMBA_CPU_NAME says otherwise, so
+# that one cache serves every machine that runs the tree (an emulated guest's CPU, a car's
+# computer installed from an image built elsewhere): numba keys its cache on the CPU it
+# compiled for, and a cache miss costs a compile of seconds, minutes under emulation. The
+# loops are scalar; the generic target costs them little (measured in the closing benchmarks).
+# Read once, when numba is first imported.
+os.environ.setdefault("NUMBA_CPU_NAME", "generic")
 
 import numpy as np
 from numba import njit
