@@ -190,6 +190,44 @@ def circle_rows(
 
 
 @njit(cache=True, nogil=True)
+def edge_rows(
+    ego: FloatArray,
+    clear: FloatArray,
+    segment: IntArray,
+    start: FloatArray,
+    normal: FloatArray,
+    keep_out: float,
+    reach: FloatArray,
+    first_source: int,
+) -> tuple[IntArray, IntArray, IntArray, FloatArray, FloatArray, FloatArray]:
+    """The road-edge rows ``nᵀ(p - a) ≥ keep_out`` of the nearest segment on each side
+    (:func:`edge_clearance`'s ``clear``, ``segment``) whose margin is within ``reach``."""
+    n, e = ego.shape[0], ego.shape[1]
+    size = n * e * 2
+    step = np.empty(size, dtype=np.intp)
+    ego_i = np.empty(size, dtype=np.intp)
+    src = np.empty(size, dtype=np.intp)
+    nx = np.empty(size)
+    ny = np.empty(size)
+    margin = np.empty(size)
+    r = 0
+    for i in range(n):
+        for j in range(e):
+            for side in range(2):
+                if not math.isfinite(clear[i, j, side]):
+                    continue
+                k = segment[i, j, side]
+                ux, uy = normal[k, 0], normal[k, 1]
+                m = ux * (ego[i, j, 0] - start[k, 0]) + uy * (ego[i, j, 1] - start[k, 1]) - keep_out
+                if m > reach[i, j]:
+                    continue
+                step[r], ego_i[r], src[r] = i, j, first_source + k
+                nx[r], ny[r], margin[r] = ux, uy, m
+                r += 1
+    return step[:r], ego_i[:r], src[:r], nx[:r], ny[:r], margin[:r]
+
+
+@njit(cache=True, nogil=True)
 def motion_bound(
     step: IntArray, nx: FloatArray, ny: FloatArray, directions: FloatArray, spread: FloatArray
 ) -> FloatArray:
@@ -250,6 +288,8 @@ def warm_up() -> None:
     edge_clearance(cen[1:], np.zeros((1, 2)), np.ones((1, 2)), np.ones((1, 2)), np.ones(1),
                    np.ones(1), np.zeros(1), 1.0)  # fmt: skip
     rows = circle_rows(cen, np.ones((2, 1, 2)), np.ones(1), np.full((1, 1), 10.0))
+    edge_rows(cen[1:], np.zeros((1, 1, 2)), np.zeros((1, 1, 2), dtype=np.intp), z2[:1], z2[:1],
+              1.0, np.full((1, 1), 10.0), 1)  # fmt: skip
     motion_bound(rows[0], rows[3], rows[4], z2, z1)
     fill_rows(np.zeros((1, 3)), 0, np.zeros(1, dtype=np.intp), z1[:1], z1[:1], z2, z2,
               z1[:1], z2, 2)  # fmt: skip

@@ -492,43 +492,41 @@ def collision_rows(scene: Scene, traj: Trajectory, reach_m: FloatArray | None = 
     if reach_m is not None:
         reach = np.minimum(reach, reach_m)
     all_ego = scene_ego_centres(scene, traj)
-    steps, egos, sources, normals, margins = [], [], [], [], []
     n_circles = scene.obstacle_centres.shape[1]
+    parts = []
     if n_circles:
         # every pair, the paper's margin (d̄² - R²)/(2 d̄) outside, the tangent's d̄ - R inside;
         # a guess deep inside a circle (d̄ < R/2) past its centre keeps the side the ego is on
         # now (state 0), with the tangent half-plane n₀ᵀ(p - o) ≥ R (a valid restriction too)
-        i, e, c, ux, uy, m = kernels.circle_rows(
-            all_ego, scene.obstacle_centres, scene.obstacle_radius_m + backoff, reach
+        parts.append(
+            kernels.circle_rows(
+                all_ego, scene.obstacle_centres, scene.obstacle_radius_m + backoff, reach
+            )
         )
-        steps.append(i)
-        egos.append(e)
-        sources.append(c)
-        normals.append(np.stack((ux, uy), axis=-1))
-        margins.append(m)
     if len(scene.edge_start):
+        # the half-plane of the nearest segment's line on each side: nᵀ(p - a) ≥ r + back-off
         clear, seg = edge_clearance(scene, traj)
-        # the half-plane of the nearest segment's line: nᵀ(p - a) ≥ r + back-off
-        normal = scene.edge_normal[seg]  # (N, E, 2, 2)
-        rel = all_ego[1:][:, :, None, :] - scene.edge_start[seg]
         keep_out = scene.ego_radius_m + backoff + scene.config.solver.edge_margin_m
-        margin = (rel * normal).sum(axis=-1) - keep_out
-        i, e, side = np.nonzero(np.isfinite(clear) & (margin <= reach[:, :, None]))
-        steps.append(i)
-        egos.append(e)
-        sources.append(n_circles + seg[i, e, side])
-        normals.append(normal[i, e, side])
-        margins.append(margin[i, e, side])
-    if not steps:
+        parts.append(
+            kernels.edge_rows(
+                all_ego[1:],
+                clear,
+                seg,
+                scene.edge_start,
+                scene.edge_normal,
+                keep_out,
+                reach,
+                n_circles,
+            )
+        )
+    if not parts:
         empty = np.zeros(0, dtype=np.intp)
         return Rows(empty, empty, empty, np.zeros((0, 2)), np.zeros(0))
-    return Rows(
-        np.concatenate(steps).astype(np.intp),
-        np.concatenate(egos).astype(np.intp),
-        np.concatenate(sources).astype(np.intp),
-        np.concatenate(normals),
-        np.concatenate(margins),
-    )
+    if len(parts) == 1:
+        i, e, c, ux, uy, m = parts[0]
+    else:
+        i, e, c, ux, uy, m = (np.concatenate(col) for col in zip(*parts, strict=True))
+    return Rows(i, e, c, np.stack((ux, uy), axis=-1), m)
 
 
 def jerk_matrix(n_steps: int) -> FloatArray:

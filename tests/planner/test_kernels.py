@@ -120,3 +120,27 @@ def test_fill_rows_writes_the_projected_jacobians_and_the_slack() -> None:
     assert_allclose(a[2:, :4], want)
     assert_allclose(a[2:, 4], 1.0)
     assert_allclose(a[:2], 0.0)
+
+
+def test_edge_rows_are_the_nearest_segments_half_planes_within_reach() -> None:
+    ego = RNG.uniform(-3, 3, (8, 3, 2))
+    start = np.array([[-10.0, -1.75], [-10.0, 5.25]])
+    normal = np.array([[0.0, 1.0], [0.0, -1.0]])
+    segment = np.zeros((8, 3, 2), dtype=np.intp)
+    segment[..., 1] = 1
+    clear = np.ones((8, 3, 2))
+    clear[0, 0, 1] = np.inf  # no edge on that side there: no row
+    reach = np.full((8, 3), 2.0)
+    step, ego_i, src, nx, ny, margin = kernels.edge_rows(
+        ego, clear, segment, start, normal, 1.2, reach, 10
+    )
+    want = np.stack(
+        (ego[..., 1] + 1.75 - 1.2, 5.25 - ego[..., 1] - 1.2), axis=-1
+    )  # nᵀ(p - a) - keep_out per side
+    keep = np.isfinite(clear) & (want <= 2.0)
+    assert len(step) == int(keep.sum())
+    for r in range(len(step)):
+        side = src[r] - 10
+        assert keep[step[r], ego_i[r], side]
+        assert np.isclose(margin[r], want[step[r], ego_i[r], side])
+        assert_allclose([nx[r], ny[r]], normal[side])
