@@ -31,6 +31,19 @@ def test_quick_benchmark_writes_the_json_shape(
     assert doc["problems"][0]["ticks"] == 3
     out = capsys.readouterr().out
     assert "warm p50" in out and "planner.json" in out
+    # docs/results.md is rendered from that JSON, with the command above its table
+    from drive.bench import results
+
+    md = tmp_path / "results.md"
+    spec = f"{tmp_path / 'planner.json'}=amdrive bench planner --quick"
+    assert results.main(["--planner", spec, "--out", str(md)]) == 0
+    text = md.read_text()
+    assert "`amdrive bench planner --quick`" in text
+    for solver in ("| am |", "| joint |", "| ipopt |", "| straight_1 |", "| lane_change_slow |"):
+        assert solver in text
+    # a missing file is an error line and exit 2, not a traceback
+    assert results.main(["--planner", str(tmp_path / "nope.json"), "--out", str(md)]) == 2
+    assert "error:" in capsys.readouterr().err
 
 
 def test_bad_tick_count_is_a_usage_error(

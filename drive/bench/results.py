@@ -1,7 +1,8 @@
 """``docs/results.md`` from the benches' JSON: the measured figures, never typed by hand.
 
-``python -m drive.bench.results [--planner P] [--scaling S] [--scenarios SUMMARY ...] --out F``
-renders the planner benchmark (``planner.json``), its scaling sweep (``planner_scaling.json``)
+``python -m drive.bench.results [--planner P] [--qp Q] [--scaling S] [--scenarios SUMMARY ...]
+--out F`` renders the planner benchmark (``planner.json``), the QP solvers' comparison
+(``planner_qp.json``), its scaling sweep (``planner_scaling.json``)
 and any number of closed-loop summaries (``summary.json`` of ``amdrive bench scenarios``, each
 with the command that made it) as Markdown tables.
 """
@@ -94,6 +95,26 @@ def planner_section(doc: dict[str, Any], command: str) -> list[str]:
     return [*out, ""]
 
 
+def qp_section(doc: dict[str, Any], command: str) -> list[str]:
+    """DAQP against OSQP on the same QPs."""
+    out = ["## The layers' QP solvers", "", f"`{command}`", ""]
+    head = ["layer", "QPs", "rows (mean)", "DAQP p50 ms", "OSQP p50 ms", "DAQP / OSQP solved"]
+    head.append("largest difference of the solutions")
+    rows = [
+        [
+            layer,
+            str(r["qps"]),
+            _num(r["rows_mean"], "{:.0f}"),
+            _num(r["daqp_ms_p50"], "{:.3f}"),
+            _num(r["osqp_ms_p50"], "{:.3f}"),
+            f"{r['daqp_solved']} / {r['osqp_solved']}",
+            _num(r["max_abs_difference"], "{:.2e}"),
+        ]
+        for layer, r in doc.items()
+    ]
+    return [*out, *_table(head, rows), ""]
+
+
 def scaling_section(doc: dict[str, Any], command: str) -> list[str]:
     """The scaling sweep and its fitted growth."""
     out = ["## How the planner's time grows", "", f"`{command}`", ""]
@@ -160,6 +181,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     parser.add_argument("--planner", help="planner.json of amdrive bench planner")
     parser.add_argument("--scaling", help="planner_scaling.json of --scaling")
+    parser.add_argument("--qp", help="planner_qp.json of --qp-solvers")
     parser.add_argument("--scenarios", action="append", default=[], help="a summary.json")
     parser.add_argument("--machine", default="", help="what the figures were measured on")
     parser.add_argument("--out", type=Path, default=Path("docs/results.md"))
@@ -175,6 +197,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         if args.planner:
             lines += planner_section(*_load(args.planner))
+        if args.qp:
+            lines += qp_section(*_load(args.qp))
         if args.scaling:
             lines += scaling_section(*_load(args.scaling))
         for spec in args.scenarios:
