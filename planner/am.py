@@ -342,13 +342,18 @@ def tightest_edge_rows(rows: Rows, n_circles: int) -> IntArray:
     return keep
 
 
-class AngularLayer:
-    """The condensed QP over ``z = [δθ̈, s]`` with ``v`` fixed at the guess."""
+class CondensedQP:
+    """A QP of one SCP step: its config, the step of every per-step row, and the active set
+    of its last solve (which warm-starts the next)."""
 
     def __init__(self, config: PlannerConfig) -> None:
         self.config = config
         self.steps = np.arange(config.horizon_steps)
         self.active = ActiveSet()
+
+
+class AngularLayer(CondensedQP):
+    """The condensed QP over ``z = [δθ̈, s]`` with ``v`` fixed at the guess."""
 
     def build(self, scene: Scene, traj: Trajectory, slack_weight: float, rho: float) -> LayerQP:
         """The layer around ``traj`` with trust region ``rho`` on the heading."""
@@ -399,13 +404,8 @@ class AngularLayer:
         )
 
 
-class VelocityLayer:
+class VelocityLayer(CondensedQP):
     """The condensed QP over ``z = [δv_c, s]`` with ``θ`` fixed at the guess."""
-
-    def __init__(self, config: PlannerConfig) -> None:
-        self.config = config
-        self.steps = np.arange(config.horizon_steps)
-        self.active = ActiveSet()
 
     def build(self, scene: Scene, traj: Trajectory, slack_weight: float) -> LayerQP:
         """The layer around ``traj``."""

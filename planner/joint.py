@@ -18,7 +18,7 @@ from numpy.typing import NDArray
 
 from planner import kernels
 from planner.am import (
-    ActiveSet,
+    CondensedQP,
     Incumbent,
     LayerQP,
     SolveStats,
@@ -53,13 +53,8 @@ from planner.scp import (
 FloatArray = NDArray[np.float64]
 
 
-class JointQP:
+class JointQP(CondensedQP):
     """The condensed QP over ``z = [δθ̈, δv_c, s]``."""
-
-    def __init__(self, config: PlannerConfig) -> None:
-        self.config = config
-        self.steps = np.arange(config.horizon_steps)
-        self.active = ActiveSet()
 
     def build(self, scene: Scene, traj: Trajectory, slack_weight: float, scale: float) -> LayerQP:
         """The QP around ``traj`` with both trust regions scaled by ``scale``."""
