@@ -103,3 +103,24 @@ def test_qp_solver_comparison_solves_the_same_qps_with_both() -> None:
         assert layer["qps"] > 0
         assert layer["daqp_solved"] == layer["qps"]  # the exact solver solves every one
         assert layer["daqp_ms_p50"] > 0 and layer["osqp_ms_p50"] > 0
+
+
+def test_results_list_the_fault_rows_that_were_not_as_expected(tmp_path: Path) -> None:
+    from drive.bench import results
+
+    row = {"group": "bus-load", "fault": "jitter", "expected": "<= 2 ms", "seen": "4.7 ms"}
+    doc = {
+        "faults": [{**row, "passed": False}, {**row, "fault": "flood", "passed": True}],
+        "passed": 1,
+        "failed": 1,
+        "not_run": 0,
+        "wall_s": 12.0,
+    }
+    path = tmp_path / "faults.json"
+    path.write_text(json.dumps(doc))
+    md = tmp_path / "results.md"
+    assert results.main(["--faults", f"{path}=amdrive bench faults", "--out", str(md)]) == 0
+    text = md.read_text()
+    assert "1 of 2 rows as expected, 1 not" in text
+    assert "| bus-load | jitter | <= 2 ms | 4.7 ms |" in text
+    assert "| bus-load | flood |" not in text

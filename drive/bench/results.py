@@ -2,7 +2,8 @@
 
 ``python -m drive.bench.results [--planner P] [--qp Q] [--scaling S] [--scenarios SUMMARY ...]
 --out F`` renders the planner benchmark (``planner.json``), the QP solvers' comparison
-(``planner_qp.json``), its scaling sweep (``planner_scaling.json``)
+(``planner_qp.json``), its scaling sweep (``planner_scaling.json``), the fault campaign
+(``faults.json``)
 and any number of closed-loop summaries (``summary.json`` of ``amdrive bench scenarios``, each
 with the command that made it) as Markdown tables.
 """
@@ -168,6 +169,24 @@ def scenarios_section(doc: dict[str, Any], command: str) -> list[str]:
     return [*out, ""]
 
 
+def faults_section(doc: dict[str, Any], command: str) -> list[str]:
+    """The fault campaign: how many rows came out as expected, and every row that did not."""
+    rows = doc["faults"]
+    out = ["## Fault campaign", "", f"`{command}`", ""]
+    out.append(
+        f"{doc['passed']} of {len(rows)} rows as expected, {doc['failed']} not, "
+        f"{doc['not_run']} not run, in {_num(doc.get('wall_s'), '{:.0f}')} s."
+    )
+    bad = [r for r in rows if not r["passed"]]
+    if bad:
+        out.append("")
+        out += _table(
+            ["group", "fault", "expected", "seen"],
+            [[r["group"], r["fault"], r["expected"], r["seen"]] for r in bad],
+        )
+    return [*out, ""]
+
+
 def _load(spec: str) -> tuple[dict[str, Any], str]:
     """``PATH`` or ``PATH=COMMAND`` (the command that produced it, shown above its table)."""
     path, _, command = spec.partition("=")
@@ -182,6 +201,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--planner", help="planner.json of amdrive bench planner")
     parser.add_argument("--scaling", help="planner_scaling.json of --scaling")
     parser.add_argument("--qp", help="planner_qp.json of --qp-solvers")
+    parser.add_argument("--faults", help="faults.json of amdrive bench faults")
     parser.add_argument("--scenarios", action="append", default=[], help="a summary.json")
     parser.add_argument("--machine", default="", help="what the figures were measured on")
     parser.add_argument("--out", type=Path, default=Path("docs/results.md"))
@@ -203,6 +223,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             lines += scaling_section(*_load(args.scaling))
         for spec in args.scenarios:
             lines += scenarios_section(*_load(spec))
+        if args.faults:
+            lines += faults_section(*_load(args.faults))
     except (OSError, ValueError, KeyError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
