@@ -75,6 +75,9 @@ IntArray = NDArray[np.intp]
 REGULARIZATION = 1e-7
 #: step sizes the velocity layer's merit check tries, largest first
 VELOCITY_STEP_FRACTIONS = (1.0, 0.5, 0.25)
+#: the largest violation of the box, acceleration and curvature bounds (each in its unit) a
+#: usable plan may have: the QPs keep them exactly; what is left is the linearization's
+BOUND_TOLERANCE = 1e-3
 
 
 @dataclass
@@ -480,9 +483,10 @@ class Incumbent:
 
     def offer(self, traj: Trajectory) -> None:
         s = self.scene
-        # the bounds are the QPs' own exact rows; the plan reports them (bound_violation)
         if max_violation_m(s, traj) > s.config.solver.violation_tolerance_m:
             return
+        if bound_violation(s, traj) > BOUND_TOLERANCE:
+            return  # a guess need not keep the bounds (a yaw rate held from θ̇_0, say)
         cost = cost_terms(s, traj)["total"]
         if cost < self.cost:
             self.traj, self.cost = traj, cost
@@ -682,10 +686,12 @@ def make_plan(
     """Package a trajectory as a :class:`Plan` with its true cost and violations."""
     n = scene.n_steps
     violation = max_violation_m(scene, traj)
-    if status in ("solved", "solved_inaccurate", "deadline") and violation > (
-        scene.config.solver.violation_tolerance_m
-    ):
+    bounds = bound_violation(scene, traj)
+    usable = status in ("solved", "solved_inaccurate", "deadline")
+    if usable and violation > scene.config.solver.violation_tolerance_m:
         status, message = "infeasible", f"collision constraint violated by {violation:.3f} m"
+    elif usable and bounds > BOUND_TOLERANCE:
+        status, message = "infeasible", f"a bound violated by {bounds:.4f} (its own unit)"
     stats = SolveStats() if stats is None else stats
     return Plan(
         t_s=np.arange(n + 1, dtype=float) * scene.dt_s,
@@ -701,7 +707,7 @@ def make_plan(
         iterations_velocity=it_vel,
         solve_time_s=time.perf_counter() - t_start,
         max_violation_m=violation,
-        max_bound_violation=bound_violation(scene, traj),
+        max_bound_violation=bounds,
         cost_terms=cost_terms(scene, traj),
         solver=solver,
         message=message,

@@ -288,7 +288,11 @@ class MpcPlanner:
             tried += 1
             if plan.ok and (not best.ok or plan.cost < best.cost):
                 best = plan
-        return dataclasses.replace(best, solve_time_s=time.perf_counter() - t0, guesses=tried)
+        # a plan from an extra guess is a cold start, whatever the first one was
+        warm = first.warm_started if best is first else False
+        return dataclasses.replace(
+            best, solve_time_s=time.perf_counter() - t0, guesses=tried, warm_started=warm
+        )
 
     def warm_guess(
         self, ego: EgoState, stamp_s: float
@@ -341,7 +345,9 @@ class MpcPlanner:
         own = self.config.solver.deadline_s
         deadline_at = math.inf if own is None else t0 + own
         scene = self.scene(ego, goal, obstacles, v_cmd_prev_mps)
-        plan = self._solve(scene, guess, deadline_at, shift)
+        plan = dataclasses.replace(
+            self._solve(scene, guess, deadline_at, shift), warm_started=guess is not None
+        )
         if guess is None and not plan.ok and self.config.solver.cold_retry_braking:
             plan = self._retry_braking(scene, plan, deadline_at)
         settings = self.config.solver
@@ -349,9 +355,7 @@ class MpcPlanner:
         if settings.extra_guesses and due:
             plan = self._extra_guesses(scene, plan, t0, deadline_at)
         self._ticks += 1
-        plan = dataclasses.replace(
-            plan, warm_started=guess is not None, solve_time_s=time.perf_counter() - t0
-        )
+        plan = dataclasses.replace(plan, solve_time_s=time.perf_counter() - t0)
         if plan.ok:
             self._last = plan
             self._last_stamp_s = stamp_s

@@ -158,7 +158,12 @@ def make_scene(
         if isinstance(obs, RoadEdge):
             a, b, normal = obs.segments()
             a, b = a - origin, b - origin
-            near = _segment_distance(np.zeros((1, 2)), a, b)[0] <= reach + 1.0
+            # an ego circle's centre gets within `reach`; the circle and its margins further
+            solver = config.solver
+            keep_out = (
+                config.ego.circle_radius_m + solver.collision_backoff_m + solver.edge_margin_m
+            )
+            near = _segment_distance(np.zeros((1, 2)), a, b)[0] <= reach + keep_out + 1.0
             seg_a.append(a[near])
             seg_b.append(b[near])
             seg_n.append(normal[near])
@@ -590,16 +595,22 @@ def bound_violation(scene: Scene, traj: Trajectory) -> float:
 
 
 def yaw_rate_limit(scene: Scene, v_mps: FloatArray) -> FloatArray:
-    """``min(θ̇_max, κ_max v)`` at steps ``1..N``, widened to what is reachable from ``θ̇_0``.
+    """``min(θ̇_max, κ_max v)`` at steps ``1..N``, widened by what is reachable from ``θ̇_0``.
 
-    If the current yaw rate already exceeds the bound (a slow vehicle turning), the hardest
-    possible yaw deceleration defines the bound until it is met, so the QP stays feasible.
+    If the current yaw rate already exceeds the bound (a slow vehicle turning), it can come
+    down at most at ``θ̈_max``: each bound is widened by that decaying allowance ``r_i =
+    max(|θ̇_0| - i Δt θ̈_max, 0)``, as ``min(max(θ̇_max, r_i), κ_max v + r_i)``. These are the
+    bounds every solver enforces (the curvature rows of the QPs and of the NLP carry the same
+    allowance), so the check and the constraints agree.
     """
     lim = scene.config.limits
-    base = np.minimum(lim.yaw_rate_max_radps, lim.curvature_max_1pm * np.maximum(v_mps, 0.0))
     steps = np.arange(1, scene.n_steps + 1)
-    reach = abs(scene.state[3]) - steps * scene.dt_s * lim.yaw_accel_max_radps2
-    return np.asarray(np.maximum(base, reach + 1e-9), dtype=float)
+    allowance = np.maximum(abs(scene.state[3]) - steps * scene.dt_s * lim.yaw_accel_max_radps2, 0.0)
+    allowance += 1e-9
+    curvature = lim.curvature_max_1pm * np.maximum(v_mps, 0.0) + allowance
+    return np.asarray(
+        np.minimum(np.maximum(lim.yaw_rate_max_radps, allowance), curvature), dtype=float
+    )
 
 
 def straight_guess(scene: Scene) -> tuple[FloatArray, FloatArray]:
@@ -654,7 +665,9 @@ def reachable_guess(
     joint SCP's trust region on ``v_c`` is centred on the guess, so once it has shrunk a QP
     around such a guess is infeasible (measured: 0.12 m/s outside at a trust region of 1/128).
     The commands are clipped forward along the actuator model, so a guess that keeps its bounds
-    is returned unchanged. Both solvers start from this guess (the comparison stays fair).
+    is returned unchanged. Its yaw rate is brought inside its bound the same way
+    (:func:`yaw_rate_within_bounds`). Both solvers start from this guess (the comparison stays
+    fair).
     """
     lim, dt = scene.config.limits, scene.dt_s
     lo_a, hi_a = lim.accel_min_mps2 * dt, lim.accel_max_mps2 * dt
@@ -673,7 +686,21 @@ def reachable_guess(
         hi = max(min(v_prev + gain * hi_a, v_max), lo)
         out[i] = vc = min(max(wanted, lo), hi)
         v_prev = m * v_prev + (1.0 - m) * vc
-    return np.asarray(theta_ddot, dtype=float), np.asarray(out, dtype=float)
+    v_cmd_out = np.asarray(out, dtype=float)
+    return yaw_rate_within_bounds(scene, np.asarray(theta_ddot, dtype=float), v_cmd_out), v_cmd_out
+
+
+def yaw_rate_within_bounds(scene: Scene, theta_ddot: FloatArray, v_cmd: FloatArray) -> FloatArray:
+    """``θ̈`` with the yaw rate brought inside :func:`yaw_rate_limit` along the guess's speeds
+    where it is not (unchanged where it is): a guess that holds a slow car's yaw rate above
+    ``κ_max v`` is one the trust region cannot repair, and its QP is infeasible."""
+    traj = roll(scene, theta_ddot, v_cmd)
+    limit = yaw_rate_limit(scene, traj.v_mps[1:])
+    rate = traj.theta_dot_radps[1:]
+    if np.all(np.abs(rate) <= limit):
+        return theta_ddot
+    lim, dt = scene.config.limits, scene.dt_s
+    return yaw_accel_towards(float(scene.state[3]), np.clip(rate, -limit, limit), lim, dt)
 
 
 def cold_guess(scene: Scene) -> tuple[FloatArray, FloatArray]:
@@ -852,6 +879,11 @@ def take_step(
     tiny = 1e-9 * max(1.0, abs(before))
     j_before = cost_terms(scene, traj)["total"]
     eps = cost_tolerance(scene.config.solver, j_before)
+    if predicted_decrease is not None and predicted_decrease < -tiny:
+        # the model's optimum is worse than the guess: the guess breaks the QP's hard rows (a
+        # bound) and the QP had to restore them. Kept if it breaks them less; never stationary
+        restores = bound_violation(scene, candidate) < bound_violation(scene, traj) - 1e-12
+        return Step(candidate if restores else traj, restores, False, 0.0)
     if predicted_decrease is not None and predicted_decrease <= eps:
         # the model itself sees less than ε to gain: the layer is stationary at the guess
         # (a step is still kept if it does not make the merit worse)

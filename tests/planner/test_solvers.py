@@ -195,3 +195,39 @@ def test_goal_arc_cold_guess_follows_a_circular_lane() -> None:
         assert_allclose(got, want)
     default = _scene(GOAL_CONFIG, goal, [], ego)
     assert_allclose(cold_guess(default)[0], 0.0)
+
+
+@pytest.mark.parametrize("solver_cls", SOLVERS)
+def test_a_usable_plan_keeps_the_bounds_even_from_a_guess_that_does_not(
+    solver_cls: type,
+) -> None:
+    # a slow car turning hard: the straight guess holds θ̇₀ = 0.5 at 0.8 m/s, 3x the
+    # curvature bound; a plan reported usable (solved, or the deadline's best) must keep it
+    from planner.am import BOUND_TOLERANCE
+
+    ego = EgoState(x_m=0.0, y_m=0.0, theta_rad=0.0, theta_dot_radps=0.5, v_mps=0.8)
+    for deadline in (None, 1e-9):
+        config = GOAL_CONFIG.model_copy(
+            update={"solver": GOAL_CONFIG.solver.model_copy(update={"deadline_s": deadline})}
+        )
+        plan = solver_cls(config).solve(_scene(config, Goal(x_m=1.0, y_m=0.0), [], ego))
+        # the guess's yaw rate is brought inside the bound first, so it solves (measured), and
+        # at a deadline already passed the guess itself is the usable plan
+        assert plan.ok, (plan.status, plan.message)
+        assert plan.max_bound_violation <= BOUND_TOLERANCE
+
+
+def test_a_road_edge_the_ego_circles_can_reach_is_kept_in_the_scene() -> None:
+    # a wall across the road just beyond where the reference point can get: the front circle
+    # (and its margins) still reaches it, so the scene must keep it
+    from planner import RoadEdge
+    from planner.scp import travel_bound_m
+
+    ego = EgoState(x_m=0.0, y_m=0.0, theta_rad=0.0, v_mps=10.0)
+    reach = travel_bound_m(GOAL_CONFIG, 10.0) + max(
+        abs(o) for o in GOAL_CONFIG.ego.circle_offsets_m
+    )
+    x = reach + 1.05
+    wall = RoadEdge(x_m=[x, x], y_m=[-5.0, 5.0], road_side="right")  # the road is at x < wall
+    scene = _scene(GOAL_CONFIG, Goal(x_m=200.0, y_m=0.0), [wall], ego)
+    assert len(scene.edge_start) == 1
