@@ -83,8 +83,6 @@ class Scene:
     edge_start: FloatArray
     edge_end: FloatArray
     edge_normal: FloatArray
-    edge_group: IntArray
-    edge_length2: FloatArray  # (S,) squared lengths
     edge_dir: FloatArray  # (S, 2) end - start
     edge_inv_length2: FloatArray  # (S,)
     edge_end_reach: FloatArray  # (S,) EDGE_END_M as a fraction of each segment's length
@@ -94,27 +92,12 @@ class Scene:
     reach_m: float
     t_theta: FloatArray
     t_rate: FloatArray
-    #: nearest circles of the few trajectories an iteration looks at more than once
-    #: (keyed by identity; a trajectory is immutable), see :func:`nearest_circles`
-    _nearest: dict[int, tuple[Trajectory, tuple[FloatArray, IntArray]]] = field(
-        default_factory=dict, init=False, compare=False, repr=False
-    )
-    _costs: dict[int, tuple[Trajectory, dict[str, float]]] = field(
-        default_factory=dict, init=False, compare=False, repr=False
-    )
+    #: per-trajectory values (ego centres, clearances, cost) of the few trajectories an
+    #: iteration looks at more than once, keyed by identity (a trajectory is not changed once
+    #: made), see :func:`_cached`
     _cache: dict[tuple[str, int], tuple[Trajectory, Any]] = field(
         default_factory=dict, init=False, compare=False, repr=False
     )
-
-    @property
-    def moving_columns(self) -> IntArray:
-        """Columns of the circles of obstacles without a k-d tree (the moving ones)."""
-        cols = [
-            np.arange(sl.start, sl.stop)
-            for sl, tree in zip(self.group_slices, self.group_trees, strict=True)
-            if tree is None
-        ]
-        return np.concatenate(cols) if cols else np.zeros(0, dtype=np.intp)
 
     @property
     def n_steps(self) -> int:
@@ -150,7 +133,6 @@ def make_scene(
     seg_a: list[FloatArray] = []
     seg_b: list[FloatArray] = []
     seg_n: list[FloatArray] = []
-    seg_g: list[IntArray] = []
     reach = travel_bound_m(config, ego.v_mps) + float(np.max(np.abs(config.ego.circle_offsets_m)))
     start = 0
     k = 0
@@ -167,7 +149,6 @@ def make_scene(
             seg_a.append(a[near])
             seg_b.append(b[near])
             seg_n.append(normal[near])
-            seg_g.append(np.full(int(near.sum()), len(seg_g)))
             continue
         c = obs.centres(n + 1) - origin
         trees.append(_static_tree(obs, tree_cache) if isinstance(obs, StaticCircles) else None)
@@ -210,8 +191,6 @@ def make_scene(
         edge_start=edge_a,
         edge_end=edge_b,
         edge_normal=cat(seg_n, (0, 2)),
-        edge_group=np.concatenate(seg_g).astype(np.intp) if seg_g else np.zeros(0, np.intp),
-        edge_length2=length2,
         edge_dir=edge_b - edge_a,
         edge_inv_length2=1.0 / length2,
         edge_end_reach=EDGE_END_M / np.sqrt(length2),
@@ -283,6 +262,11 @@ def scene_ego_centres(scene: Scene, traj: Trajectory) -> FloatArray:
     return _cached(scene, "ego", traj, lambda: ego_centres(traj, scene.ego_offsets_m))
 
 
+#: per-trajectory values a scene keeps: an SCP iteration looks at two or three trajectories
+#: (the guess, the candidates), each for its ego centres, clearances and cost
+_CACHE_ENTRIES = 32
+
+
 def _cached(scene: Scene, name: str, traj: Trajectory, make: Any) -> Any:
     """A per-trajectory value kept by the scene (keyed by identity: trajectories are not
     changed once made); the few an SCP iteration looks at more than once."""
@@ -291,7 +275,7 @@ def _cached(scene: Scene, name: str, traj: Trajectory, make: Any) -> Any:
     if hit is not None and hit[0] is traj:
         return hit[1]
     value = make()
-    if len(scene._cache) >= 4 * _NEAREST_CACHE:
+    if len(scene._cache) >= _CACHE_ENTRIES:
         scene._cache.pop(next(iter(scene._cache)))
     scene._cache[key] = (traj, value)
     return value
@@ -305,7 +289,8 @@ def circle_clearance(scene: Scene, traj: Trajectory) -> FloatArray:
         ego = scene_ego_centres(scene, traj)[1:]
         return kernels.circle_clearance(ego, scene.obstacle_centres[1:], scene.obstacle_radius_m)
 
-    return np.asarray(_cached(scene, "circles", traj, make), dtype=float)
+    clearance: FloatArray = _cached(scene, "circles", traj, make)
+    return clearance
 
 
 def nearest_per_group(scene: Scene, traj: Trajectory, k: int = 1) -> tuple[FloatArray, IntArray]:
@@ -338,27 +323,6 @@ def nearest_per_group(scene: Scene, traj: Trajectory, k: int = 1) -> tuple[Float
         clear[:, :, g, :kk] = dist - radius
         index[:, :, g, :kk] = idx + sl.start
     return clear, index
-
-
-#: trajectories whose nearest circles a scene keeps (an SCP iteration needs two or three)
-_NEAREST_CACHE = 8
-
-
-def nearest_circles(scene: Scene, traj: Trajectory) -> tuple[FloatArray, IntArray]:
-    """:func:`nearest_per_group` with ``k = 1``, computed once per trajectory and scene.
-
-    Slot selection, the merit of a step and the violation check all look at the same few
-    trajectories (the guess, the candidate); the k-d tree queries against the road edges were
-    the largest Python cost of a tick before this cache.
-    """
-    hit = scene._nearest.get(id(traj))
-    if hit is not None and hit[0] is traj:
-        return hit[1]
-    result = nearest_per_group(scene, traj)
-    if len(scene._nearest) >= _NEAREST_CACHE:
-        scene._nearest.pop(next(iter(scene._nearest)))
-    scene._nearest[id(traj)] = (traj, result)
-    return result
 
 
 def edge_clearance(scene: Scene, traj: Trajectory) -> tuple[FloatArray, IntArray]:
@@ -546,30 +510,27 @@ def jerk_matrix(n_steps: int) -> FloatArray:
 
 def cost_terms(scene: Scene, traj: Trajectory) -> dict[str, float]:
     """The true cost of a trajectory, split into its terms (computed once per trajectory)."""
-    hit = scene._costs.get(id(traj))
-    if hit is not None and hit[0] is traj:
-        return hit[1]
-    w = scene.config.weights
-    dt = scene.dt_s
-    yaw = w.yaw_accel * float(np.sum(traj.theta_ddot_radps2**2))
-    u = np.concatenate(([scene.v_cmd_prev_mps], traj.v_cmd_mps))
-    jerk = w.jerk * float(np.sum(((u[:-2] - 2 * u[1:-1] + u[2:]) / dt**2) ** 2))
-    xf, yf, thf = scene.goal
-    terminal = (
-        w.terminal_x * (traj.x_m[-1] - xf) ** 2
-        + w.terminal_y * (traj.y_m[-1] - yf) ** 2
-        + w.terminal_theta * (traj.theta_rad[-1] - thf) ** 2
-    )
-    terms = {
-        "yaw_accel": yaw,
-        "jerk": jerk,
-        "terminal": float(terminal),
-        "total": yaw + jerk + float(terminal),
-    }
-    if len(scene._costs) >= _NEAREST_CACHE:
-        scene._costs.pop(next(iter(scene._costs)))
-    scene._costs[id(traj)] = (traj, terms)
-    return dict(terms)
+
+    def make() -> dict[str, float]:
+        w = scene.config.weights
+        dt = scene.dt_s
+        yaw = w.yaw_accel * float(np.sum(traj.theta_ddot_radps2**2))
+        u = np.concatenate(([scene.v_cmd_prev_mps], traj.v_cmd_mps))
+        jerk = w.jerk * float(np.sum(((u[:-2] - 2 * u[1:-1] + u[2:]) / dt**2) ** 2))
+        xf, yf, thf = scene.goal
+        terminal = float(
+            w.terminal_x * (traj.x_m[-1] - xf) ** 2
+            + w.terminal_y * (traj.y_m[-1] - yf) ** 2
+            + w.terminal_theta * (traj.theta_rad[-1] - thf) ** 2
+        )
+        return {
+            "yaw_accel": yaw,
+            "jerk": jerk,
+            "terminal": terminal,
+            "total": yaw + jerk + terminal,
+        }
+
+    return dict(_cached(scene, "cost", traj, make))
 
 
 def bound_violation(scene: Scene, traj: Trajectory) -> float:

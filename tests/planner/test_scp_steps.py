@@ -1,4 +1,4 @@
-"""The SCP machinery shared by AM and joint: step acceptance, ε rule, nearest-circle cache."""
+"""The SCP machinery shared by AM and joint: step acceptance, ε rule, per-trajectory cache."""
 
 from __future__ import annotations
 
@@ -6,20 +6,19 @@ import dataclasses
 
 import numpy as np
 import pytest
-from numpy.testing import assert_array_equal
 from planner_cases import EGO, GOAL_BEHIND_OBSTACLE, GOAL_CONFIG, static_obstacle
 
 from planner import PlannerConfig
 from planner.am import AmSolver
 from planner.problem import SolverSettings
 from planner.scp import (
-    _NEAREST_CACHE,
+    _CACHE_ENTRIES,
     Scene,
+    circle_clearance,
     cost_terms,
     cost_tolerance,
     make_scene,
     merit,
-    nearest_circles,
     nearest_per_group,
     roll,
     straight_guess,
@@ -48,27 +47,33 @@ def test_cost_tolerance_is_relative_with_an_absolute_floor() -> None:
         assert cost_tolerance(d, j) == pytest.approx(d.cost_tolerance * j)
 
 
-def test_nearest_circles_is_computed_once_per_trajectory() -> None:
+def _fresh_clearance(scene: Scene, traj: object) -> np.ndarray:
+    """The per-step smallest clearance from the uncached nearest-circle search."""
+    return nearest_per_group(scene, traj)[0].min(axis=(1, 2, 3))  # type: ignore[arg-type]
+
+
+def test_circle_clearance_is_computed_once_per_trajectory() -> None:
     scene = _scene()
     traj = roll(scene, *straight_guess(scene))
-    first = nearest_circles(scene, traj)
-    assert nearest_circles(scene, traj) is first
-    fresh = nearest_per_group(scene, traj)
-    assert_array_equal(first[0], fresh[0])
-    assert_array_equal(first[1], fresh[1])
+    first = circle_clearance(scene, traj)
+    assert circle_clearance(scene, traj) is first
+    np.testing.assert_allclose(first, _fresh_clearance(scene, traj), rtol=1e-12)
     # a different trajectory (even of equal values) is looked up anew and gets its own answer
     moved = dataclasses.replace(traj, y_m=traj.y_m + 0.5)
-    assert_array_equal(nearest_circles(scene, moved)[0], nearest_per_group(scene, moved)[0])
-    assert not np.array_equal(nearest_circles(scene, moved)[0], first[0])
+    np.testing.assert_allclose(
+        circle_clearance(scene, moved), _fresh_clearance(scene, moved), rtol=1e-12
+    )
+    assert not np.array_equal(circle_clearance(scene, moved), first)
 
 
-def test_nearest_circles_cache_stays_small() -> None:
+def test_the_per_trajectory_cache_stays_small() -> None:
     scene = _scene()
     traj = roll(scene, *straight_guess(scene))
     for k in range(20):
         t = dataclasses.replace(traj, y_m=traj.y_m + 0.01 * k)
-        assert_array_equal(nearest_circles(scene, t)[0], nearest_per_group(scene, t)[0])
-    assert len(scene._nearest) <= _NEAREST_CACHE
+        np.testing.assert_allclose(circle_clearance(scene, t), _fresh_clearance(scene, t))
+        cost_terms(scene, t)  # fills the cache with its cost entries too
+    assert len(scene._cache) <= _CACHE_ENTRIES
 
 
 def test_take_step_keeps_a_better_candidate_and_rejects_a_worse_one() -> None:
