@@ -18,7 +18,8 @@ The ``planner`` section is passed through as a table: the planner validates it
 defaults differ from the planner's: ``planner.limits.accel_bound`` is ``"body"`` unless set
 (:data:`PRODUCT_ACCEL_BOUND`; the paper's is ``"command"``), and ``planner.solver`` has the
 deadline, edge margin and extra guesses of :data:`PRODUCT_SOLVER_DEFAULTS` (the library has no
-deadline, no margin, one guess).
+deadline, no margin, one guess), and ``planner.safety.following`` is on
+(:data:`PRODUCT_SAFETY_DEFAULTS`; the paper's problem has no following distance).
 """
 
 from __future__ import annotations
@@ -347,6 +348,9 @@ PRODUCT_SOLVER_DEFAULTS: dict[str, Any] = {
     "extra_guesses": ["left", "right"],
     "extra_guesses_every": 5,
 }
+#: ``planner.safety`` keys the car sets unless the config does: the following distance in
+#: every plan (the paper's problem, the library's default, has none)
+PRODUCT_SAFETY_DEFAULTS: dict[str, Any] = {"following": True}
 
 
 class DriveConfig(_Section):
@@ -384,6 +388,10 @@ class DriveConfig(_Section):
         solver = section.get("solver", {})
         if isinstance(solver, Mapping):
             section = {**section, "solver": {**PRODUCT_SOLVER_DEFAULTS, **solver}}
+        # On the car every plan keeps a safe following distance (RSS's longitudinal rule).
+        safety = section.get("safety", {})
+        if isinstance(safety, Mapping):
+            section = {**section, "safety": {**PRODUCT_SAFETY_DEFAULTS, **safety}}
         return section  # anything else is planner.PlannerConfig's to reject
 
     @model_validator(mode="after")

@@ -54,6 +54,7 @@ from planner.scp import (
     cold_guess,
     collision_rows,
     cost_terms,
+    following,
     heading_directions,
     jerk_matrix,
     lever_bound,
@@ -111,12 +112,59 @@ Block = tuple[FloatArray, FloatArray, FloatArray, IntArray]
 
 #: the key fields: kind (bits 48..), step (32..47), ego circle or input block (24..31), source
 _STEP_SHIFT, _STEP_MASK = 32, np.int64(0xFFFF) << 32
+_FOLLOW_SLACK_KIND = 12
+_FOLLOW_KIND = 13
 _SLACK_KIND = 14
 _ROW_KIND = 15
 
 
+@dataclass(frozen=True)
+class SoftRows:
+    """The following-distance rows ``matrix z + s_f ≥ lower`` of a QP, relaxed by their own
+    slack ``s_f ≥ 0`` at the price ``weight (s_f + s_f²)`` (the cost's ``following`` term)."""
+
+    matrix: FloatArray  # (R, n_inputs)
+    lower: FloatArray
+    steps: IntArray
+    weight: float
+
+
+def following_rows(
+    scene: Scene,
+    traj: Trajectory,
+    jx: FloatArray,
+    jy: FloatArray,
+    speed_jac: FloatArray | None,
+    *,
+    shift: tuple[FloatArray, FloatArray, FloatArray] | None = None,
+) -> SoftRows | None:
+    """The following distance (:func:`~planner.scp.following`) linearized around ``traj``.
+
+    ``jx, jy, speed_jac`` (``(N, n_inputs)``): the Jacobians of the reference point's position
+    and of the body speed at steps ``1..N`` in the QP's inputs (``speed_jac`` ``None``: the
+    speed is fixed); ``shift``: where the QP's model puts ``x, y, v`` at zero step, less the
+    guess's (zero but for ``tau-v``). Each row is its face's half-plane, the required
+    distance's ``v²`` linearized (a restriction for a vehicle behind, where it enters with a
+    minus sign; ahead the true check of the next iterate corrects it). ``None`` where the rule
+    applies nowhere.
+    """
+    rule = following(scene, traj)
+    if not len(rule):
+        return None
+    i = rule.step
+    nx, ny = rule.normal[:, 0], rule.normal[:, 1]
+    matrix = nx[:, None] * jx[i] + ny[:, None] * jy[i]
+    lower = rule.penetration_m.copy()
+    if speed_jac is not None:
+        matrix -= rule.slope[:, None] * speed_jac[i]
+    if shift is not None:
+        x_shift, y_shift, v_shift = shift
+        lower -= nx * x_shift[i] + ny * y_shift[i] - rule.slope * v_shift[i]
+    return SoftRows(matrix, lower, i, scene.config.safety.weight)
+
+
 def constraint_keys(
-    n_inputs: int, n_steps: int, blocks: list[Block], rows: Rows
+    n_inputs: int, n_steps: int, blocks: list[Block], rows: Rows, soft: SoftRows | None = None
 ) -> NDArray[np.int64]:
     """One integer per bound and row naming what it constrains (kind, step, ego, source).
 
@@ -128,6 +176,9 @@ def constraint_keys(
     parts = [(step << _STEP_SHIFT) | (block << 24), np.array([np.int64(_SLACK_KIND) << 48])]
     for kind, (_, _, _, steps) in enumerate(blocks, start=1):
         parts.append((np.int64(kind) << 48) | (steps.astype(np.int64) << 32))
+    if soft is not None:
+        parts.append(np.array([np.int64(_FOLLOW_SLACK_KIND) << 48]))
+        parts.append((np.int64(_FOLLOW_KIND) << 48) | (soft.steps.astype(np.int64) << 32))
     if len(rows):
         parts.append(
             (np.int64(_ROW_KIND) << 48)
@@ -155,7 +206,7 @@ class ActiveSet:
         if steps <= 0 or not self._keys.size:
             return
         step = (self._keys & _STEP_MASK) >> _STEP_SHIFT
-        stepped = self._keys >> 48 != _SLACK_KIND
+        stepped = ~np.isin(self._keys >> 48, (_SLACK_KIND, _FOLLOW_SLACK_KIND))
         keep = ~stepped | (step >= steps)
         moved = np.where(stepped, self._keys - (np.int64(steps) << _STEP_SHIFT), self._keys)
         order = np.argsort(moved[keep], kind="stable")
@@ -191,20 +242,27 @@ def assemble(
     slack_weight: float,
     active: ActiveSet,
     n_steps: int,
+    soft: SoftRows | None = None,
 ) -> LayerQP:
     """A layer QP over ``[inputs, s]``: input rows ``blocks`` and the collision rows
     ``n̄ᵀ(∂p/∂z) z + s ≥ row_lower`` (:class:`RowJacobian`), all relaxed by one slack
     ``s ≥ 0`` (an elastic L-infinity relaxation: the QP pays :func:`~planner.scp.slack_penalty`
     ``w_s (s + s²)`` for the largest linearized penetration, an exact penalty once ``w_s``
-    exceeds the rows' multipliers), warm-started from the layer's last active set."""
+    exceeds the rows' multipliers), warm-started from the layer's last active set. ``soft``:
+    the following-distance rows, relaxed by a second slack ``s_f`` after ``s``."""
     n_in = f_inputs.size
-    n = n_in + 1
+    n = n_in + 1 + (soft is not None)
     h = np.zeros((n, n))
     h[:n_in, :n_in] = h_inputs
     h[n_in, n_in] = 2.0 * slack_weight  # the penalty w_s (s + s²): exact, strictly convex
-    h[np.diag_indices(n)] += REGULARIZATION
     f = np.concatenate((f_inputs, [slack_weight]))
-    m = sum(b[0].shape[0] for b in blocks) + len(rows)
+    n_soft = 0
+    if soft is not None:
+        h[n_in + 1, n_in + 1] = 2.0 * soft.weight
+        f = np.concatenate((f, [soft.weight]))
+        n_soft = soft.lower.size
+    h[np.diag_indices(n)] += REGULARIZATION
+    m = sum(b[0].shape[0] for b in blocks) + n_soft + len(rows)
     a = np.zeros((m, n))
     lower = np.empty(m)
     upper = np.empty(m)
@@ -215,6 +273,15 @@ def assemble(
         lower[r : r + k] = lo
         upper[r : r + k] = hi
         r += k
+    soft_at_guess = 0.0
+    if soft is not None:
+        a[r : r + n_soft, :n_in] = soft.matrix
+        a[r : r + n_soft, n_in + 1] = 1.0
+        lower[r : r + n_soft] = soft.lower
+        upper[r : r + n_soft] = np.inf
+        r += n_soft
+        sf0 = max(float(soft.lower.max(initial=0.0)), 0.0)
+        soft_at_guess = slack_penalty(soft.weight, sf0) + 0.5 * REGULARIZATION * sf0 * sf0
     if len(rows):
         jac = row_jacobian
         normal = rows.normal
@@ -232,19 +299,21 @@ def assemble(
         )
         lower[r:] = row_lower
         upper[r:] = np.inf
-    keys = constraint_keys(n_in, n_steps, blocks, rows)
+    keys = constraint_keys(n_in, n_steps, blocks, rows, soft)
     s0 = max(float(row_lower.max(initial=0.0)), 0.0)
+    slacks = n - n_in
     qp = DenseQP(
         h=h,
         f=f,
-        lb=np.concatenate((lb_inputs, [0.0])),
-        ub=np.concatenate((ub_inputs, [np.inf])),
+        lb=np.concatenate((lb_inputs, np.zeros(slacks))),
+        ub=np.concatenate((ub_inputs, np.full(slacks, np.inf))),
         a=a,
         lower=lower,
         upper=upper,
         sense=active.sense(keys),
     )
-    return LayerQP(qp, slack_penalty(slack_weight, s0) + 0.5 * REGULARIZATION * s0 * s0, rows, keys)
+    at_guess = slack_penalty(slack_weight, s0) + 0.5 * REGULARIZATION * s0 * s0 + soft_at_guess
+    return LayerQP(qp, at_guess, rows, keys)
 
 
 @dataclass(frozen=True)
@@ -404,6 +473,7 @@ class AngularLayer(CondensedQP):
             slack_weight=slack_weight,
             active=self.active,
             n_steps=n,
+            soft=following_rows(scene, traj, jx, jy, None),
         )
 
 
@@ -456,8 +526,8 @@ class VelocityLayer(CondensedQP):
         rows = rows.select(tightest_edge_rows(rows, scene.obstacle_centres.shape[1]))
         coef = row_jacobian(scene, traj, rows, mx, my, with_theta=False)
         i = rows.step
-        shift = rows.normal[:, 0] * (x_lin - traj.x_m[1:])[i]
-        shift += rows.normal[:, 1] * (y_lin - traj.y_m[1:])[i]
+        moved = (x_lin - traj.x_m[1:], y_lin - traj.y_m[1:], v_lin - traj.v_mps[1:])
+        shift = rows.normal[:, 0] * moved[0][i] + rows.normal[:, 1] * moved[1][i]
         return assemble(
             h_inputs=h,
             f_inputs=f,
@@ -470,6 +540,7 @@ class VelocityLayer(CondensedQP):
             slack_weight=slack_weight,
             active=self.active,
             n_steps=n,
+            soft=following_rows(scene, traj, mx, my, gain, shift=moved),
         )
 
 
@@ -569,7 +640,7 @@ class AmSolver:
                 break
             angular_done = False
             if res.ok:
-                slack = float(res.x[n:].max(initial=0.0))
+                slack = float(res.x[n])
                 candidate = roll(scene, traj.theta_ddot_radps2 + res.x[:n], traj.v_cmd_mps)
                 predicted = layer.objective_at_guess - res.objective
                 step = take_step(scene, traj, candidate, schedule.weight, predicted)
@@ -596,7 +667,7 @@ class AmSolver:
                 break
             velocity_done = False
             if res.ok:
-                slack = max(slack, float(res.x[n:].max(initial=0.0)))
+                slack = max(slack, float(res.x[n]))
                 predicted = layer.objective_at_guess - res.objective
                 for fraction in VELOCITY_STEP_FRACTIONS:
                     candidate = roll(

@@ -26,6 +26,7 @@ from planner.am import (
     assemble,
     deadline_from,
     finish,
+    following_rows,
     jerk_terms,
     row_jacobian,
     velocity_map,
@@ -147,6 +148,9 @@ class JointQP(CondensedQP):
             slack_weight=slack_weight,
             active=self.active,
             n_steps=n,
+            soft=following_rows(
+                scene, traj, jx, jy, np.hstack((zeros, gain)), shift=(x_off, y_off, v_lin - v)
+            ),
         )
 
 
@@ -209,7 +213,7 @@ class JointSolver:
                 break
             done = False
             if res.ok:
-                slack = float(res.x[2 * n :].max(initial=0.0))
+                slack = float(res.x[2 * n])
                 candidate = roll(
                     scene, traj.theta_ddot_radps2 + res.x[:n], traj.v_cmd_mps + res.x[n : 2 * n]
                 )

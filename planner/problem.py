@@ -213,6 +213,52 @@ class SolverSettings(_Frozen):
     osqp_polishing: bool = True
 
 
+class Safety(_Frozen):
+    """``[planner.safety]``: the safe following distance every plan keeps.
+
+    RSS's longitudinal rule (Shalev-Shwartz, Shammah, Shashua, *On a Formal Model of Safe and
+    Scalable Self-driving Cars*, 2017, arXiv:1708.06374, Definition 1), in the form Autoware's
+    obstacle cruise planner uses: at every planned step, to a vehicle ahead in the ego's
+    corridor (driving its way), the bumper-to-bumper gap is at least
+
+        rho v + v² / (2 b_ego) - v_lead² / (2 b_lead) + margin
+
+    so the ego, responding after ``response_time_s`` and braking at ``ego_brake_mps2``, stops
+    behind a lead that brakes at ``lead_brake_mps2`` from its predicted state at that step. A
+    vehicle behind that the plan merges in front of (not in the corridor now, in it later)
+    gets the same rule with the roles swapped: it responds after ``rear_response_time_s`` and
+    brakes at ``rear_brake_mps2`` while the ego brakes at ``lead_brake_mps2``. RSS's
+    acceleration during the response is left out: the plan's speed at each step is the
+    speed the ego will have.
+
+    Defaults: ``lead_brake_mps2`` 8 m/s² is RSS's b_max,brake (a car's emergency braking on dry
+    asphalt); ``ego_brake_mps2`` 5 m/s² is the braking the ego is sure to reach, below the
+    planner's a_min 6 m/s²; ``response_time_s`` 0.8 s covers one plan period, the planner's
+    latency and the speed loop's τ (0.45 s fitted on the simulated car, see ``amdrive bench
+    scenarios``); the rear car is driven by a human: 1.0 s and 4 m/s² (RSS's rho and b_min,brake
+    for human drivers). The rule is an exact penalty (``weight``), not a hard constraint: a
+    lead that brakes harder than predicted puts the ego inside the distance at once, and the
+    plan must then do at least what braking at ``ego_brake_mps2`` from now would (the shortfall
+    of that braking profile is allowed, step by step), never stall as infeasible.
+    """
+
+    # off in the library (the paper's problem); the car's daemon turns it on
+    # (drive.config.PRODUCT_SAFETY_DEFAULTS)
+    following: bool = False
+    response_time_s: float = Field(0.8, ge=0.0, allow_inf_nan=False)
+    ego_brake_mps2: float = Field(5.0, gt=0.0, allow_inf_nan=False)
+    lead_brake_mps2: float = Field(8.0, gt=0.0, allow_inf_nan=False)
+    rear_response_time_s: float = Field(1.0, ge=0.0, allow_inf_nan=False)
+    rear_brake_mps2: float = Field(4.0, gt=0.0, allow_inf_nan=False)
+    # kept on top of the distance (bumper to bumper)
+    distance_margin_m: float = Field(1.0, ge=0.0, allow_inf_nan=False)
+    # a vehicle is in the ego's corridor when its reference point is within the two radii and
+    # this of the ego's axis
+    corridor_margin_m: float = Field(0.5, ge=0.0, allow_inf_nan=False)
+    # w_f of the penalty w_f (φ + φ²) on the largest shortfall φ (metres)
+    weight: float = Field(1e4, gt=0.0, allow_inf_nan=False)
+
+
 class PlannerConfig(_Frozen):
     """``[planner]``: horizon, bounds, weights, footprint, actuator and solver settings."""
 
@@ -223,6 +269,7 @@ class PlannerConfig(_Frozen):
     ego: Footprint = Footprint()
     actuator: ActuatorConfig = ActuatorConfig()
     solver: SolverSettings = SolverSettings()
+    safety: Safety = Safety()
 
     @model_validator(mode="after")
     def _warm_start_stable(self) -> PlannerConfig:

@@ -46,6 +46,7 @@ from planner.problem import (
     EgoState,
     Goal,
     Limits,
+    Obstacle,
     PlannerConfig,
     RoadEdge,
     SolverSettings,
@@ -88,6 +89,20 @@ class Scene:
     edge_end_reach: FloatArray  # (S,) EDGE_END_M as a fraction of each segment's length
     ego_offsets_m: FloatArray  # (E,)
     ego_radius_m: float
+    # the moving obstacles as vehicles, for the following distance (planner.problem.Safety):
+    # reference point relative to ``origin`` and unit heading at every sample ((N+1, V, 2)),
+    # speed ((N+1, V), from the predicted trajectory), distance of the rear and front bumper
+    # from the reference point along the heading and radius ((V,))
+    vehicle_pos: FloatArray
+    vehicle_dir: FloatArray
+    vehicle_speed: FloatArray
+    vehicle_rear_m: FloatArray
+    vehicle_front_m: FloatArray
+    vehicle_radius_m: FloatArray
+    # the ego braking at Safety.ego_brake_mps2 from now: body speed and distance travelled at
+    # steps 1..N ((N,)), the profile whose following shortfall every plan may keep
+    brake_speed: FloatArray
+    brake_distance: FloatArray
     #: how far any plan's ego circle can be from any other plan's at the same step
     reach_m: float
     t_theta: FloatArray
@@ -136,7 +151,10 @@ def make_scene(
     reach = travel_bound_m(config, ego.v_mps) + float(np.max(np.abs(config.ego.circle_offsets_m)))
     start = 0
     k = 0
+    vehicles: list[Obstacle] = []
     for obs in obstacles:
+        if isinstance(obs, Obstacle):
+            vehicles.append(obs)
         if isinstance(obs, RoadEdge):
             a, b, normal = obs.segments()
             a, b = a - origin, b - origin
@@ -176,6 +194,8 @@ def make_scene(
     dth = math.remainder(goal.theta_rad - ego.theta_rad, 2 * math.pi)
     if maps is None:
         maps = angular_maps(n, config.dt_s)
+    veh = _vehicle_arrays(vehicles, origin, n, config.dt_s)
+    brake_speed, brake_distance = _braking_profile(config, actuator, ego.v_mps)
     return Scene(
         config=config,
         actuator=actuator,
@@ -196,10 +216,63 @@ def make_scene(
         edge_end_reach=EDGE_END_M / np.sqrt(length2),
         ego_offsets_m=np.asarray(config.ego.circle_offsets_m, dtype=float),
         ego_radius_m=config.ego.circle_radius_m,
+        vehicle_pos=veh[0],
+        vehicle_dir=veh[1],
+        vehicle_speed=veh[2],
+        vehicle_rear_m=veh[3],
+        vehicle_front_m=veh[4],
+        vehicle_radius_m=veh[5],
+        brake_speed=brake_speed,
+        brake_distance=brake_distance,
         reach_m=2.0 * reach,
         t_theta=maps[0],
         t_rate=maps[1],
     )
+
+
+def _vehicle_arrays(
+    vehicles: Sequence[Obstacle], origin: FloatArray, n: int, dt: float
+) -> tuple[FloatArray, ...]:
+    """The :class:`Scene`'s ``vehicle_*`` arrays of the moving obstacles."""
+    count = len(vehicles)
+    pos = np.zeros((n + 1, count, 2))
+    heading = np.zeros((n + 1, count, 2))
+    speed = np.zeros((n + 1, count))
+    rear, front, radius = np.zeros(count), np.zeros(count), np.zeros(count)
+    for j, obs in enumerate(vehicles):
+        pos[:, j, 0] = obs.x_m - origin[0]
+        pos[:, j, 1] = obs.y_m - origin[1]
+        heading[:, j, 0] = np.cos(obs.theta_rad)
+        heading[:, j, 1] = np.sin(obs.theta_rad)
+        step = np.hypot(np.diff(obs.x_m), np.diff(obs.y_m)) / dt
+        speed[:, j] = np.concatenate((step, step[-1:])) if step.size else 0.0
+        off = np.asarray(obs.circle_offsets_m, dtype=float)
+        rear[j], front[j], radius[j] = (
+            off.min() - obs.radius_m,
+            off.max() + obs.radius_m,
+            obs.radius_m,
+        )
+    return pos, heading, speed, rear, front, radius
+
+
+def _braking_profile(
+    config: PlannerConfig, actuator: ActuatorModel, v0_mps: float
+) -> tuple[FloatArray, FloatArray]:
+    """Body speed and distance at steps ``1..N`` of the ego braking at
+    ``safety.ego_brake_mps2`` from ``v0_mps``, or as hard as the plan's own bounds let it where
+    they allow less: the acceleration bound (on the command step, the body follows by
+    ``1 - m`` of it) and ``v_c >= 0``."""
+    n, dt = config.horizon_steps, config.dt_s
+    lim = config.limits
+    brake = config.safety.ego_brake_mps2
+    speed = np.empty(n)
+    v = float(v0_mps)
+    for i in range(n):
+        m = float(actuator.decay(np.array([v]), dt)[0])
+        bound = lim.accel_min_mps2 * dt * (1.0 if lim.accel_bound == "body" else 1.0 - m)
+        v = max(v - brake * dt, v + bound, m * v, 0.0)
+        speed[i] = v
+    return speed, np.cumsum(speed) * dt
 
 
 def travel_bound_m(config: PlannerConfig, v0_mps: float) -> float:
@@ -349,6 +422,136 @@ def edge_clearance(scene: Scene, traj: Trajectory) -> tuple[FloatArray, IntArray
         )
 
     return _cached(scene, "edges", traj, make)
+
+
+#: a vehicle drives the ego's way when its heading is within 60° of the ego's
+SAME_DIRECTION_COS = 0.5
+
+
+@dataclass(frozen=True)
+class Following:
+    """The following-distance rule (:class:`~planner.problem.Safety`) at one trajectory.
+
+    Each vehicle driving the ego's way keeps a box free of the ego's reference point: behind
+    it (ahead of the ego), ``required`` long along the vehicle's heading and ``half`` wide
+    about its axis; for a vehicle behind that the plan merges in front of, the box ahead of
+    it. The ego is outside when either its gap along the vehicle's heading is at least the
+    distance (the longitudinal face) or its offset from the vehicle's axis at least the half
+    width (the lateral face): a lane change that leaves the vehicle's lane keeps the rule as
+    well as a gap does. One entry per (step ``1..N``, vehicle): ``step`` (index into steps
+    ``1..N``), ``vehicle``, ``ahead``, and the face of least penetration (the nearest way
+    out, as a collision row takes the nearest circle's normal; the lateral face only once
+    the ego is beside the vehicle's body, else the gap): its ``normal`` (``(R, 2)``, in
+    which the ego's reference point moves out), ``slope`` (how the required distance grows
+    with the ego's speed, zero on the lateral face) and ``penetration_m`` (negative outside;
+    on the longitudinal face, less the ``allowed`` shortfall of braking at ``ego_brake_mps2``
+    from now). ``shortfall_m = max(penetration, 0)`` is by how much the rule is broken.
+    """
+
+    step: IntArray
+    vehicle: IntArray
+    ahead: NDArray[np.bool_]
+    normal: FloatArray
+    slope: FloatArray
+    penetration_m: FloatArray
+
+    def __len__(self) -> int:
+        return int(self.step.size)
+
+    @property
+    def shortfall_m(self) -> FloatArray:
+        return np.asarray(np.maximum(self.penetration_m, 0.0), dtype=float)
+
+
+def following(scene: Scene, traj: Trajectory) -> Following:
+    """Where the following distance applies along ``traj`` and by how much it is kept.
+
+    A vehicle counts when it drives the ego's way (:data:`SAME_DIRECTION_COS`): ahead of the
+    ego always, behind only if the ego's reference point was outside its corridor (the two
+    radii and ``safety.corridor_margin_m`` about its axis) at the plan's start, so the plan
+    merges in front of it. Computed once per trajectory.
+    """
+
+    def make() -> Following:
+        return _following(scene, traj)
+
+    result: Following = _cached(scene, "following", traj, make)
+    return result
+
+
+def _following(scene: Scene, traj: Trajectory) -> Following:
+    safety = scene.config.safety
+    n_veh = scene.vehicle_pos.shape[1]
+    if not safety.following or n_veh == 0:
+        none_i, none_f = np.zeros(0, dtype=np.intp), np.zeros(0)
+        return Following(none_i, none_i, np.zeros(0, bool), np.zeros((0, 2)), none_f, none_f)
+    th = traj.theta_rad
+    ego_dir = np.stack((np.cos(th), np.sin(th)), axis=-1)  # (N+1, 2)
+    ego = np.stack((traj.x_m, traj.y_m), axis=-1)
+    t_v = scene.vehicle_dir  # (N+1, V, 2)
+    rel = scene.vehicle_pos - ego[:, None, :]  # vehicle from ego
+    along = np.einsum("ivk,ivk->iv", rel, t_v)  # > 0: the vehicle is ahead
+    lateral = t_v[..., 0] * rel[..., 1] - t_v[..., 1] * rel[..., 0]  # of the vehicle, left of ego
+    same_way = np.einsum("ivk,ik->iv", t_v, ego_dir) >= SAME_DIRECTION_COS
+    half = scene.ego_radius_m + scene.vehicle_radius_m + safety.corridor_margin_m
+    inside_now = np.abs(lateral[0]) < half
+    ahead = along > 0.0
+    applies = (same_way & (ahead | ~inside_now[None, :]))[1:]
+    step, vehicle = np.nonzero(applies)
+    i = step + 1
+    a = ahead[i, vehicle]
+    off = scene.ego_offsets_m
+    ego_front = float(off.max()) + scene.ego_radius_m
+    ego_rear = float(off.min()) - scene.ego_radius_m
+    gap = np.where(
+        a,
+        along[i, vehicle] + scene.vehicle_rear_m[vehicle] - ego_front,
+        -along[i, vehicle] + ego_rear - scene.vehicle_front_m[vehicle],
+    )
+    v_veh = scene.vehicle_speed[i, vehicle]
+    rho, b_ego, b_lead = safety.response_time_s, safety.ego_brake_mps2, safety.lead_brake_mps2
+    rho_r, b_rear = safety.rear_response_time_s, safety.rear_brake_mps2
+
+    def distance(v: FloatArray) -> tuple[FloatArray, FloatArray]:
+        d_ahead = rho * v + v * v / (2.0 * b_ego) - v_veh * v_veh / (2.0 * b_lead)
+        d_rear = rho_r * v_veh + v_veh * v_veh / (2.0 * b_rear) - v * v / (2.0 * b_lead)
+        d = np.where(a, d_ahead, d_rear)
+        slope = np.where(a, rho + v / b_ego, -v / b_lead)
+        return np.maximum(d, 0.0) + safety.distance_margin_m, np.where(d > 0.0, slope, 0.0)
+
+    required, slope = distance(traj.v_mps[i])
+    # braking at ego_brake from now: the shortfall that even that leaves is allowed
+    travelled = np.cumsum(traj.v_mps[1:]) * scene.dt_s
+    brake_gap = gap + travelled[step] - scene.brake_distance[step]
+    brake_required, _ = distance(scene.brake_speed[step])
+    allowed = np.where(a, np.maximum(brake_required - brake_gap, 0.0), 0.0)
+    long_pen = required - gap - allowed
+    lat = lateral[i, vehicle]
+    lat_pen = half[vehicle] - np.abs(lat)
+    # sideways out only once the ego is beside the vehicle's body (their circles would pass):
+    # from behind it, the way out of a lane the road edges may close is the gap
+    beside = np.abs(lat) >= scene.ego_radius_m + scene.vehicle_radius_m[vehicle]
+    longitudinal = (long_pen <= lat_pen) | ~beside
+    tv = t_v[i, vehicle]
+    left = np.stack((-tv[:, 1], tv[:, 0]), axis=-1)
+    # out of the box: backwards (ahead) or forwards (behind) along the vehicle's heading, or
+    # sideways away from its axis (the side the ego is on)
+    away = np.where(lat > 0.0, -1.0, 1.0)[:, None] * left
+    normal = np.where(longitudinal[:, None], np.where(a, -1.0, 1.0)[:, None] * tv, away)
+    return Following(
+        step,
+        vehicle,
+        a,
+        normal,
+        np.where(longitudinal, slope, 0.0),
+        np.where(longitudinal, long_pen, lat_pen),
+    )
+
+
+def following_shortfall_m(scene: Scene, traj: Trajectory) -> float:
+    """The largest shortfall of the following distance along ``traj`` (``0`` if kept)."""
+    rule = following(scene, traj)
+    return float(np.maximum(rule.shortfall_m, 0.0).max(initial=0.0))
 
 
 #: how far past the ends of its segments a road edge still constrains the ego (bridges the
@@ -523,11 +726,15 @@ def cost_terms(scene: Scene, traj: Trajectory) -> dict[str, float]:
             + w.terminal_y * (traj.y_m[-1] - yf) ** 2
             + w.terminal_theta * (traj.theta_rad[-1] - thf) ** 2
         )
+        # the following distance's exact penalty (planner.problem.Safety): part of the cost,
+        # so every step, iterate and guess is judged with it
+        keep = slack_penalty(scene.config.safety.weight, following_shortfall_m(scene, traj))
         return {
             "yaw_accel": yaw,
             "jerk": jerk,
             "terminal": terminal,
-            "total": yaw + jerk + terminal,
+            "following": keep,
+            "total": yaw + jerk + terminal + keep,
         }
 
     return dict(_cached(scene, "cost", traj, make))

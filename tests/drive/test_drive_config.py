@@ -182,3 +182,23 @@ def test_a_bad_accel_bound_names_its_path() -> None:
     cfg = validate_config({"planner": {"limits": 3}})  # not a table: the planner rejects it
     with pytest.raises(ConfigError, match=r"planner\.limits"):
         planner_config(cfg.planner)
+
+
+@pytest.mark.parametrize(
+    ("toml", "expected"),
+    [
+        ("", True),  # the car keeps a following distance
+        ("[planner.safety]\nresponse_time_s = 1.2\n", True),  # other keys, the rule stays on
+        ("[planner.safety]\nfollowing = false\n", False),  # the paper's problem, if asked
+    ],
+)
+def test_the_car_keeps_a_following_distance_unless_the_config_says_otherwise(
+    tmp_path: Path, toml: str, expected: bool
+) -> None:
+    from drive.planner_adapter import planner_config
+
+    path = tmp_path / "car.toml"
+    path.write_text(toml)
+    cfg = load_config(path, env={})
+    assert planner_config(cfg.planner).safety.following is expected
+    assert planner_config({}).safety.following is False  # the library: the paper's problem
