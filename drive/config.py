@@ -71,6 +71,13 @@ class VehicleConfig(_Section):
     steering_ratio: Annotated[float, Field(gt=1.0, le=50.0, allow_inf_nan=False)] = 15.0
     max_road_wheel_angle_rad: Annotated[float, Field(gt=0.0, le=1.2, allow_inf_nan=False)] = 0.55
     max_speed_mps: Annotated[float, Field(gt=0.0, le=70.0, allow_inf_nan=False)] = 25.0
+    # K of the steady-state cornering relation delta = L kappa + K a_y (rad of road-wheel angle
+    # per m/s^2 of lateral acceleration; > 0: the car understeers, as road cars do). The
+    # lateral controller adds K a_y, so the car yaws at the planned rate, not about
+    # 1 / (1 + K v^2 / L) of it (0: the kinematic bicycle)
+    understeer_gradient_radpmps2: Annotated[float, Field(ge=-0.1, le=0.1, allow_inf_nan=False)] = (
+        0.0
+    )
 
 
 class BusConfig(_Section):
@@ -143,6 +150,10 @@ class ControlConfig(_Section):
     command_rate_hz: Annotated[float, Field(gt=0.0, le=1000.0, allow_inf_nan=False)] = 50.0
     # sample the plan this far ahead of now to cover the actuator's transport delay
     lookahead_s: Annotated[float, Field(ge=0.0, le=1.0, allow_inf_nan=False)] = 0.0
+    # the yaw rate is sampled this much further ahead than the speed: the delay of the
+    # steering and of the car's yaw response to it (openpilot's steerActuatorDelay); without
+    # it the car yaws late, and a swerve planned to the road edge runs over it
+    steer_lookahead_s: Annotated[float, Field(ge=0.0, le=1.0, allow_inf_nan=False)] = 0.0
     throttle_map: CalibrationMap = Field(default_factory=_default_throttle_map)
     brake_map: CalibrationMap = Field(default_factory=_default_brake_map)
     # speed PI: accel demand = kp * (v_cmd - v) + ki * integral + feed-forward accel

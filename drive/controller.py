@@ -32,14 +32,22 @@ class CommandController:
         """Forget the integrator (while not engaged, or the driver has the accelerator)."""
         self.speed.reset()
 
-    def update(self, sample: PlanSample, speed_mps: float, dt_s: float) -> ActuatorRequest:
-        """The request for a plan sample at the estimated speed.
+    def update(
+        self,
+        sample: PlanSample,
+        speed_mps: float,
+        dt_s: float,
+        steer_sample: PlanSample | None = None,
+    ) -> ActuatorRequest:
+        """The request for a plan sample at the estimated speed; the steering from
+        ``steer_sample`` (the plan ``control.steer_lookahead_s`` further ahead) if given.
 
         Non-finite values propagate (the gate faults on them) rather than being hidden here.
         """
         lon = self.speed.update(sample.speed_cmd_mps, speed_mps, dt_s)
         self.last = lon
-        steer = self.lateral.steer_wheel_angle_rad(sample.yaw_rate_radps, sample.speed_mps)
+        lat = sample if steer_sample is None else steer_sample
+        steer = self.lateral.steer_wheel_angle_rad(lat.yaw_rate_radps, lat.speed_mps)
         if not math.isfinite(speed_mps):
             # the speed controller returned its safe output; make the fault visible to the gate
             steer = math.nan

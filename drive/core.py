@@ -244,10 +244,16 @@ class DriveCore:
         self._update_external_pose(now_ns)
         state = self.estimator.state(now_ns)
         v = self._values
-        sample = self.plans.sample(now_ns, lookahead_s=self.cfg.control.lookahead_s)
+        control = self.cfg.control
+        sample = self.plans.sample(now_ns, lookahead_s=control.lookahead_s)
         request = None
         if sample is not None:
-            request = self.controller.update(sample, state.speed_mps, dt_s)
+            steer_sample = None
+            if control.steer_lookahead_s > 0.0:
+                steer_sample = self.plans.sample(
+                    now_ns, lookahead_s=control.lookahead_s + control.steer_lookahead_s
+                )
+            request = self.controller.update(sample, state.speed_mps, dt_s, steer_sample)
         aeb = None
         if self.gate.state in (SystemState.ENGAGED, SystemState.FALLBACK, SystemState.STOPPING):
             aeb = self.aeb_check(state, now_ns)

@@ -4,7 +4,9 @@ Kinematic bicycle geometry: curvature ``kappa = yaw_rate / v`` and road-wheel an
 ``delta = atan(L * kappa)`` with the wheelbase ``L``; the steering-wheel angle is
 ``delta * steering_ratio``. Low-speed guard: below ``control.low_speed_guard_mps`` the curvature
 is computed at that speed, so a yaw rate at walking pace never asks for full lock (the planner's
-curvature bound ``|theta_dot| <= kappa_max * v`` keeps it small there anyway).
+curvature bound ``|theta_dot| <= kappa_max * v`` keeps it small there anyway). An
+understeering car (``vehicle.understeer_gradient_radpmps2``, K) needs ``K a_y`` more
+road-wheel angle at lateral acceleration ``a_y = v theta_dot`` to yaw at the same rate.
 """
 
 from __future__ import annotations
@@ -15,11 +17,18 @@ from drive.config import ControlConfig, VehicleConfig
 
 
 def road_wheel_angle_rad(
-    yaw_rate_radps: float, speed_mps: float, *, wheelbase_m: float, low_speed_guard_mps: float
+    yaw_rate_radps: float,
+    speed_mps: float,
+    *,
+    wheelbase_m: float,
+    low_speed_guard_mps: float,
+    understeer_gradient_radpmps2: float = 0.0,
 ) -> float:
-    """Road-wheel angle of the kinematic bicycle for a yaw rate at a speed (forward only)."""
+    """Road-wheel angle for a yaw rate at a speed (forward only): the kinematic bicycle's,
+    plus ``K a_y`` for an understeering car."""
     v = max(abs(speed_mps), low_speed_guard_mps)
-    return math.atan(wheelbase_m * yaw_rate_radps / v)
+    kinematic = math.atan(wheelbase_m * yaw_rate_radps / v)
+    return kinematic + understeer_gradient_radpmps2 * abs(speed_mps) * yaw_rate_radps
 
 
 class LateralController:
@@ -38,6 +47,7 @@ class LateralController:
             speed_mps,
             wheelbase_m=self._veh.wheelbase_m,
             low_speed_guard_mps=self._guard_mps,
+            understeer_gradient_radpmps2=self._veh.understeer_gradient_radpmps2,
         )
         limit = self._veh.max_road_wheel_angle_rad
         return min(max(delta, -limit), limit) * self._veh.steering_ratio

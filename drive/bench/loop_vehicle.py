@@ -18,13 +18,14 @@ import time
 from typing import Any
 
 import can
+import numpy as np
 
 from can_dbc.codec import Codec
 from can_dbc.mapping import COMMANDS, INPUTS, UNITS, default_mapping
 from can_dbc.monitor import ReceptionMonitor
 from drive.config import DriveConfig, validate_config
 from drive.sim.dbw import COMMAND_FRAMES
-from drive.sim.plant import PlantParams
+from drive.sim.plant import PlantCommand, PlantParams, VehiclePlant
 from drive.sim.vehicle import SimulatedVehicle, SimVehicleParams
 
 
@@ -130,6 +131,31 @@ def sim_calibration(params: PlantParams | None = None) -> dict[str, Any]:
         "brake_map": {"speeds_mps": speeds, "accels_mps2": decels, "pedal_pct": brake},
         "coast_accel_mps2": max(coast, -3.0),
     }
+
+
+#: the speed at which :func:`sim_steer_lookahead_s` measures the yaw response
+STEER_ID_SPEED_MPS = 15.0
+
+
+def sim_steer_lookahead_s(
+    params: PlantParams | None = None, *, command_rate_hz: float = 50.0
+) -> float:
+    """``control.steer_lookahead_s`` of the simulated car, measured on its plant.
+
+    What a steering step test on this car would measure: at :data:`STEER_ID_SPEED_MPS`, the
+    time from a step of the steering command (0.02 rad of road-wheel angle) to 63 % of the
+    yaw rate it settles at (the steering actuator's lag, the tyres' and the body's yaw
+    response; 0.18 s on the default plant), plus one command period (the command waits up
+    to that long for the next frame).
+    """
+    p = params or PlantParams()
+    plant = VehiclePlant(p, speed_mps=STEER_ID_SPEED_MPS)
+    dt = 0.001
+    step = PlantCommand(steer_wheel_angle_cmd_rad=0.02 * p.steering.steering_ratio)
+    rates = np.array([plant.step(step, dt).yaw_rate_radps for _ in range(round(3.0 / dt))])
+    settled = float(rates[-1])
+    t63 = (int(np.argmax(rates >= 0.632 * settled)) + 1) * dt
+    return t63 + 1.0 / command_rate_hz
 
 
 def bench_config(car: SimulatedVehicle | None = None, **sections: Any) -> DriveConfig:

@@ -37,3 +37,12 @@ def test_non_finite_speed_reaches_the_gate() -> None:
     req = ctrl.update(sample(), math.nan, 0.02)
     assert req.throttle_pct == 0.0
     assert math.isnan(req.steer_wheel_angle_rad)
+
+
+def test_the_steering_follows_the_sample_ahead_the_speed_the_sample_now() -> None:
+    ctrl = CommandController(CFG.vehicle, CFG.control, CFG.safety)
+    now, ahead = sample(), sample(yaw_rate_radps=-0.2, speed_mps=9.0, speed_cmd_mps=3.0)
+    req = ctrl.update(now, 10.0, 0.02, steer_sample=ahead)
+    assert req.speed_setpoint_mps == 11.0  # the speed loop keeps the sample now
+    expected = ctrl.lateral.steer_wheel_angle_rad(-0.2, 9.0)
+    assert req.steer_wheel_angle_rad == pytest.approx(expected) and expected < 0.0

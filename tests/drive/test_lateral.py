@@ -45,3 +45,18 @@ def test_clamped_to_the_road_wheel_range() -> None:
 def test_non_finite_in_non_finite_out() -> None:
     assert math.isnan(LAT.steer_wheel_angle_rad(math.nan, 5.0))
     assert math.isnan(LAT.steer_wheel_angle_rad(0.1, math.inf))
+
+
+def test_an_understeering_car_gets_the_extra_angle_its_lateral_acceleration_needs() -> None:
+    v, rate, wheelbase, k = 15.0, 0.2, 2.8, 0.0035
+    plain = road_wheel_angle_rad(rate, v, wheelbase_m=wheelbase, low_speed_guard_mps=1.0)
+    assert plain == math.atan(wheelbase * rate / v)
+    under = road_wheel_angle_rad(
+        rate, v, wheelbase_m=wheelbase, low_speed_guard_mps=1.0, understeer_gradient_radpmps2=k
+    )
+    assert under - plain == pytest.approx(k * v * rate)  # K a_y, a_y = v theta_dot
+    # the same for a right turn, with its sign
+    right = road_wheel_angle_rad(
+        -rate, v, wheelbase_m=wheelbase, low_speed_guard_mps=1.0, understeer_gradient_radpmps2=k
+    )
+    assert right == pytest.approx(-under)

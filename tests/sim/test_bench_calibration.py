@@ -6,11 +6,11 @@ from __future__ import annotations
 
 import pytest
 
-from drive.bench.loop_vehicle import sim_calibration
+from drive.bench.loop_vehicle import sim_calibration, sim_steer_lookahead_s
 from drive.bench.scenarios import bench_config
 from drive.config import CalibrationMap, ControlConfig
 from drive.longitudinal import PedalMap
-from drive.sim.plant import PlantCommand, PlantParams, VehiclePlant
+from drive.sim.plant import PlantCommand, PlantParams, SteeringParams, VehiclePlant
 from drive.sim.scenarios import build_scenario
 from drive.sim.world import WorldParams
 
@@ -67,3 +67,13 @@ def test_scenario_bench_config_uses_the_sim_calibration() -> None:
     assert cfg.control.throttle_map == CalibrationMap(**cal["throttle_map"])
     assert cfg.control.brake_map == CalibrationMap(**cal["brake_map"])
     assert cfg.control.coast_accel_mps2 == pytest.approx(cal["coast_accel_mps2"])
+
+
+def test_the_steer_lookahead_is_the_yaw_responses_rise_time_and_a_command_period() -> None:
+    base = sim_steer_lookahead_s()
+    # the default plant: t63 of the yaw rate 0.15-0.2 s at 15 m/s, plus 20 ms at 50 Hz
+    assert 0.15 < base < 0.25
+    assert sim_steer_lookahead_s(command_rate_hz=25.0) == pytest.approx(base + 0.02)
+    # a slower steering actuator lags more
+    slow = PlantParams(steering=SteeringParams(steer_tau_s=0.3))
+    assert sim_steer_lookahead_s(slow) > base + 0.1
