@@ -37,13 +37,15 @@ class LatencyPlanningDriver(PlanningDriver):
     """The daemon's inline planning, with each result held back by its latency.
 
     ``solve_log`` holds ``(request stamp ns, wall-clock solve time s, status)`` of every solve
-    (``status``: the plan's, or ``"raised"``).
+    (``status``: the plan's, or ``"raised"``); ``plan_log`` ``(request stamp ns, t_s, x_m,
+    y_m, theta_rad)`` of every usable plan (what the car was asked to follow).
     """
 
     def __init__(self, *args: Any, latency_s: float | None, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
         self.latency_s = latency_s
         self.solve_log: list[tuple[int, float, str]] = []
+        self.plan_log: list[tuple[int, Any, Any, Any, Any]] = []
         # (release at ns, plan, error, stamp of the request)
         self._held: tuple[int, Any, str, int] | None = None
 
@@ -78,6 +80,8 @@ class LatencyPlanningDriver(PlanningDriver):
         solve_s = time.perf_counter() - t0
         status = "raised" if plan is None else str(getattr(plan, "status", "?"))
         self.solve_log.append((request.stamp_ns, solve_s, status))
+        if plan is not None and getattr(plan, "ok", False):
+            self.plan_log.append((request.stamp_ns, plan.t_s, plan.x_m, plan.y_m, plan.theta_rad))
         delay_s = solve_s if self.latency_s is None else self.latency_s
         self._held = (now_ns + round(delay_s * 1e9), plan, error, request.stamp_ns)
         self.poll(now_ns)  # a zero latency releases at once
@@ -109,3 +113,9 @@ class LockstepDaemon(Daemon):
         """``(request stamp ns, wall-clock solve time s, status)`` of every solve."""
         planning = self.planning
         return planning.solve_log if isinstance(planning, LatencyPlanningDriver) else []
+
+    @property
+    def plan_log(self) -> list[tuple[int, Any, Any, Any, Any]]:
+        """``(request stamp ns, t_s, x_m, y_m, theta_rad)`` of every usable plan."""
+        planning = self.planning
+        return planning.plan_log if isinstance(planning, LatencyPlanningDriver) else []

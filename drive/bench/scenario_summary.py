@@ -27,6 +27,9 @@ TABLE_COLUMNS: tuple[tuple[str, str, str], ...] = (
     ("min_gap_at_end", "gap@end", "{}"),
     ("collision", "coll", "{}"),
     ("min_edge_gap_m", "edge m", "{:.2f}"),
+    ("progress_pct", "progress %", "{:.0f}"),
+    ("standstill_free_s", "stalled s", "{:.1f}"),
+    ("maneuver", "maneuver", "{}"),
     ("overshoot_pct", "overshoot %", "{:.1f}"),
     ("settling_time_s", "settle s", "{:.2f}"),
     ("rms_jerk_mps3", "jerk rms", "{:.2f}"),
@@ -41,6 +44,12 @@ TABLE_COLUMNS: tuple[tuple[str, str, str], ...] = (
 #: the metrics whose distribution over seeds is reported
 DISTRIBUTION_KEYS = (
     "min_gap_m",
+    "min_edge_gap_m",
+    "progress_pct",
+    "standstill_free_s",
+    "tracking_lateral_max_m_0.2s",
+    "tracking_lateral_max_m_0.5s",
+    "tracking_along_max_m_0.5s",
     "overshoot_pct",
     "settling_time_s",
     "rms_jerk_mps3",
@@ -139,6 +148,15 @@ def distribution(rows: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
             "runs": len(runs),
             "collisions": sum(bool(r["collision"]) for r in runs),
             "aeb_interventions": sum(int(r.get("aeb_interventions") or 0) for r in runs),
+            "aeb_runs": sum(bool(r.get("aeb_interventions")) for r in runs),
+            "off_road": sum(
+                isinstance(r.get("min_edge_gap_m"), int | float) and r["min_edge_gap_m"] < 0.0
+                for r in runs
+            ),
+            "maneuver": {
+                str(m): sum(r.get("maneuver") == m for r in runs)
+                for m in sorted({str(r.get("maneuver")) for r in runs if r.get("maneuver")})
+            },
         }
         for key in DISTRIBUTION_KEYS:
             vals = _finite(r.get(key) for r in runs)
@@ -173,7 +191,11 @@ def format_distribution(dist: Sequence[Mapping[str, Any]]) -> str:
         "runs",
         "collisions",
         "AEB brakes",
+        "AEB runs",
+        "off road",
+        "maneuver",
         "min gap m (min/med/max)",
+        "progress % (min/med/max)",
         "overshoot % (min/med/max)",
         "solve p99 ms (min/med/max)",
     )
@@ -185,7 +207,11 @@ def format_distribution(dist: Sequence[Mapping[str, Any]]) -> str:
             str(d["runs"]),
             str(d["collisions"]),
             str(d.get("aeb_interventions", "-")),
+            str(d.get("aeb_runs", "-")),
+            str(d.get("off_road", "-")),
+            " ".join(f"{k} {v}" for k, v in (d.get("maneuver") or {}).items()) or "-",
             mmm(d.get("min_gap_m"), "{:.2f}"),
+            mmm(d.get("progress_pct"), "{:.0f}"),
             mmm(d.get("overshoot_pct"), "{:.1f}"),
             mmm(d.get("solve_ms_p99"), "{:.0f}"),
         )

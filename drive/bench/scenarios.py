@@ -40,12 +40,13 @@ from typing import Any
 import can
 import numpy as np
 
-from drive.bench.loop_vehicle import sim_calibration
+from drive.bench.loop_vehicle import sim_calibration, sim_steer_lookahead_s
 from drive.bench.scenario_inputs import RouteInputs
 from drive.bench.scenario_summary import run_row
 from drive.config import PRODUCT_ACCEL_BOUND, DriveConfig, validate_config
 from drive.framelog import FrameLog, FrameLogConfig
-from drive.sim.metrics import gap_series_m
+from drive.sim.metrics import gap_series_m, plan_tracking_m
+from drive.sim.progress import progress
 from drive.sim.scenarios import Scenario
 from drive.sim.vehicle import DriverEvent, DriverScript
 from drive.sim.world import SimWorld, WorldParams
@@ -121,10 +122,14 @@ def bench_config(
     plant = world.vehicle.plant
     return validate_config(
         {
-            "control": sim_calibration(plant),
+            "control": {
+                **sim_calibration(plant),
+                "steer_lookahead_s": sim_steer_lookahead_s(plant),
+            },
             "vehicle": {
                 "wheelbase_m": plant.lateral.wheelbase_m,
                 "steering_ratio": plant.steering.steering_ratio,
+                "understeer_gradient_radpmps2": plant.understeer_gradient_radpmps2,
             },
             "bus": {"interface": "virtual", "channel": channel},
             "planner": {
@@ -507,6 +512,9 @@ def _result(
         "wall_s": wall_s,
         "realtime_factor": scenario.duration_s / wall_s if wall_s > 0 else math.nan,
     }
+    extra.update(progress(scenario, arrays["t_s"], arrays["ego"], arrays["traffic"]))
+    plans = [(world.t_s(stamp), *rest) for stamp, *rest in getattr(daemon, "plan_log", [])]
+    extra.update(plan_tracking_m(plans, arrays["t_s"], arrays["ego"][:, :2]))
     row = run_row(
         scenario=scenario.name,
         actuator=actuator,

@@ -278,3 +278,41 @@ def summarize_run(
         rms_jerk_mps3=rms_jerk_mps3(t, v),
         rms_theta_ddot_radps2=rms_theta_ddot_radps2(t, yaw_rate_radps),
     )
+
+
+#: how far ahead of a plan's stamp its tracking is measured: the next tick's state (a plan
+#: period and its latency) and half a second
+TRACKING_HORIZONS_S = (0.2, 0.5)
+
+
+def plan_tracking_m(
+    plans: list[tuple[float, FloatArray, FloatArray, FloatArray, FloatArray]],
+    t_s: ArrayLike,
+    ego_pose: ArrayLike,
+    horizons_s: tuple[float, ...] = TRACKING_HORIZONS_S,
+) -> dict[str, float]:
+    """How far the car was from its plans, across and along them: per horizon ``h`` the
+    p95 and the largest offset of the car (ground truth) ``h`` after a plan's stamp from the
+    plan's position then, to the side of the plan's heading (``lateral``) and along it.
+
+    ``plans`` holds ``(stamp in the run's seconds, t_s, x_m, y_m, theta_rad)`` of every plan
+    the car was given; keys ``tracking_<lateral|along>_<p95|max>_m_<h>s`` (NaN without plans).
+    """
+    t, pose = np.asarray(t_s, dtype=float), np.asarray(ego_pose, dtype=float)
+    out: dict[str, float] = {}
+    for h in horizons_s:
+        lateral, along = [], []
+        for stamp, pt, px, py, pth in plans:
+            at = stamp + h
+            if len(t) < 2 or at > t[-1] or stamp < t[0]:
+                continue
+            dx = float(np.interp(at, t, pose[:, 0])) - float(np.interp(h, pt, px))
+            dy = float(np.interp(at, t, pose[:, 1])) - float(np.interp(h, pt, py))
+            th = float(np.interp(h, pt, pth))
+            along.append(abs(dx * math.cos(th) + dy * math.sin(th)))
+            lateral.append(abs(-dx * math.sin(th) + dy * math.cos(th)))
+        for name, errors in (("lateral", lateral), ("along", along)):
+            stem = f"tracking_{name}"
+            out[f"{stem}_p95_m_{h:g}s"] = float(np.percentile(errors, 95)) if errors else math.nan
+            out[f"{stem}_max_m_{h:g}s"] = float(max(errors)) if errors else math.nan
+    return out

@@ -237,3 +237,24 @@ def test_the_warm_start_tolerances_must_be_positive(field: str) -> None:
     assert getattr(PlannerConfig.model_validate({"solver": {field: math.inf}}).solver, field) == (
         math.inf
     )
+
+
+def test_a_warm_start_that_fails_is_solved_again_from_the_cold_guess_in_the_same_tick() -> None:
+    config = PlannerConfig.model_validate({"actuator": {"model": "first-order", "tau_s": TAU_S}})
+    ego = EgoState(x_m=0.0, y_m=0.0, theta_rad=0.0, v_mps=10.0)
+    goal = Goal(x_m=50.0, y_m=0.0)
+    mpc = MpcPlanner(config)
+    assert mpc.plan(ego, goal, [], stamp_s=0.0).ok
+    solve = mpc._solver.solve
+    guesses: list[bool] = []
+
+    def warm_fails(scene, guess=None, **kw):
+        guesses.append(guess is not None)
+        plan = solve(scene, guess, **kw)
+        return dataclasses.replace(plan, status="max_iterations") if guess is not None else plan
+
+    mpc._solver.solve = warm_fails  # type: ignore[method-assign]
+    nxt = mpc.plan(ego, goal, [], stamp_s=0.1)
+    assert guesses[:2] == [True, False]  # the shifted plan first, then the cold guess
+    assert nxt.ok and not nxt.warm_started
+    assert nxt.guesses >= 2

@@ -137,3 +137,23 @@ def test_summarize_run_hand_case() -> None:
     assert m.min_gap_m == pytest.approx(20.0 - 2 * math.sqrt(2.0))
     assert not m.collision and m.overshoot_pct == 0.0 and m.settling_time_s == 0.0
     assert m.rms_theta_ddot_radps2 == 0.0 and m.min_edge_gap_m == math.inf
+
+
+def test_plan_tracking_splits_the_offset_across_and_along_the_plan() -> None:
+    from drive.sim.metrics import plan_tracking_m
+
+    t = np.arange(0.0, 3.0, 0.01)
+    heading = 0.5
+    # the car drives at 10 m/s along the heading, 0.3 m to the left of its plans and 0.1 m ahead
+    c, s = np.cos(heading), np.sin(heading)
+    along = 10.0 * t + 0.1
+    pose = np.column_stack((along * c - 0.3 * s, along * s + 0.3 * c))
+    pt = np.arange(0.0, 5.01, 0.1)
+    plans = []
+    for stamp in (0.0, 0.5, 1.0):
+        d = 10.0 * (stamp + pt)
+        plans.append((stamp, pt, d * c, d * s, np.full(pt.size, heading)))
+    out = plan_tracking_m(plans, t, pose)
+    assert out["tracking_lateral_max_m_0.2s"] == pytest.approx(0.3)
+    assert out["tracking_along_max_m_0.5s"] == pytest.approx(0.1)
+    assert math.isnan(plan_tracking_m([], t, pose)["tracking_lateral_p95_m_0.5s"])
