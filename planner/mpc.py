@@ -317,9 +317,11 @@ class MpcPlanner:
         Warm start: the previous successful plan shifted by ``stamp_s - previous stamp``, used
         when it is finite, not older than its horizon and still describes the car (its speed
         and position then within ``solver.warm_start_max_*`` of ``ego``); otherwise the cold guess
-        (``solver.cold_guess``, by default a straight line at the current speed); a cold start
-        that fails is solved once more from the braking guess (``solver.cold_retry_braking``,
-        :func:`planner.scp.braking_guess`). A failed solve
+        (``solver.cold_guess``, by default a straight line at the current speed); a warm start
+        that fails is solved again from the cold guess, and a cold start that fails once more
+        from the braking guess (``solver.cold_retry_braking``,
+        :func:`planner.scp.braking_guess`), all within the deadline; a tick whose plan failed
+        also tries ``solver.extra_guesses``. A failed solve
         is never a warm start: its iterate is what failed (an infeasible or unconverged guess
         would make every later tick fail from it too).
         The previous command (for the jerk cost) defaults to the previous plan's command now
@@ -348,10 +350,22 @@ class MpcPlanner:
         plan = dataclasses.replace(
             self._solve(scene, guess, deadline_at, shift), warm_started=guess is not None
         )
+        if guess is not None and not plan.ok and time.perf_counter() < deadline_at:
+            # a warm start that failed: its basin is gone (the car left the shifted plan, or
+            # the scene changed); the tick starts over from the cold guess
+            cold = self._solve(scene, None, deadline_at)
+            plan = dataclasses.replace(
+                cold if cold.ok else plan,
+                message=cold.message if cold.ok else f"{_reason(plan)}; cold: {_reason(cold)}",
+                guesses=plan.guesses + 1,
+            )
+            if not cold.ok:
+                guess = None  # the braking retry below, as for a cold start
         if guess is None and not plan.ok and self.config.solver.cold_retry_braking:
             plan = self._retry_braking(scene, plan, deadline_at)
         settings = self.config.solver
-        due = guess is None or self._ticks % settings.extra_guesses_every == 0
+        # the other basins on their ticks, and on every tick whose plan failed
+        due = guess is None or self._ticks % settings.extra_guesses_every == 0 or not plan.ok
         if settings.extra_guesses and due:
             plan = self._extra_guesses(scene, plan, t0, deadline_at)
         self._ticks += 1
