@@ -349,12 +349,24 @@ PRODUCT_ACCEL_BOUND = "body"
 #: request at the 10 Hz plan rate, leaving the rest of the period to the transport
 PRODUCT_DEADLINE_S = 0.06
 #: ``planner.solver`` keys the car sets unless the config does (the library's are the
-#: paper's and deterministic): the deadline; a margin inside the road edges for the car's
-#: tracking error about its plan; the lane-change guesses beside the shifted plan (twice a
-#: second at 10 Hz), so that a slower car ahead is passed where the road is free rather than
-#: followed for ever
+#: paper's and deterministic): the deadline; back-offs from vehicles and road edges for the
+#: car's tracking error about its plan; the lane-change guesses beside the shifted plan
+#: (twice a second at 10 Hz), so that a slower car ahead is passed where the road is free
+#: rather than followed for ever.
+#:
+#: The back-offs cover the tracking error measured by ``amdrive bench scenarios`` (its
+#: ``tracking_*`` columns: the ground truth 0.2 s after each plan's stamp, when the next plan
+#: starts from the car, against that plan; 10 randomized seeds of each scenario, first-order
+#: model, fixed latency 0.1 s): along the plan at most 0.19 m (sudden braking; the speed loop
+#: lags a hard braking), across it at most 0.08 m (a swerve in the overtake). Half a second
+#: after the stamp the errors reach 0.87 m and 0.43 m, but every plan starts again from the
+#: car. The collision back-off is 0.2 m, the edge margin 0.3 m (the edge rows' back-off
+#: included: 0.2 + 0.3 m inside the road, as the circles' radius already makes the car's
+#: corners). The errors do not grow with the curvature on the bench's curve (0.02 m across)
+#: and are largest in the hardest braking and swerves, so one value per back-off is kept.
 PRODUCT_SOLVER_DEFAULTS: dict[str, Any] = {
     "deadline_s": PRODUCT_DEADLINE_S,
+    "collision_backoff_m": 0.2,
     "edge_margin_m": 0.3,
     "extra_guesses": ["left", "right"],
     "extra_guesses_every": 5,

@@ -7,7 +7,7 @@ import pytest
 from numpy.testing import assert_allclose
 from planner_cases import EGO, GOAL_BEHIND_OBSTACLE, GOAL_CONFIG, REACHABLE_GOAL, static_obstacle
 
-from planner import EgoState, Goal, Plan, PlannerConfig
+from planner import EgoState, Goal, MpcPlanner, Plan, PlannerConfig
 from planner.am import AmSolver
 from planner.joint import JointSolver
 from planner.models import TauOfSpeedActuator
@@ -231,3 +231,22 @@ def test_a_road_edge_the_ego_circles_can_reach_is_kept_in_the_scene() -> None:
     wall = RoadEdge(x_m=[x, x], y_m=[-5.0, 5.0], road_side="right")  # the road is at x < wall
     scene = _scene(GOAL_CONFIG, Goal(x_m=200.0, y_m=0.0), [wall], ego)
     assert len(scene.edge_start) == 1
+
+
+@pytest.mark.parametrize("solver_cls", SOLVERS)
+def test_a_plan_that_cannot_stay_on_the_road_is_reported_infeasible(solver_cls: type) -> None:
+    """The car 0.3 m from the edge, heading 0.5 rad off the road at 15 m/s: no plan turns
+    back before its front circle crosses, so none is usable (the edge rows' slack never makes
+    a plan that leaves the road look usable)."""
+    from planner import RoadEdge
+
+    config = PlannerConfig(horizon_steps=20)
+    edge = RoadEdge(x_m=[-10.0, 80.0], y_m=[-1.75, -1.75], road_side="left")
+    ego = EgoState(x_m=0.0, y_m=-0.35, theta_rad=-0.5, v_mps=15.0)
+    plan = solver_cls(config).solve(_scene(config, Goal(x_m=60.0, y_m=0.0), [edge], ego))
+    assert not plan.ok
+    assert plan.status == "infeasible"
+    assert plan.max_violation_m > config.solver.violation_tolerance_m
+    # the MPC returns it as failed too (every guess, the retries included)
+    mpc_plan = MpcPlanner(config).plan(ego, Goal(x_m=60.0, y_m=0.0), [edge], stamp_s=0.0)
+    assert not mpc_plan.ok
