@@ -124,3 +124,24 @@ def test_results_list_the_fault_rows_that_were_not_as_expected(tmp_path: Path) -
     assert "1 of 2 rows as expected, 1 not" in text
     assert "| bus-load | jitter | <= 2 ms | 4.7 ms |" in text
     assert "| bus-load | flood |" not in text
+
+
+def test_results_give_a_campaigns_seed_statistics_not_its_rows(tmp_path: Path) -> None:
+    from drive.bench import results
+
+    def run(seed: int) -> dict:
+        return {
+            "scenario": "lane-change", "actuator": "first-order", "seed": seed, "aeb": False,
+            "randomized": True, "collision": seed == 3, "min_gap_m": 1.0 + seed,
+            "min_edge_gap_m": -0.1 if seed == 5 else 0.4, "aeb_interventions": 0,
+            "maneuver": "done" if seed else "not done", "progress_pct": 90.0 + seed % 7,
+            "standstill_free_s": 0.0, "solve_ms_p99": 50.0,
+        }  # fmt: skip
+
+    path = tmp_path / "summary.json"
+    path.write_text(json.dumps({"runs": [run(k) for k in range(50)]}))
+    md = tmp_path / "results.md"
+    assert results.main(["--scenarios", f"{path}=amdrive bench scenarios", "--out", str(md)]) == 0
+    text = md.read_text()
+    assert "| lane-change | first-order | no | 50 | 1 | 1 | 0 | done 49, not done 1 |" in text
+    assert "| lane-change | first-order | 3 |" not in text  # 50 runs: no row of each

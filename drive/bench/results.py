@@ -18,6 +18,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from drive.bench.scenario_summary import distribution
+
 
 def _num(value: Any, fmt: str = "{:.2f}") -> str:
     if value is None or (isinstance(value, float) and not math.isfinite(value)):
@@ -143,9 +145,52 @@ def scaling_section(doc: dict[str, Any], command: str) -> list[str]:
     return [*out, ""]
 
 
+#: a closed-loop summary with more runs than this gets its seed statistics, not every row
+MAX_RUN_ROWS = 40
+
+
+def _stat(dist: dict[str, Any], key: str, which: str, fmt: str = "{:.2f}") -> str:
+    stats = dist.get(key)
+    return _num(stats.get(which), fmt) if isinstance(stats, dict) else "-"
+
+
+def distribution_section(doc: dict[str, Any]) -> list[str]:
+    """Per scenario x actuator x AEB over its seeds: safety, progress and tracking."""
+    head = ["scenario", "actuator", "AEB", "runs", "collisions", "off road", "runs AEB braked"]
+    head += ["maneuver", "min gap m (min / median)", "progress % (min / median)"]
+    head += ["stalled s (max)", "tracking across / along m (max, 0.2 s)", "solve p99 ms (max)"]
+    rows = []
+    for d in distribution(doc["runs"]):  # from the runs: the statistics of this version
+        maneuver = d.get("maneuver") or {}
+        rows.append(
+            [
+                str(d["scenario"]),
+                str(d["actuator"]),
+                _num(d.get("aeb")),
+                str(d["runs"]),
+                str(d["collisions"]),
+                _num(d.get("off_road"), "{}"),
+                _num(d.get("aeb_runs"), "{}"),
+                ", ".join(f"{k} {v}" for k, v in maneuver.items()) or "-",
+                f"{_stat(d, 'min_gap_m', 'min')} / {_stat(d, 'min_gap_m', 'median')}",
+                f"{_stat(d, 'progress_pct', 'min', '{:.0f}')} / "
+                f"{_stat(d, 'progress_pct', 'median', '{:.0f}')}",
+                _stat(d, "standstill_free_s", "max", "{:.1f}"),
+                f"{_stat(d, 'tracking_lateral_max_m_0.2s', 'max')} / "
+                f"{_stat(d, 'tracking_along_max_m_0.2s', 'max')}",
+                _stat(d, "solve_ms_p99", "max", "{:.0f}"),
+            ]
+        )
+    return _table(head, rows)
+
+
 def scenarios_section(doc: dict[str, Any], command: str) -> list[str]:
-    """One closed-loop summary: every run's row."""
+    """One closed-loop summary: its seed statistics, and every run's row if there are few."""
     out = ["## Closed loop", "", f"`{command}`", ""]
+    if any(r.get("randomized") for r in doc["runs"]) or len(doc["runs"]) > MAX_RUN_ROWS:
+        out += [*distribution_section(doc), ""]
+    if len(doc["runs"]) > MAX_RUN_ROWS:
+        return out
     head = ["scenario", "actuator", "seed", "AEB", "engaged %", "min gap m", "collision"]
     head += ["edge gap m", "solve p50 ms", "solve p99 ms", "overruns", "AEB brakes"]
     rows = [

@@ -48,6 +48,7 @@ DISTRIBUTION_KEYS = (
     "progress_pct",
     "standstill_free_s",
     "tracking_lateral_max_m_0.2s",
+    "tracking_along_max_m_0.2s",
     "tracking_lateral_max_m_0.5s",
     "tracking_along_max_m_0.5s",
     "overshoot_pct",
