@@ -350,7 +350,9 @@ class MpcPlanner:
         plan = dataclasses.replace(
             self._solve(scene, guess, deadline_at, shift), warm_started=guess is not None
         )
-        if guess is not None and not plan.ok and time.perf_counter() < deadline_at:
+        settings = self.config.solver
+        retry = guess is not None and not plan.ok and settings.warm_retry_cold
+        if retry and time.perf_counter() < deadline_at:
             # a warm start that failed: its basin is gone (the car left the shifted plan, or
             # the scene changed); the tick starts over from the cold guess
             cold = self._solve(scene, None, deadline_at)
@@ -361,9 +363,8 @@ class MpcPlanner:
             )
             if not cold.ok:
                 guess = None  # the braking retry below, as for a cold start
-        if guess is None and not plan.ok and self.config.solver.cold_retry_braking:
+        if guess is None and not plan.ok and settings.cold_retry_braking:
             plan = self._retry_braking(scene, plan, deadline_at)
-        settings = self.config.solver
         # the other basins on their ticks, and on every tick whose plan failed
         due = guess is None or self._ticks % settings.extra_guesses_every == 0 or not plan.ok
         if settings.extra_guesses and due:

@@ -166,6 +166,9 @@ class SolverSettings(_Frozen):
     # a cold start that fails from that guess is solved once more from the braking guess
     # (planner.scp.braking_guess): the same tick, so a failing cold tick takes both solves
     cold_retry_braking: bool = True
+    # a warm start that fails is solved again from the cold guess in the same tick (its basin
+    # is gone: the car left the shifted plan, or the scene changed)
+    warm_retry_cold: bool = True
     # MPC: more guesses solved in the same tick when time is left before the deadline
     # ("straight", "goal_arc", "braking", "left"/"right": a lane change by
     # lateral_guess_offset_m); the feasible plan of lowest true cost is kept

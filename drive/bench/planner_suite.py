@@ -74,8 +74,9 @@ class Scenario:
     def config(self, base: PlannerConfig) -> PlannerConfig:
         """``base`` with this scene's cold guess, no second cold start, always warm, no deadline.
 
-        The MPC's retry of a failed cold start from the braking guess
-        (``solver.cold_retry_braking``) and its extra guesses are off: every solver, IPOPT
+        The MPC's retries of a failed cold start from the braking guess
+        (``solver.cold_retry_braking``) and of a failed warm start from the cold guess
+        (``solver.warm_retry_cold``) and its extra guesses are off: every solver, IPOPT
         too, gets the one guess, so the benchmark compares solvers, not numbers of attempts.
         The MPC's check that the car is still on the previous plan (``solver.warm_start_max_*``)
         is off as well: warm mode warm-starts every tick from the previous plan, as
@@ -87,6 +88,7 @@ class Scenario:
             update={
                 "cold_guess": self.cold_guess,
                 "cold_retry_braking": False,
+                "warm_retry_cold": False,
                 "extra_guesses": (),
                 "deadline_s": None,
                 "warm_start_max_speed_error_mps": math.inf,
