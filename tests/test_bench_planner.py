@@ -145,3 +145,24 @@ def test_results_give_a_campaigns_seed_statistics_not_its_rows(tmp_path: Path) -
     text = md.read_text()
     assert "| lane-change | first-order | no | 50 | 1 | 1 | 0 | done 49, not done 1 |" in text
     assert "| lane-change | first-order | 3 |" not in text  # 50 runs: no row of each
+
+
+def test_results_compare_the_actuator_models_on_the_same_seeds(tmp_path: Path) -> None:
+    from drive.bench import results
+
+    def run(actuator: str, seed: int, gap: float) -> dict:
+        return {
+            "scenario": "sudden-braking", "actuator": actuator, "seed": seed, "aeb": False,
+            "randomized": True, "collision": gap < 0.0, "min_gap_m": gap, "overshoot_pct": 1.0,
+        }  # fmt: skip
+
+    first = [run("first-order", k, 2.0 + k) for k in range(5)]
+    # the linear model: 1 m less on every seed, one collision; a seed first-order lacks
+    linear = [run("linear", k, 1.0 + k - (3.0 if k == 0 else 0.0)) for k in range(6)]
+    a, b = tmp_path / "a.json", tmp_path / "b.json"
+    a.write_text(json.dumps({"runs": first}))
+    b.write_text(json.dumps({"runs": linear}))
+    md = tmp_path / "results.md"
+    assert results.main(["--compare", str(a), "--compare", str(b), "--out", str(md)]) == 0
+    row = "| sudden-braking | linear | no | 5 | 1 / 0 | 3.00 / 4.00 | 5 of 5 | 1.00 / 1.00 |"
+    assert row in md.read_text()

@@ -214,6 +214,62 @@ def scenarios_section(doc: dict[str, Any], command: str) -> list[str]:
     return [*out, ""]
 
 
+def comparison_section(docs: Sequence[tuple[dict[str, Any], str]]) -> list[str]:
+    """The actuator models on paired seeds: per scenario, each model against first-order on
+    the same seeds (the runs of every summary given, AEB off or on alike)."""
+    out = ["## The actuator models on paired seeds", ""]
+    out += [f"`{command}`" for _, command in docs]
+    out.append("")
+    runs: dict[tuple[str, str, Any], dict[int, dict[str, Any]]] = {}
+    for doc, _ in docs:
+        for r in doc["runs"]:
+            runs.setdefault((r["scenario"], r["actuator"], r.get("aeb")), {})[r["seed"]] = r
+    head = ["scenario", "model", "AEB", "paired seeds", "collisions (model / first-order)"]
+    head += ["min gap m, median (model / first-order)", "seeds first-order's gap is larger"]
+    head += ["overshoot %, median (model / first-order)"]
+    rows = []
+    for (scenario, actuator, aeb), by_seed in sorted(runs.items(), key=lambda kv: str(kv[0])):
+        base = runs.get((scenario, "first-order", aeb))
+        if actuator == "first-order" or not base:
+            continue
+        seeds = sorted(set(by_seed) & set(base))
+        if not seeds:
+            continue
+
+        def median(key: str, src: dict[int, dict[str, Any]], pick: list[int] = seeds) -> str:
+            vals = [
+                float(src[k][key])
+                for k in pick
+                if isinstance(src[k].get(key), int | float) and math.isfinite(src[k][key])
+            ]
+            return _num(float(sorted(vals)[len(vals) // 2]) if vals else None, "{:.2f}")
+
+        finite = [
+            k
+            for k in seeds
+            if all(
+                isinstance(src[k].get("min_gap_m"), int | float)
+                and math.isfinite(src[k]["min_gap_m"])
+                for src in (by_seed, base)
+            )
+        ]
+        larger = sum(base[k]["min_gap_m"] > by_seed[k]["min_gap_m"] for k in finite)
+        rows.append(
+            [
+                scenario,
+                actuator,
+                _num(aeb),
+                str(len(seeds)),
+                f"{sum(bool(by_seed[k]['collision']) for k in seeds)} / "
+                f"{sum(bool(base[k]['collision']) for k in seeds)}",
+                f"{median('min_gap_m', by_seed)} / {median('min_gap_m', base)}",
+                f"{larger} of {len(finite)}" if finite else "-",
+                f"{median('overshoot_pct', by_seed)} / {median('overshoot_pct', base)}",
+            ]
+        )
+    return [*out, *_table(head, rows), ""]
+
+
 def faults_section(doc: dict[str, Any], command: str) -> list[str]:
     """The fault campaign: how many rows came out as expected, and every row that did not."""
     rows = doc["faults"]
@@ -248,6 +304,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--qp", help="planner_qp.json of --qp-solvers")
     parser.add_argument("--faults", help="faults.json of amdrive bench faults")
     parser.add_argument("--scenarios", action="append", default=[], help="a summary.json")
+    parser.add_argument(
+        "--compare",
+        action="append",
+        default=[],
+        help="a summary.json whose actuator models are compared on paired seeds (repeatable)",
+    )
     parser.add_argument("--machine", default="", help="what the figures were measured on")
     parser.add_argument("--out", type=Path, default=Path("docs/results.md"))
     args = parser.parse_args(argv)
@@ -268,6 +330,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             lines += scaling_section(*_load(args.scaling))
         for spec in args.scenarios:
             lines += scenarios_section(*_load(spec))
+        if args.compare:
+            lines += comparison_section([_load(spec) for spec in args.compare])
         if args.faults:
             lines += faults_section(*_load(args.faults))
     except (OSError, ValueError, KeyError) as e:

@@ -40,25 +40,15 @@ SHORT_S = {"occluded-overtake": 6.0, "lane-change": 5.0, "sudden-braking": 6.5, 
 
 
 # Known failures of the stack these runs found (measured, not tuned away; see docs/results.md).
-# strict: a fix makes these XPASS and fail, so the marks go with the defects. They hold by a
-# wide margin (a metre), so the mark does not depend on the machine.
-# These runs have the product's acceleration bound, on the body speed (planner.limits.
-# accel_bound = "body", drive.config.PRODUCT_ACCEL_BOUND).
-# sudden-braking, planner alone: the perception's constant-velocity prediction shows the
-# conflict inside the horizon only ~1.2 s after the lead starts braking, and the plan keeps no
-# following distance for a lead that may brake: the planner fails on the ticks after it
-# ("collision unavoidable"), the gate follows the last plan and then stops at 3 m/s^2, too late
-# (min gap -0.98 m).
-_KNOWN_PLANNER_ALONE: dict[str, str] = {
-    "sudden-braking": "late conflict in the CV prediction and no following distance in the "
-    "plan: the fallback stop at 3 m/s^2 collides (min gap -0.98 m)",
-}
-# Outcomes of the planner alone that sit a few centimetres from their threshold: a benchmark
-# figure (docs/results.md), not asserted here (the occluded overtake passes the van with a
-# minimum gap of 0.03 m and 0.16 m inside the road edge).
-_NEAR_THRESHOLD = {"occluded-overtake"}
+# strict: a fix makes these XPASS and fail, so the marks go with the defects. These runs have
+# the product's acceleration bound, on the body speed (planner.limits.accel_bound = "body",
+# drive.config.PRODUCT_ACCEL_BOUND), and its following distance (planner.safety.following).
+_KNOWN_PLANNER_ALONE: dict[str, str] = {}
 # The product (AEB on): what still collides although the gate brakes for it.
 _KNOWN_WITH_AEB: dict[str, str] = {}
+#: what every run keeps, planner alone or not (measured on these nominal runs: at least 3.9 m
+#: from every vehicle and 0.2 m inside the road)
+MIN_GAP_M = 1.0
 
 
 def _marked(names: tuple[str, ...], known: dict[str, str]) -> list[object]:
@@ -87,17 +77,16 @@ def test_each_scenario_runs_to_completion_without_collision_first_order(
 ) -> None:
     row = _first_order_run(name, tmp_path, aeb=False)
     assert row["aeb_interventions"] == 0
-    if name in _NEAR_THRESHOLD:
-        return  # ran, engaged and planned (above); its gaps are benchmark figures
     assert not row["collision"], f"{name}: min gap {row['min_gap_m']:.2f} m"
+    assert row["min_gap_m"] > MIN_GAP_M  # the following distance, not a graze
     assert row["min_edge_gap_m"] > 0.0  # stayed on the road
 
 
 @pytest.mark.parametrize("name", _marked(("occluded-overtake", "sudden-braking"), _KNOWN_WITH_AEB))
-def test_emergency_scenarios_with_aeb_brake_in_time(name: str, tmp_path: Path) -> None:
+def test_emergency_scenarios_in_the_product_keep_their_distance(name: str, tmp_path: Path) -> None:
     row = _first_order_run(name, tmp_path, aeb=True)
-    assert row["aeb_interventions"] >= 1  # the gate braked, not the planner alone
     assert not row["collision"], f"{name}: min gap {row['min_gap_m']:.2f} m"
+    assert row["min_gap_m"] > MIN_GAP_M
 
 
 def test_planner_latency_holds_plans_back_in_simulated_time(tmp_path: Path) -> None:
