@@ -112,6 +112,7 @@ Block = tuple[FloatArray, FloatArray, FloatArray, IntArray]
 
 #: the key fields: kind (bits 48..), step (32..47), ego circle or input block (24..31), source
 _STEP_SHIFT, _STEP_MASK = 32, np.int64(0xFFFF) << 32
+_EDGE_SLACK_KIND = 11
 _FOLLOW_SLACK_KIND = 12
 _FOLLOW_KIND = 13
 _SLACK_KIND = 14
@@ -164,7 +165,13 @@ def following_rows(
 
 
 def constraint_keys(
-    n_inputs: int, n_steps: int, blocks: list[Block], rows: Rows, soft: SoftRows | None = None
+    n_inputs: int,
+    n_steps: int,
+    blocks: list[Block],
+    rows: Rows,
+    soft: SoftRows | None = None,
+    *,
+    edge_slack: bool = False,
 ) -> NDArray[np.int64]:
     """One integer per bound and row naming what it constrains (kind, step, ego, source).
 
@@ -173,11 +180,15 @@ def constraint_keys(
     """
     index = np.arange(n_inputs, dtype=np.int64)
     step, block = index % n_steps, index // n_steps
+    # the variables' bounds first (inputs, then the slacks in the QP's order), then the rows
     parts = [(step << _STEP_SHIFT) | (block << 24), np.array([np.int64(_SLACK_KIND) << 48])]
+    if soft is not None:
+        parts.append(np.array([np.int64(_FOLLOW_SLACK_KIND) << 48]))
+    if edge_slack:
+        parts.append(np.array([np.int64(_EDGE_SLACK_KIND) << 48]))
     for kind, (_, _, _, steps) in enumerate(blocks, start=1):
         parts.append((np.int64(kind) << 48) | (steps.astype(np.int64) << 32))
     if soft is not None:
-        parts.append(np.array([np.int64(_FOLLOW_SLACK_KIND) << 48]))
         parts.append((np.int64(_FOLLOW_KIND) << 48) | (soft.steps.astype(np.int64) << 32))
     if len(rows):
         parts.append(
@@ -206,7 +217,8 @@ class ActiveSet:
         if steps <= 0 or not self._keys.size:
             return
         step = (self._keys & _STEP_MASK) >> _STEP_SHIFT
-        stepped = ~np.isin(self._keys >> 48, (_SLACK_KIND, _FOLLOW_SLACK_KIND))
+        unstepped = (_SLACK_KIND, _FOLLOW_SLACK_KIND, _EDGE_SLACK_KIND)
+        stepped = ~np.isin(self._keys >> 48, unstepped)
         keep = ~stepped | (step >= steps)
         moved = np.where(stepped, self._keys - (np.int64(steps) << _STEP_SHIFT), self._keys)
         order = np.argsort(moved[keep], kind="stable")
@@ -243,15 +255,27 @@ def assemble(
     active: ActiveSet,
     n_steps: int,
     soft: SoftRows | None = None,
+    n_circles: int | None = None,
+    edge_weight: float = 0.0,
 ) -> LayerQP:
     """A layer QP over ``[inputs, s]``: input rows ``blocks`` and the collision rows
     ``n̄ᵀ(∂p/∂z) z + s ≥ row_lower`` (:class:`RowJacobian`), all relaxed by one slack
     ``s ≥ 0`` (an elastic L-infinity relaxation: the QP pays :func:`~planner.scp.slack_penalty`
     ``w_s (s + s²)`` for the largest linearized penetration, an exact penalty once ``w_s``
     exceeds the rows' multipliers), warm-started from the layer's last active set. ``soft``:
-    the following-distance rows, relaxed by a second slack ``s_f`` after ``s``."""
+    the following-distance rows, relaxed by a second slack ``s_f`` after ``s``. With
+    ``n_circles`` (the scene's obstacle circles: a row of a larger ``source`` is a road edge's)
+    and ``edge_weight``, the road-edge rows have a slack ``s_e`` of their own, last, at
+    ``edge_weight (s_e + s_e²)``: the cost's ``edge_margin`` term, so that the margin inside the
+    road is not eaten as cheaply as the collision back-off at the schedule's first weight."""
     n_in = f_inputs.size
-    n = n_in + 1 + (soft is not None)
+    edge = (
+        rows.source >= n_circles
+        if n_circles is not None and edge_weight > 0.0
+        else np.zeros(len(rows), dtype=bool)
+    )
+    split = bool(edge.any())
+    n = n_in + 1 + (soft is not None) + split
     h = np.zeros((n, n))
     h[:n_in, :n_in] = h_inputs
     h[n_in, n_in] = 2.0 * slack_weight  # the penalty w_s (s + s²): exact, strictly convex
@@ -261,6 +285,9 @@ def assemble(
         h[n_in + 1, n_in + 1] = 2.0 * soft.weight
         f = np.concatenate((f, [soft.weight]))
         n_soft = soft.lower.size
+    if split:
+        h[n - 1, n - 1] = 2.0 * edge_weight
+        f = np.concatenate((f, [edge_weight]))
     h[np.diag_indices(n)] += REGULARIZATION
     m = sum(b[0].shape[0] for b in blocks) + n_soft + len(rows)
     a = np.zeros((m, n))
@@ -299,8 +326,14 @@ def assemble(
         )
         lower[r:] = row_lower
         upper[r:] = np.inf
-    keys = constraint_keys(n_in, n_steps, blocks, rows, soft)
-    s0 = max(float(row_lower.max(initial=0.0)), 0.0)
+        if split:
+            moved = r + np.nonzero(edge)[0]
+            a[moved, n_in] = 0.0
+            a[moved, n - 1] = 1.0
+    keys = constraint_keys(n_in, n_steps, blocks, rows, soft, edge_slack=split)
+    s0 = max(float(row_lower[~edge].max(initial=0.0)), 0.0)
+    se0 = max(float(row_lower[edge].max(initial=0.0)), 0.0)
+    edge_at_guess = slack_penalty(edge_weight, se0) + 0.5 * REGULARIZATION * se0 * se0
     slacks = n - n_in
     qp = DenseQP(
         h=h,
@@ -313,6 +346,7 @@ def assemble(
         sense=active.sense(keys),
     )
     at_guess = slack_penalty(slack_weight, s0) + 0.5 * REGULARIZATION * s0 * s0 + soft_at_guess
+    at_guess += edge_at_guess if split else 0.0
     return LayerQP(qp, at_guess, rows, keys)
 
 
@@ -473,6 +507,8 @@ class AngularLayer(CondensedQP):
             slack_weight=slack_weight,
             active=self.active,
             n_steps=n,
+            n_circles=scene.obstacle_centres.shape[1],
+            edge_weight=scene.config.solver.edge_margin_weight,
             soft=following_rows(scene, traj, jx, jy, None),
         )
 
@@ -540,6 +576,8 @@ class VelocityLayer(CondensedQP):
             slack_weight=slack_weight,
             active=self.active,
             n_steps=n,
+            n_circles=scene.obstacle_centres.shape[1],
+            edge_weight=scene.config.solver.edge_margin_weight,
             soft=following_rows(scene, traj, mx, my, gain, shift=moved),
         )
 

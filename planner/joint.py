@@ -148,6 +148,8 @@ class JointQP(CondensedQP):
             slack_weight=slack_weight,
             active=self.active,
             n_steps=n,
+            n_circles=scene.obstacle_centres.shape[1],
+            edge_weight=scene.config.solver.edge_margin_weight,
             soft=following_rows(
                 scene, traj, jx, jy, np.hstack((zeros, gain)), shift=(x_off, y_off, v_lin - v)
             ),

@@ -209,6 +209,11 @@ class SolverSettings(_Frozen):
     # back-off): the car's tracking error about its plan (a plan on the edge line put the car
     # over it, and the next tick started outside, infeasible); the true check is on the edge
     edge_margin_m: float = Field(0.0, ge=0.0, allow_inf_nan=False)
+    # w_e of the exact penalty w_e (φ + φ²) on the largest depth φ a plan reaches into the
+    # road edges' back-off and margin (the cost's "edge_margin" term; its own slack in every
+    # QP): the margin is kept wherever it can be, and a plan that only eats into it stays
+    # usable (the true check is on the edge itself)
+    edge_margin_weight: float = Field(1e4, ge=0.0, allow_inf_nan=False)
     # OSQP (qp_solver = "osqp"): ADMM tolerances and iteration cap
     osqp_eps_abs: float = Field(1e-6, gt=0.0, allow_inf_nan=False)
     osqp_eps_rel: float = Field(1e-6, gt=0.0, allow_inf_nan=False)

@@ -559,6 +559,18 @@ def following_shortfall_m(scene: Scene, traj: Trajectory) -> float:
 EDGE_END_M = 2.5
 
 
+def edge_margin_depth_m(scene: Scene, traj: Trajectory) -> float:
+    """How deep ``traj`` reaches into the band the road-edge rows keep free inside the road
+    (``solver.collision_backoff_m + solver.edge_margin_m``; beyond the edge included): the
+    largest over steps and ego circles, ``0`` when it keeps the band or there is no edge."""
+    if not len(scene.edge_start):
+        return 0.0
+    solver = scene.config.solver
+    band = solver.collision_backoff_m + solver.edge_margin_m
+    clearance, _ = edge_clearance(scene, traj)
+    return float(np.maximum(band - clearance, 0.0).max(initial=0.0))
+
+
 def step_penetration_m(scene: Scene, traj: Trajectory) -> FloatArray:
     """Largest penetration of any true constraint (circles, road edges) at each step ``1..N``."""
     worst = np.zeros(scene.n_steps)
@@ -729,12 +741,17 @@ def cost_terms(scene: Scene, traj: Trajectory) -> dict[str, float]:
         # the following distance's exact penalty (planner.problem.Safety): part of the cost,
         # so every step, iterate and guess is judged with it
         keep = slack_penalty(scene.config.safety.weight, following_shortfall_m(scene, traj))
+        # and the road edges' margin (solver.edge_margin_weight): the same kind of penalty
+        margin = slack_penalty(
+            scene.config.solver.edge_margin_weight, edge_margin_depth_m(scene, traj)
+        )
         return {
             "yaw_accel": yaw,
             "jerk": jerk,
             "terminal": terminal,
             "following": keep,
-            "total": yaw + jerk + terminal + keep,
+            "edge_margin": margin,
+            "total": yaw + jerk + terminal + keep + margin,
         }
 
     return dict(_cached(scene, "cost", traj, make))

@@ -25,8 +25,10 @@ def test_plan_has_the_contract_fields() -> None:
     assert plan.iterations_angular >= 1 and plan.iterations_velocity >= 1
     assert plan.solve_time_s > 0.0
     assert plan.max_violation_m == 0.0
-    assert set(plan.cost_terms) == {"yaw_accel", "jerk", "terminal", "following", "total"}
+    terms = {"yaw_accel", "jerk", "terminal", "following", "edge_margin", "total"}
+    assert set(plan.cost_terms) == terms
     assert plan.cost_terms["following"] == 0.0  # the paper's problem: no following distance
+    assert plan.cost_terms["edge_margin"] == 0.0  # no road edge
     assert_allclose(
         plan.cost_terms["total"],
         plan.cost_terms["yaw_accel"] + plan.cost_terms["jerk"] + plan.cost_terms["terminal"],

@@ -195,3 +195,29 @@ def test_rows_left_out_of_a_layer_cannot_change_its_solution(
     assert a.ok and b.ok
     assert_allclose(a.x, b.x, atol=1e-7)
     assert a.objective == pytest.approx(b.objective, rel=1e-9, abs=1e-12)
+
+
+def test_every_bound_and_row_of_a_layer_has_its_key_in_the_qps_order() -> None:
+    from planner import EgoState, Goal, PlannerConfig, RoadEdge, constant_velocity_obstacle
+    from planner.am import AngularLayer, VelocityLayer
+    from planner.mpc import MpcPlanner
+    from planner.scp import roll, straight_guess
+
+    config = PlannerConfig.model_validate(
+        {"safety": {"following": True}, "solver": {"edge_margin_m": 0.3}}
+    )
+    lead = constant_velocity_obstacle(20.0, 0.0, 0.0, 5.0, n_steps=50, dt_s=0.1)
+    edge = RoadEdge(x_m=[-10.0, 90.0], y_m=[-1.75, -1.75], road_side="left")
+    ego = EgoState(x_m=0.0, y_m=-0.5, theta_rad=0.0, v_mps=10.0)
+    scene = MpcPlanner(config).scene(ego, Goal(x_m=60.0, y_m=0.0), [lead, edge])
+    traj = roll(scene, *straight_guess(scene))
+    for layer in (
+        AngularLayer(config).build(scene, traj, 100.0, 0.2),
+        VelocityLayer(config).build(scene, traj, 100.0),
+    ):
+        qp = layer.qp
+        assert layer.keys.size == qp.n + qp.a.shape[0]
+        # three slacks after the 50 inputs: collisions, following, road edges
+        assert qp.n == 50 + 3
+        kinds = layer.keys[50:53] >> 48
+        assert sorted(kinds.tolist()) == [11, 12, 14]

@@ -250,3 +250,24 @@ def test_a_plan_that_cannot_stay_on_the_road_is_reported_infeasible(solver_cls: 
     # the MPC returns it as failed too (every guess, the retries included)
     mpc_plan = MpcPlanner(config).plan(ego, Goal(x_m=60.0, y_m=0.0), [edge], stamp_s=0.0)
     assert not mpc_plan.ok
+
+
+def test_the_margin_inside_the_road_edge_is_kept_against_a_goal_beyond_it() -> None:
+    """A goal that would put the car over the edge: the plan stops at the back-off and the
+    margin (an exact penalty of its own, solver.edge_margin_weight); with the collision
+    slack's first weight alone, the terminal cost's pull (weights 100) ate into it."""
+    from planner import RoadEdge
+
+    edge = RoadEdge(x_m=[-10.0, 90.0], y_m=[-1.75, -1.75], road_side="left")
+    goal = Goal(x_m=50.0, y_m=-1.0)
+    solver = GOAL_CONFIG.solver.model_copy(update={"edge_margin_m": 0.3})
+    config = GOAL_CONFIG.model_copy(update={"solver": solver})
+    inner = -1.75 + config.ego.circle_radius_m + solver.collision_backoff_m + solver.edge_margin_m
+    plan = AmSolver(config).solve(_scene(config, goal, [edge]))
+    assert plan.ok, plan.message
+    assert plan.y_m.min() > inner - 0.01
+    shared = config.model_copy(
+        update={"solver": solver.model_copy(update={"edge_margin_weight": 0.0})}
+    )
+    eaten = AmSolver(shared).solve(_scene(shared, goal, [edge]))
+    assert eaten.ok and eaten.y_m.min() < inner - 0.05
