@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -142,6 +143,16 @@ def test_pass_through_section_errors_name_the_field() -> None:
     assert validate_section(Section, {"horizon_steps": 3}, path="planner").horizon_steps == 3
 
 
+def _car_planner(tmp_path: Path, toml: str) -> tuple[DriveConfig, Any]:
+    """The config of a car.toml with ``toml`` in it, and the planner's config it gives."""
+    from drive.planner_adapter import planner_config
+
+    path = tmp_path / "car.toml"
+    path.write_text(toml)
+    cfg = load_config(path, env={})
+    return cfg, planner_config(cfg.planner)
+
+
 @pytest.mark.parametrize(
     ("toml", "expected"),
     [
@@ -156,10 +167,8 @@ def test_the_car_bounds_the_body_acceleration_unless_the_config_says_otherwise(
 ) -> None:
     from drive.planner_adapter import planner_config
 
-    path = tmp_path / "car.toml"
-    path.write_text(toml)
-    cfg = load_config(path, env={})
-    assert planner_config(cfg.planner).limits.accel_bound == expected
+    cfg, planner = _car_planner(tmp_path, toml)
+    assert planner.limits.accel_bound == expected
     if "speed_max_mps" in toml:
         assert cfg.planner["limits"]["speed_max_mps"] == 20.0  # the file's limits kept
     # the planner library keeps the paper's bound as its own default
@@ -197,8 +206,6 @@ def test_the_car_keeps_a_following_distance_unless_the_config_says_otherwise(
 ) -> None:
     from drive.planner_adapter import planner_config
 
-    path = tmp_path / "car.toml"
-    path.write_text(toml)
-    cfg = load_config(path, env={})
-    assert planner_config(cfg.planner).safety.following is expected
+    _, planner = _car_planner(tmp_path, toml)
+    assert planner.safety.following is expected
     assert planner_config({}).safety.following is False  # the library: the paper's problem
