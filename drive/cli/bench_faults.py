@@ -60,9 +60,11 @@ def _run(args: argparse.Namespace) -> int:
     rows, doc = run_campaign(args.out, groups=args.group, quick=args.quick, log=progress)
     print(format_table(rows))
     path = args.out / "faults.json"
+    from drive.bench.scenario_summary import json_clean
     from sysid.files import write_atomic
 
-    write_atomic(path, json.dumps(doc, indent=2, allow_nan=False) + "\n")
+    # a figure a row could not measure (NaN) is written as null, never a lost campaign
+    write_atomic(path, json.dumps(json_clean(doc), indent=2, allow_nan=False) + "\n")
     print(
         f"\n{doc['passed']} passed, {doc['failed']} failed ({doc['not_run']} not run) in "
         f"{doc['wall_s']:.0f} s wall; wrote {path}"

@@ -9,6 +9,7 @@ group module and a failing group make the command exit 1.
 from __future__ import annotations
 
 import json
+import math
 import sys
 import types
 from pathlib import Path
@@ -274,3 +275,16 @@ def test_a_perception_outage_withholds_the_obstacle_lists_and_the_car_stops(
     assert "FALLBACK -> STOPPING" in row.detail
     assert row.passed and row.min_gap_m > 0.0
     assert row.frames_lost == 0 and row.counters["command_limit_violations"] == 0
+
+
+def test_a_figure_a_row_could_not_measure_is_written_as_null(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from drive.bench.fault_types import FaultOutcome
+
+    row = FaultOutcome("sensor", "a row", "x", "x", True, counters={"p99_ms": math.nan})
+    doc = {"faults": [row.to_json()], "passed": 1, "failed": 0, "not_run": 0, "wall_s": 1.0}
+    monkeypatch.setattr("drive.bench.faults.campaign.run_campaign", lambda *a, **k: ([row], doc))
+    assert main(["bench", "faults", "--out", str(tmp_path), "--group", "sensor"]) == 0
+    written = json.loads((tmp_path / "faults.json").read_text())
+    assert written["faults"][0]["counters"]["p99_ms"] is None
