@@ -162,22 +162,16 @@ def bench_config(car: SimulatedVehicle | None = None, **sections: Any) -> DriveC
     """The bench config for ``car``: its calibration, Zenoh off, the pose from "GNSS".
 
     The calibration a bench engineer would do on this car: pedal maps from its longitudinal
-    model, its geometry, understeer gradient and steering lag (:func:`sim_steer_lookahead_s`),
-    its IMU yaw-rate bias (measured at standstill). ``sections`` are
+    model, its geometry, its IMU yaw-rate bias (measured at standstill). ``sections`` are
     merged over it (a table replaces the table of the same name).
     """
     geometry = SimVehicleParams().plant if car is None else car.params.plant
     data: dict[str, Any] = {
         "zenoh": {"enabled": False, "external_pose": True},
-        "control": {
-            **sim_calibration(geometry),
-            "lookahead_s": 0.1,
-            "steer_lookahead_s": sim_steer_lookahead_s(geometry),
-        },
+        "control": {**sim_calibration(geometry), "lookahead_s": 0.1},
         "vehicle": {
             "wheelbase_m": geometry.lateral.wheelbase_m,
             "steering_ratio": geometry.steering.steering_ratio,
-            "understeer_gradient_radpmps2": geometry.understeer_gradient_radpmps2,
         },
         "estimator": {
             "yaw_rate_bias_radps": 0.0 if car is None else car.sensors.yaw_rate_bias_radps

@@ -77,17 +77,3 @@ def test_the_steer_lookahead_is_the_yaw_responses_rise_time_and_a_command_period
     # a slower steering actuator lags more
     slow = PlantParams(steering=SteeringParams(steer_tau_s=0.3))
     assert sim_steer_lookahead_s(slow) > base + 0.1
-
-
-def test_every_bench_calibrates_the_cars_steering_alike() -> None:
-    from drive.bench.loop_vehicle import bench_config as loop_config
-
-    sc = build_scenario("curve")
-    world = WorldParams()
-    scenario_cfg = bench_config("x", {"model": "first-order"}, sc, world)
-    loop_cfg = loop_config()
-    for cfg in (scenario_cfg, loop_cfg):
-        assert cfg.control.steer_lookahead_s == pytest.approx(sim_steer_lookahead_s())
-        assert cfg.vehicle.understeer_gradient_radpmps2 == pytest.approx(
-            PlantParams().understeer_gradient_radpmps2
-        )
