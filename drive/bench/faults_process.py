@@ -110,12 +110,14 @@ def udp_bus(net: _Net) -> dict[str, Any]:
 
 
 def sim_config(bus: dict[str, Any], *, daemon_zenoh: int, sim_zenoh: int) -> dict[str, Any]:
-    """``amdrive sim``'s config: a lead at 15 m/s that never brakes; ENGAGE only on SIGUSR1."""
+    """``amdrive sim``'s config: a lead at 15 m/s that never brakes, 35 m ahead (centres):
+    outside the car's following distance (about 21 m at 15 m/s, planner.safety), so the car
+    follows it from the start; ENGAGE only on SIGUSR1."""
     return {
         "scenario": "sudden-braking",
         "seed": 0,
         "engage_on_request": False,
-        "overrides": {"brake_time_s": 1.0e5},
+        "overrides": {"brake_time_s": 1.0e5, "lead_gap_m": 35.0},
         "bus": dict(bus),
         "zenoh": {
             "listen": [f"tcp/127.0.0.1:{sim_zenoh}"],
