@@ -241,6 +241,11 @@ class ActiveSet:
         self._sense = active[on][order]
 
 
+def _slack_model(weight: float, slack_m: float) -> float:
+    """A slack's term in a layer QP's objective: its penalty and the Hessian's regularization."""
+    return slack_penalty(weight, slack_m) + 0.5 * REGULARIZATION * slack_m * slack_m
+
+
 def assemble(
     *,
     h_inputs: FloatArray,
@@ -308,7 +313,7 @@ def assemble(
         upper[r : r + n_soft] = np.inf
         r += n_soft
         sf0 = max(float(soft.lower.max(initial=0.0)), 0.0)
-        soft_at_guess = slack_penalty(soft.weight, sf0) + 0.5 * REGULARIZATION * sf0 * sf0
+        soft_at_guess = _slack_model(soft.weight, sf0)
     if len(rows):
         jac = row_jacobian
         normal = rows.normal
@@ -333,7 +338,7 @@ def assemble(
     keys = constraint_keys(n_in, n_steps, blocks, rows, soft, edge_slack=split)
     s0 = max(float(row_lower[~edge].max(initial=0.0)), 0.0)
     se0 = max(float(row_lower[edge].max(initial=0.0)), 0.0)
-    edge_at_guess = slack_penalty(edge_weight, se0) + 0.5 * REGULARIZATION * se0 * se0
+    edge_at_guess = _slack_model(edge_weight, se0)
     slacks = n - n_in
     qp = DenseQP(
         h=h,
@@ -345,7 +350,7 @@ def assemble(
         upper=upper,
         sense=active.sense(keys),
     )
-    at_guess = slack_penalty(slack_weight, s0) + 0.5 * REGULARIZATION * s0 * s0 + soft_at_guess
+    at_guess = _slack_model(slack_weight, s0) + soft_at_guess
     at_guess += edge_at_guess if split else 0.0
     return LayerQP(qp, at_guess, rows, keys)
 

@@ -472,10 +472,7 @@ def following(scene: Scene, traj: Trajectory) -> Following:
     merges in front of it. Computed once per trajectory.
     """
 
-    def make() -> Following:
-        return _following(scene, traj)
-
-    result: Following = _cached(scene, "following", traj, make)
+    result: Following = _cached(scene, "following", traj, lambda: _following(scene, traj))
     return result
 
 
@@ -550,8 +547,7 @@ def _following(scene: Scene, traj: Trajectory) -> Following:
 
 def following_shortfall_m(scene: Scene, traj: Trajectory) -> float:
     """The largest shortfall of the following distance along ``traj`` (``0`` if kept)."""
-    rule = following(scene, traj)
-    return float(np.maximum(rule.shortfall_m, 0.0).max(initial=0.0))
+    return float(following(scene, traj).shortfall_m.max(initial=0.0))
 
 
 #: how far past the ends of its segments a road edge still constrains the ego (bridges the
