@@ -14,6 +14,7 @@ Fault hooks for tests: :attr:`BusVehicle.drop` (message names not sent: a sensor
 
 from __future__ import annotations
 
+import functools
 import time
 from typing import Any
 
@@ -137,6 +138,7 @@ def sim_calibration(params: PlantParams | None = None) -> dict[str, Any]:
 STEER_ID_SPEED_MPS = 15.0
 
 
+@functools.lru_cache(maxsize=8)
 def sim_steer_lookahead_s(
     params: PlantParams | None = None, *, command_rate_hz: float = 50.0
 ) -> float:
@@ -146,7 +148,7 @@ def sim_steer_lookahead_s(
     time from a step of the steering command (0.02 rad of road-wheel angle) to 63 % of the
     yaw rate it settles at (the steering actuator's lag, the tyres' and the body's yaw
     response; 0.18 s on the default plant), plus one command period (the command waits up
-    to that long for the next frame).
+    to that long for the next frame). Measured once per plant (a run's config asks for it).
     """
     p = params or PlantParams()
     plant = VehiclePlant(p, speed_mps=STEER_ID_SPEED_MPS)
