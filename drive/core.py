@@ -255,7 +255,10 @@ class DriveCore:
                 )
             request = self.controller.update(sample, state.speed_mps, dt_s, steer_sample)
         aeb = None
-        if self.gate.state in (SystemState.ENGAGED, SystemState.FALLBACK, SystemState.STOPPING):
+        active = (SystemState.ENGAGED, SystemState.FALLBACK, SystemState.STOPPING)
+        # while ENGAGE is held too: the gate refuses to engage into a collision the AEB would
+        # have to brake for at once
+        if self.gate.state in active or v.get("engage_button", 0.0):
             aeb = self.aeb_check(state, now_ns)
         stamps: dict[str, int | None] = dict(self._stamps)
         if self.inputs is not None and (seen := self.inputs.latest("input/obstacles")) is not None:

@@ -26,7 +26,9 @@ States (the ``SYSTEM_STATE`` value table of ``AMD_HEARTBEAT``):
 Transitions:
 
 - DISENGAGED → ENGAGED only on a rising edge of the engage request while every required input
-  is fresh, the plan is fresh, no pedal or steering override is active and no fault is latched.
+  is fresh, the plan is fresh, no pedal or steering override is active, no fault is latched
+  and the emergency-braking check (when AEB is on) sees no imminent collision on the plan's
+  path: engaging never hands the car straight to the AEB.
   A held button never re-engages: re-engaging needs a new press.
 - Brake pedal, steering torque above threshold, a DBW override of brake or steering, or the
   cancel button → disengaged at once (the driver has the car). The accelerator pedal (or the
@@ -322,7 +324,12 @@ class SafetyGate:
                 )
             if press:
                 refusal = self._engage_refusal(
-                    inputs, plan_fresh, brake_override, steer_override, accel_pressed
+                    inputs,
+                    plan_fresh=plan_fresh,
+                    brake_override=brake_override,
+                    steer_override=steer_override,
+                    accel_override=accel_pressed,
+                    imminent=aeb if aeb_imminent else None,
                 )
                 if refusal:
                     self.counters.engage_refused += 1
@@ -418,10 +425,12 @@ class SafetyGate:
     def _engage_refusal(
         self,
         inputs: GateInputs,
+        *,
         plan_fresh: bool,
         brake_override: bool,
         steer_override: bool,
         accel_override: bool,
+        imminent: AebVerdict | None,
     ) -> str:
         reasons = [f"fault {name}" for name in sorted(self._faults)]
         if brake_override:
@@ -441,6 +450,12 @@ class SafetyGate:
         if math.isfinite(angle) and abs(angle) > self.steer_angle_limit_rad(inputs.speed_mps):
             # engaging would have to yank the wheel back inside the limit
             reasons.append("steering angle beyond the limit at this speed")
+        if imminent is not None:
+            # engaging would hand the car to emergency braking at once: the driver brakes first
+            reasons.append(
+                f"collision imminent: {imminent.obstacle_id} in "
+                f"{imminent.time_to_collision_s:.2f} s on the {imminent.path} path"
+            )
         return "; ".join(reasons)
 
     # ------------------------------------------------------------------ transitions

@@ -292,6 +292,38 @@ def test_gate_aeb_off_or_not_engaged_does_nothing_and_the_driver_wins() -> None:
     assert d.gate.state is SystemState.DISENGAGED and not d.gate.aeb_active
 
 
+def test_gate_refuses_to_engage_into_a_collision_the_aeb_would_brake_for() -> None:
+    from test_safety import Drive
+
+    d = Drive()
+    d.tick(engage_button=False, aeb=IMMINENT, speed_mps=15.0)
+    d.tick(engage_button=True, aeb=IMMINENT, speed_mps=15.0)
+    assert d.gate.state is SystemState.DISENGAGED and d.gate.counters.aeb_activations == 0
+    refused = [e for e in d.events if e.kind == "engage_refused"]
+    assert len(refused) == 1
+    assert "collision imminent: lead in 1.20 s on the plan path" in refused[0].reason
+    # the driver braked, the check is clear: the next press engages
+    d.tick(engage_button=False, aeb=CLEAR, speed_mps=12.0)
+    d.tick(engage_button=True, aeb=CLEAR, speed_mps=12.0)
+    assert d.gate.state is SystemState.ENGAGED
+
+
+@pytest.mark.parametrize(
+    ("cfg", "speed"),
+    [(SafetyConfig(aeb=AebConfig(enabled=False)), 15.0), (SafetyConfig(), 0.5 * AEB.min_speed_mps)],
+    ids=["aeb-off", "below-aeb-speed"],
+)
+def test_an_imminent_verdict_refuses_only_where_the_aeb_would_brake(
+    cfg: SafetyConfig, speed: float
+) -> None:
+    from test_safety import Drive
+
+    d = Drive(cfg)
+    d.tick(engage_button=False, aeb=IMMINENT, speed_mps=speed)
+    d.tick(engage_button=True, aeb=IMMINENT, speed_mps=speed)
+    assert d.gate.state is SystemState.ENGAGED
+
+
 @settings(max_examples=60, derandomize=True, deadline=None)
 @given(
     st.lists(
@@ -456,6 +488,26 @@ def test_closed_loop_without_aeb_the_same_drive_hits_the_car() -> None:
     r.drive(16.0)
     assert min(r.gaps) < 0.0  # the planner ignored it: only AEB stood between
     assert r.core.gate.counters.aeb_activations == 0 and r.core.aeb is None
+
+
+def _press_engage(r: Road) -> None:
+    r.plant.v = 12.0
+    for _ in range(25):
+        r.step()
+    r.step(engage=True)
+
+
+def test_closed_loop_no_engagement_while_the_car_ahead_is_within_braking_reach() -> None:
+    # 12 m/s: 0.4 s of reaction and 6 m/s^2 take about 17 m, the stopped car is 14 m ahead
+    r = Road(_cfg(True), other_y_m=0.0, other_x_m=14.0, other_v=0.0)
+    _press_engage(r)
+    assert r.core.gate.state is SystemState.DISENGAGED
+    refused = [e for e in r.events if e.kind == "engage_refused"]
+    assert len(refused) == 1 and "collision imminent: other" in refused[0].reason
+    # far enough ahead for the check to be clear: the same press engages
+    far = Road(_cfg(True), other_y_m=0.0, other_x_m=120.0, other_v=0.0)
+    _press_engage(far)
+    assert far.core.gate.state is SystemState.ENGAGED
 
 
 def _swerve_plan(ego: dict[str, float], *, start_m: float, length_m: float) -> ToyPlan:
