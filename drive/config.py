@@ -18,8 +18,9 @@ The ``planner`` section is passed through as a table: the planner validates it
 defaults differ from the planner's: ``planner.limits.accel_bound`` is ``"body"`` unless set
 (:data:`PRODUCT_ACCEL_BOUND`; the paper's is ``"command"``), and ``planner.solver`` has the
 deadline, edge margin and extra guesses of :data:`PRODUCT_SOLVER_DEFAULTS` (the library has no
-deadline, no margin, one guess), and ``planner.safety.following`` is on
-(:data:`PRODUCT_SAFETY_DEFAULTS`; the paper's problem has no following distance).
+deadline, no margin, one guess), ``planner.safety.following`` is on
+(:data:`PRODUCT_SAFETY_DEFAULTS`; the paper's problem has no following distance), and the
+terminal weights are along and across the goal's heading (:data:`PRODUCT_WEIGHTS_DEFAULTS`).
 """
 
 from __future__ import annotations
@@ -374,6 +375,11 @@ PRODUCT_SOLVER_DEFAULTS: dict[str, Any] = {
 #: ``planner.safety`` keys the car sets unless the config does: the following distance in
 #: every plan (the paper's problem, the library's default, has none)
 PRODUCT_SAFETY_DEFAULTS: dict[str, Any] = {"following": True}
+#: ``planner.weights`` keys the car sets unless the config does: the terminal position's
+#: weights along and across the goal's heading, so that a config with unequal weights means
+#: the same on a road that runs north as on one that runs east (the paper's are the map's x
+#: and y; with its equal weights the two are the same cost)
+PRODUCT_WEIGHTS_DEFAULTS: dict[str, Any] = {"terminal_frame": "goal"}
 
 
 class DriveConfig(_Section):
@@ -415,6 +421,9 @@ class DriveConfig(_Section):
         safety = section.get("safety", {})
         if isinstance(safety, Mapping):
             section = {**section, "safety": {**PRODUCT_SAFETY_DEFAULTS, **safety}}
+        weights = section.get("weights", {})
+        if isinstance(weights, Mapping):
+            section = {**section, "weights": {**PRODUCT_WEIGHTS_DEFAULTS, **weights}}
         return section  # anything else is planner.PlannerConfig's to reject
 
     @model_validator(mode="after")

@@ -65,6 +65,7 @@ from planner.scp import (
     slack_penalty,
     speed_envelope,
     take_step,
+    terminal_terms,
     yaw_rate_limit,
 )
 
@@ -477,18 +478,9 @@ class AngularLayer(CondensedQP):
         xf, yf, thf = scene.goal
         ex, ey, eth = traj.x_m[-1] - xf, traj.y_m[-1] - yf, traj.theta_rad[-1] - thf
         u = traj.theta_ddot_radps2
-        h = 2.0 * (
-            w.yaw_accel * np.eye(n)
-            + w.terminal_x * np.outer(jx[-1], jx[-1])
-            + w.terminal_y * np.outer(jy[-1], jy[-1])
-            + w.terminal_theta * np.outer(t_theta[-1], t_theta[-1])
-        )
-        f = 2.0 * (
-            w.yaw_accel * u
-            + w.terminal_x * ex * jx[-1]
-            + w.terminal_y * ey * jy[-1]
-            + w.terminal_theta * eth * t_theta[-1]
-        )
+        h, f = terminal_terms(scene, ex, ey, jx[-1], jy[-1])
+        h += 2.0 * (w.yaw_accel * np.eye(n) + w.terminal_theta * np.outer(t_theta[-1], t_theta[-1]))
+        f += 2.0 * (w.yaw_accel * u + w.terminal_theta * eth * t_theta[-1])
         rate = traj.theta_dot_radps[1:]
         rate_lim = yaw_rate_limit(scene, v)
         scalar = rho * (np.cumsum(dt * np.abs(v))[:, None] + np.abs(scene.ego_offsets_m))
@@ -524,7 +516,7 @@ class VelocityLayer(CondensedQP):
     def build(self, scene: Scene, traj: Trajectory, slack_weight: float) -> LayerQP:
         """The layer around ``traj``."""
         n, dt = scene.n_steps, scene.dt_s
-        lim, w = scene.config.limits, scene.config.weights
+        lim = scene.config.limits
         th = traj.theta_rad[1:]
         gain, free = velocity_map(scene, traj)
         v_cmd = traj.v_cmd_mps
@@ -537,12 +529,9 @@ class VelocityLayer(CondensedQP):
         y_lin = np.cumsum(cy * v_lin)
         xf, yf, _ = scene.goal
         h_jerk, f_jerk = jerk_terms(scene, v_cmd)
-        h = h_jerk + 2.0 * (
-            w.terminal_x * np.outer(mx[-1], mx[-1]) + w.terminal_y * np.outer(my[-1], my[-1])
-        )
-        f = f_jerk + 2.0 * (
-            w.terminal_x * (x_lin[-1] - xf) * mx[-1] + w.terminal_y * (y_lin[-1] - yf) * my[-1]
-        )
+        h, f = terminal_terms(scene, x_lin[-1] - xf, y_lin[-1] - yf, mx[-1], my[-1])
+        h += h_jerk
+        f += f_jerk
         acc = (*accel_rows(scene, gain, v_lin, v_cmd), self.steps)
         # curvature on body v: κ v ≥ |θ̇| (less the decay allowance of an initial yaw rate)
         steps = np.arange(1, n + 1)

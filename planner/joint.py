@@ -49,6 +49,7 @@ from planner.scp import (
     reachable_guess,
     roll,
     take_step,
+    terminal_terms,
 )
 
 FloatArray = NDArray[np.float64]
@@ -90,16 +91,11 @@ class JointQP(CondensedQP):
         eth = traj.theta_rad[-1] - thf
         t_end = np.concatenate((t_theta[-1], np.zeros(n)))
         h_jerk, f_jerk = jerk_terms(scene, v_cmd)
-        h = 2.0 * (
-            w.terminal_x * np.outer(jx[-1], jx[-1])
-            + w.terminal_y * np.outer(jy[-1], jy[-1])
-            + w.terminal_theta * np.outer(t_end, t_end)
-        )
+        h, f = terminal_terms(scene, ex, ey, jx[-1], jy[-1])
+        h += 2.0 * w.terminal_theta * np.outer(t_end, t_end)
         h[:n, :n] += 2.0 * w.yaw_accel * np.eye(n)
         h[n:, n:] += h_jerk
-        f = 2.0 * (
-            w.terminal_x * ex * jx[-1] + w.terminal_y * ey * jy[-1] + w.terminal_theta * eth * t_end
-        )
+        f += 2.0 * w.terminal_theta * eth * t_end
         f[:n] += 2.0 * w.yaw_accel * u
         f[n:] += f_jerk
         rate = traj.theta_dot_radps[1:]

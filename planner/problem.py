@@ -130,13 +130,29 @@ class Limits(_Frozen):
 
 
 class Weights(_Frozen):
-    """Cost weights: ``Σθ̈²``, velocity jerk, terminal goal."""
+    """Cost weights: ``Σθ̈²``, velocity jerk, terminal goal.
+
+    ``terminal_frame`` is the frame of the terminal position's two weights: ``"world"`` (the
+    paper's: ``terminal_x`` on ``x - x_f``, ``terminal_y`` on ``y - y_f``) or ``"goal"``
+    (``terminal_x`` on the error along the goal's heading ``θ_f``, ``terminal_y`` across it),
+    where the cost does not depend on which way the map's axes run. With equal weights the
+    two are the same.
+    """
 
     yaw_accel: float = Field(10.0, ge=0.0, allow_inf_nan=False)
     jerk: float = Field(0.01, ge=0.0, allow_inf_nan=False)
     terminal_x: float = Field(1.0, ge=0.0, allow_inf_nan=False)
     terminal_y: float = Field(1.0, ge=0.0, allow_inf_nan=False)
     terminal_theta: float = Field(10.0, ge=0.0, allow_inf_nan=False)
+    terminal_frame: Literal["world", "goal"] = "world"
+
+    def terminal_matrix(self, goal_theta_rad: float) -> np.ndarray:
+        """``W`` (2x2) of the terminal position cost ``eᵀ W e``, ``e = (x - x_f, y - y_f)``."""
+        if self.terminal_frame == "world":
+            return np.diag([self.terminal_x, self.terminal_y])
+        c, s = math.cos(goal_theta_rad), math.sin(goal_theta_rad)
+        rot = np.array([[c, -s], [s, c]])  # columns: along and across the goal's heading
+        return rot @ np.diag([self.terminal_x, self.terminal_y]) @ rot.T
 
 
 class Footprint(_Frozen):

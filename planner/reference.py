@@ -195,11 +195,15 @@ class ReferenceSolver:
             prev = [x[i], y[i], th[i], rate[i], v[i]]
         d2 = ca.vertcat(p_vprev, vc)
         jerk = ca.sumsqr((d2[:-2] - 2 * d2[1:-1] + d2[2:]) / dt**2)
+        ex, ey = x[-1] - p_goal[0], y[-1] - p_goal[1]
+        if w.terminal_frame == "goal":  # along and across the goal's heading
+            c, sn = ca.cos(p_goal[2]), ca.sin(p_goal[2])
+            ex, ey = c * ex + sn * ey, -sn * ex + c * ey
         cost = (
             w.yaw_accel * ca.sumsqr(u)
             + w.jerk * jerk
-            + w.terminal_x * (x[-1] - p_goal[0]) ** 2
-            + w.terminal_y * (y[-1] - p_goal[1]) ** 2
+            + w.terminal_x * ex**2
+            + w.terminal_y * ey**2
             + w.terminal_theta * (th[-1] - p_goal[2]) ** 2
         )
         nlp = {"x": z, "p": params, "f": cost, "g": ca.vertcat(*g)}

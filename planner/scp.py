@@ -70,6 +70,8 @@ class Scene:
     actuator: ActuatorModel
     state: tuple[float, float, float, float, float]
     goal: tuple[float, float, float]
+    # W of the terminal position cost eᵀ W e (planner.problem.Weights.terminal_matrix)
+    terminal_w: FloatArray
     v_cmd_prev_mps: float
     origin: tuple[float, float]
     obstacle_centres: FloatArray  # (N+1, C, 2)
@@ -201,6 +203,7 @@ def make_scene(
         actuator=actuator,
         state=(0.0, 0.0, ego.theta_rad, ego.theta_dot_radps, ego.v_mps),
         goal=(goal.x_m - ego.x_m, goal.y_m - ego.y_m, ego.theta_rad + dth),
+        terminal_w=config.weights.terminal_matrix(goal.theta_rad),
         origin=(ego.x_m, ego.y_m),
         v_cmd_prev_mps=ego.v_mps if v_cmd_prev_mps is None else float(v_cmd_prev_mps),
         obstacle_centres=all_centres,
@@ -719,6 +722,21 @@ def jerk_matrix(n_steps: int) -> FloatArray:
     return d
 
 
+def terminal_terms(
+    scene: Scene, ex: float, ey: float, ax: FloatArray, ay: FloatArray
+) -> tuple[FloatArray, FloatArray]:
+    """Hessian and gradient of the terminal position cost ``eᵀ W e`` in a QP's variables
+    ``z``, where ``e = (ex, ey) + (ax·z, ay·z)`` (``ax``, ``ay``: the terminal rows of the
+    position maps)."""
+    w = scene.terminal_w
+    h = w[0, 0] * np.outer(ax, ax) + w[1, 1] * np.outer(ay, ay)
+    if w[0, 1] != 0.0:
+        cross = np.outer(ax, ay)
+        h += w[0, 1] * (cross + cross.T)
+    f = (w[0, 0] * ex + w[0, 1] * ey) * ax + (w[0, 1] * ex + w[1, 1] * ey) * ay
+    return 2.0 * h, 2.0 * f
+
+
 def cost_terms(scene: Scene, traj: Trajectory) -> dict[str, float]:
     """The true cost of a trajectory, split into its terms (computed once per trajectory)."""
 
@@ -729,10 +747,9 @@ def cost_terms(scene: Scene, traj: Trajectory) -> dict[str, float]:
         u = np.concatenate(([scene.v_cmd_prev_mps], traj.v_cmd_mps))
         jerk = w.jerk * float(np.sum(((u[:-2] - 2 * u[1:-1] + u[2:]) / dt**2) ** 2))
         xf, yf, thf = scene.goal
+        e = np.array([traj.x_m[-1] - xf, traj.y_m[-1] - yf])
         terminal = float(
-            w.terminal_x * (traj.x_m[-1] - xf) ** 2
-            + w.terminal_y * (traj.y_m[-1] - yf) ** 2
-            + w.terminal_theta * (traj.theta_rad[-1] - thf) ** 2
+            e @ scene.terminal_w @ e + w.terminal_theta * (traj.theta_rad[-1] - thf) ** 2
         )
         # the following distance's exact penalty (planner.problem.Safety): part of the cost,
         # so every step, iterate and guess is judged with it

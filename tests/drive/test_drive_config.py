@@ -209,3 +209,21 @@ def test_the_car_keeps_a_following_distance_unless_the_config_says_otherwise(
     _, planner = _car_planner(tmp_path, toml)
     assert planner.safety.following is expected
     assert planner_config({}).safety.following is False  # the library: the paper's problem
+
+
+@pytest.mark.parametrize(
+    ("toml", "expected"),
+    [
+        ("", "goal"),  # the car: along and across the goal's heading
+        ("[planner.weights]\nterminal_y = 3.0\n", "goal"),  # other keys, the frame stays
+        ('[planner.weights]\nterminal_frame = "world"\n', "world"),  # the paper's, if asked
+    ],
+)
+def test_the_cars_terminal_weights_are_in_the_goals_frame_unless_the_config_says_otherwise(
+    tmp_path: Path, toml: str, expected: str
+) -> None:
+    from drive.planner_adapter import planner_config
+
+    _, planner = _car_planner(tmp_path, toml)
+    assert planner.weights.terminal_frame == expected
+    assert planner_config({}).weights.terminal_frame == "world"  # the library: the paper's
