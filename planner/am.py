@@ -147,10 +147,15 @@ def following_rows(
     speed is fixed); ``shift``: where the QP's model puts ``x, y, v`` at zero step, less the
     guess's (zero but for ``tau-v``). Each row is its face's half-plane, the required
     distance's ``v²`` linearized (a restriction for a vehicle behind, where it enters with a
-    minus sign; ahead the true check of the next iterate corrects it). ``None`` where the rule
-    applies nowhere.
+    minus sign; ahead the true check of the next iterate corrects it). With the speed fixed
+    (the angular layer) only the lateral faces enter: a gap is the speed's to keep, and the
+    one way a heading change has to lengthen it is to swerve (a turn shortens the distance
+    travelled), which would buy centimetres of gap with a dodge out of the lead's lane.
+    ``None`` where the rule applies nowhere.
     """
     rule = following(scene, traj)
+    if speed_jac is None:
+        rule = rule.select(~rule.longitudinal)
     if not len(rule):
         return None
     i = rule.step

@@ -457,6 +457,7 @@ class Following:
     normal: FloatArray
     slope: FloatArray
     penetration_m: FloatArray
+    longitudinal: NDArray[np.bool_]  # the face is the gap (else the lateral offset)
 
     def __len__(self) -> int:
         return int(self.step.size)
@@ -464,6 +465,18 @@ class Following:
     @property
     def shortfall_m(self) -> FloatArray:
         return np.asarray(np.maximum(self.penetration_m, 0.0), dtype=float)
+
+    def select(self, keep: NDArray[np.bool_]) -> Following:
+        """The entries where ``keep`` holds."""
+        return Following(
+            self.step[keep],
+            self.vehicle[keep],
+            self.ahead[keep],
+            self.normal[keep],
+            self.slope[keep],
+            self.penetration_m[keep],
+            self.longitudinal[keep],
+        )
 
 
 def following(scene: Scene, traj: Trajectory) -> Following:
@@ -484,7 +497,8 @@ def _following(scene: Scene, traj: Trajectory) -> Following:
     n_veh = scene.vehicle_pos.shape[1]
     if not safety.following or n_veh == 0:
         none_i, none_f = np.zeros(0, dtype=np.intp), np.zeros(0)
-        return Following(none_i, none_i, np.zeros(0, bool), np.zeros((0, 2)), none_f, none_f)
+        none_b = np.zeros(0, bool)
+        return Following(none_i, none_i, none_b, np.zeros((0, 2)), none_f, none_f, none_b)
     th = traj.theta_rad
     ego_dir = np.stack((np.cos(th), np.sin(th)), axis=-1)  # (N+1, 2)
     ego = np.stack((traj.x_m, traj.y_m), axis=-1)
@@ -545,6 +559,7 @@ def _following(scene: Scene, traj: Trajectory) -> Following:
         normal,
         np.where(longitudinal, slope, 0.0),
         np.where(longitudinal, long_pen, lat_pen),
+        longitudinal,
     )
 
 

@@ -138,3 +138,35 @@ def test_leaving_the_leads_lane_keeps_the_rule() -> None:
     assert following_shortfall_m(scene, traj) > 5.0
     beside = dataclasses.replace(traj, y_m=traj.y_m - 3.0)
     assert following_shortfall_m(scene, beside) == 0.0
+
+
+def test_a_gap_a_little_short_behind_the_lead_being_merged_behind_is_opened_by_the_speed() -> None:
+    """Half into the lane of a faster lead, heading in, a warm start a few centimetres inside
+    its distance: the plan drops back. With the speed fixed a heading change can lengthen the
+    gap only by a swerve (a turn shortens the distance travelled), so the angular layer leaves
+    the gap to the velocity layer, and the plan does not dodge back out of the lane."""
+    theta = 0.04
+    ego = EgoState(x_m=0.0, y_m=2.0, theta_rad=theta, v_mps=13.4)
+    edges = [
+        RoadEdge(x_m=[-50.0, 200.0], y_m=[-1.75, -1.75], road_side="left"),
+        RoadEdge(x_m=[-50.0, 200.0], y_m=[5.25, 5.25], road_side="right"),
+    ]
+    lead = _lead(24.2, 15.8, y_m=3.5)
+    planner = MpcPlanner(CONFIG)
+    scene = planner.scene(ego, Goal(x_m=75.0, y_m=3.5), [lead, *edges])
+    good = AmSolver(CONFIG).solve(scene)
+
+    def short(theta_ddot: np.ndarray, v_cmd: np.ndarray) -> float:
+        return following_shortfall_m(scene, roll(scene, theta_ddot, v_cmd))
+
+    # the plan sits on the distance (an exact penalty's optimum is on its face)
+    assert good.ok and short(good.theta_ddot_radps2, good.v_cmd_mps) <= 1e-6
+    # the same plan, a little faster: inside the lead's distance by centimetres
+    guess = (good.theta_ddot_radps2, good.v_cmd_mps + 0.02)
+    assert 0.01 < short(*guess) < 0.5
+    plan = AmSolver(CONFIG).solve(scene, guess)
+    assert plan.ok, plan.message
+    assert short(plan.theta_ddot_radps2, plan.v_cmd_mps) <= 1e-6
+    # on into the lane all the way, never back towards the one it left
+    assert np.min(np.diff(plan.y_m)) > -0.02
+    assert plan.cost < 2.0 * good.cost + 0.1

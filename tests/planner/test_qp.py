@@ -211,13 +211,13 @@ def test_every_bound_and_row_of_a_layer_has_its_key_in_the_qps_order() -> None:
     ego = EgoState(x_m=0.0, y_m=-0.5, theta_rad=0.0, v_mps=10.0)
     scene = MpcPlanner(config).scene(ego, Goal(x_m=60.0, y_m=0.0), [lead, edge])
     traj = roll(scene, *straight_guess(scene))
-    for layer in (
-        AngularLayer(config).build(scene, traj, 100.0, 0.2),
-        VelocityLayer(config).build(scene, traj, 100.0),
+    # slacks after the 50 inputs: collisions, following, road edges; the lead straight ahead
+    # is kept by the gap (the longitudinal face), which the angular layer leaves to the speed
+    for layer, kinds in (
+        (AngularLayer(config).build(scene, traj, 100.0, 0.2), [11, 14]),
+        (VelocityLayer(config).build(scene, traj, 100.0), [11, 12, 14]),
     ):
         qp = layer.qp
         assert layer.keys.size == qp.n + qp.a.shape[0]
-        # three slacks after the 50 inputs: collisions, following, road edges
-        assert qp.n == 50 + 3
-        kinds = layer.keys[50:53] >> 48
-        assert sorted(kinds.tolist()) == [11, 12, 14]
+        assert qp.n == 50 + len(kinds)
+        assert sorted((layer.keys[50 : qp.n] >> 48).tolist()) == kinds
