@@ -154,6 +154,22 @@ def warm_guess(
     return (theta_ddot, v_cmd), float(prev.v_cmd_mps[k])
 
 
+#: a plan breaks a rule priced by an exact penalty when its shortfall exceeds this (m)
+PENALTY_SHORTFALL_M = 1e-3
+
+
+def penalized(config: PlannerConfig, plan: Plan) -> bool:
+    """Whether ``plan`` breaks the following distance or the road-edge margin by more than
+    :data:`PENALTY_SHORTFALL_M` (their exact penalties ``w (φ + φ²)`` in its cost)."""
+    weights = {
+        "following": config.safety.weight,
+        "edge_margin": config.solver.edge_margin_weight,
+    }
+    return any(
+        plan.cost_terms.get(name, 0.0) > w * PENALTY_SHORTFALL_M for name, w in weights.items()
+    )
+
+
 def _reason(plan: Plan) -> str:
     """A failed plan's status and message, or its iterations and violation if it has none."""
     detail = plan.message or (
@@ -351,17 +367,30 @@ class MpcPlanner:
             self._solve(scene, guess, deadline_at, shift), warm_started=guess is not None
         )
         settings = self.config.solver
-        retry = guess is not None and not plan.ok and settings.warm_retry_cold
+        retry = (
+            guess is not None
+            and (not plan.ok or penalized(self.config, plan))
+            and settings.warm_retry_cold
+        )
         if retry and time.perf_counter() < deadline_at:
             # a warm start that failed: its basin is gone (the car left the shifted plan, or
-            # the scene changed); the tick starts over from the cold guess
+            # the scene changed); the tick starts over from the cold guess. One that kept a
+            # penalty's shortfall keeps its plan unless the cold start does better.
+            failed = not plan.ok
             cold = self._solve(scene, None, deadline_at)
+            better = cold.ok and (failed or cold.cost < plan.cost)
+            if failed:
+                message = cold.message if cold.ok else f"{_reason(plan)}; cold: {_reason(cold)}"
+            else:
+                message = cold.message if better else plan.message
+            chosen = cold if better else plan
             plan = dataclasses.replace(
-                cold if cold.ok else plan,
-                message=cold.message if cold.ok else f"{_reason(plan)}; cold: {_reason(cold)}",
+                chosen,
+                message=message,
                 guesses=plan.guesses + 1,
+                warm_started=chosen is plan and plan.warm_started,
             )
-            if not cold.ok:
+            if failed and not cold.ok:
                 guess = None  # the braking retry below, as for a cold start
         if guess is None and not plan.ok and settings.cold_retry_braking:
             plan = self._retry_braking(scene, plan, deadline_at)

@@ -183,7 +183,9 @@ class SolverSettings(_Frozen):
     # (planner.scp.braking_guess): the same tick, so a failing cold tick takes both solves
     cold_retry_braking: bool = True
     # a warm start that fails is solved again from the cold guess in the same tick (its basin
-    # is gone: the car left the shifted plan, or the scene changed)
+    # is gone: the car left the shifted plan, or the scene changed); so is one that converged
+    # with an exact penalty's shortfall (the following distance or the edge margin broken:
+    # worse than the basin that keeps them), and the cheaper plan is kept
     warm_retry_cold: bool = True
     # MPC: more guesses solved in the same tick when time is left before the deadline
     # ("straight", "goal_arc", "braking", "left"/"right": a lane change by

@@ -258,3 +258,46 @@ def test_a_warm_start_that_fails_is_solved_again_from_the_cold_guess_in_the_same
     assert guesses[:2] == [True, False]  # the shifted plan first, then the cold guess
     assert nxt.ok and not nxt.warm_started
     assert nxt.guesses >= 2
+
+
+@pytest.mark.parametrize(
+    ("term", "penalty", "cold_cheaper", "kept"),
+    [
+        ("following", 500.0, True, "cold"),
+        ("following", 500.0, False, "warm"),
+        ("edge_margin", 500.0, True, "cold"),
+        ("following", 5.0, True, "warm"),  # 0.5 mm short of the distance: not retried
+    ],
+)
+def test_a_warm_plan_that_breaks_a_penalized_rule_is_solved_cold_and_the_cheaper_kept(
+    term: str, penalty: float, cold_cheaper: bool, kept: str
+) -> None:
+    config = PlannerConfig.model_validate(
+        {"actuator": {"model": "first-order", "tau_s": TAU_S}, "safety": {"following": True}}
+    )
+    ego = EgoState(x_m=0.0, y_m=0.0, theta_rad=0.0, v_mps=10.0)
+    goal = Goal(x_m=50.0, y_m=0.0)
+    mpc = MpcPlanner(config)
+    assert mpc.plan(ego, goal, [], stamp_s=0.0).ok
+    solve = mpc._solver.solve
+    guesses: list[bool] = []
+
+    def warm_penalized(scene, guess=None, **kw):
+        guesses.append(guess is not None)
+        plan = solve(scene, guess, **kw)
+        if guess is not None:  # the warm basin broke the rule (an exact penalty's shortfall)
+            terms = {**plan.cost_terms, term: penalty, "total": plan.cost + penalty}
+            return dataclasses.replace(plan, cost_terms=terms)
+        extra = 0.0 if cold_cheaper else 1e6
+        return dataclasses.replace(plan, cost_terms={**plan.cost_terms, "total": plan.cost + extra})
+
+    mpc._solver.solve = warm_penalized  # type: ignore[method-assign]
+    nxt = mpc.plan(ego, goal, [], stamp_s=0.1)
+    assert nxt.ok
+    if kept == "cold":
+        assert guesses[:2] == [True, False] and not nxt.warm_started
+        assert nxt.cost_terms.get(term, 0.0) == 0.0
+    elif penalty > 10.0:
+        assert guesses[:2] == [True, False] and nxt.warm_started  # tried, the warm one kept
+    else:
+        assert guesses[:1] == [True] and nxt.warm_started and nxt.guesses == 1
