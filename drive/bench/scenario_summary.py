@@ -22,6 +22,7 @@ TABLE_COLUMNS: tuple[tuple[str, str, str], ...] = (
     ("scenario", "scenario", "{}"),
     ("actuator", "actuator", "{}"),
     ("seed", "seed", "{}"),
+    ("engaged_s", "eng at s", "{:.2f}"),
     ("engaged_pct", "eng %", "{:.0f}"),
     ("min_gap_m", "min gap m", "{:.2f}"),
     ("min_gap_at_end", "gap@end", "{}"),

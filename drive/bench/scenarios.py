@@ -41,15 +41,17 @@ import can
 import numpy as np
 
 from drive.bench.loop_vehicle import sim_calibration, sim_steer_lookahead_s
-from drive.bench.scenario_inputs import RouteInputs
+from drive.bench.scenario_inputs import GapChoice, RouteInputs
 from drive.bench.scenario_summary import run_row
 from drive.config import PRODUCT_ACCEL_BOUND, DriveConfig, validate_config
 from drive.framelog import FrameLog, FrameLogConfig
+from drive.sim.driver import DriverModelParams
 from drive.sim.metrics import gap_series_m, plan_tracking_m
 from drive.sim.progress import progress
 from drive.sim.scenarios import Scenario
 from drive.sim.vehicle import DriverEvent, DriverScript
 from drive.sim.world import SimWorld, WorldParams
+from planner import PlannerConfig
 
 ACTUATOR_NAMES: tuple[str, ...] = ("linear", "first-order", "tau-v")
 
@@ -275,7 +277,8 @@ def run_lockstep(
     world = SimWorld(scenario, world_params, start_ns=START_NS)
     if driver_events:
         world.vehicle.driver = DriverScript([*world.vehicle.driver.events, *driver_events])
-    route = RouteInputs(scenario, _horizon_s(cfg))
+    planner_cfg = PlannerConfig.model_validate(cfg.planner)
+    route = RouteInputs(scenario, _horizon_s(cfg), GapChoice(safety=planner_cfg.safety))
     clock = _SimClock(START_NS)
     tap = _FrameTap(channel, log_path)
     ecu_bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
@@ -296,6 +299,7 @@ def run_lockstep(
     next_route_ns = START_NS
     engaged_at_ns: int | None = None
     next_press_ns = START_NS
+    press_at_ns: int | None = None
     presses = 0
     pace = _Pacer(realtime)
     try:
@@ -322,10 +326,22 @@ def run_lockstep(
                 on_step(daemon, ecu, now)
             daemon.step(now)
             tap.drain(now)
-            if now >= next_press_ns and _ready_to_engage(daemon, now):
-                # the safety driver presses ENGAGE when amdrive is ready, and again after a
-                # while if it did not take (a refusal: the plan went stale in between)
+            driver = world.driver_model
+            if (
+                press_at_ns is None
+                and now >= next_press_ns
+                and _ready_to_engage(daemon, now)
+                and (driver is None or driver.calm)
+            ):
+                # the safety driver presses ENGAGE when amdrive is ready (a driver who drives
+                # the car first waits for calm traffic and lifts off the pedals), and again
+                # after a while if it did not take (a refusal: the plan went stale in between)
                 next_press_ns = now + _ENGAGE_RETRY_NS
+                press_at_ns = now
+                if driver is not None:
+                    press_at_ns = START_NS + round(driver.lift_off(world.t_s(now)) * 1e9)
+            if press_at_ns is not None and now >= press_at_ns:
+                press_at_ns = None
                 presses += 1
                 engaged_at_ns = now if engaged_at_ns is None else engaged_at_ns
                 ecu.press_engage(now)
@@ -370,6 +386,8 @@ def run_scenario(
         The daemon or the simulator could not be set up.
     """
     section = actuator_section(actuator, ident)
+    # the safety driver drives the car until amdrive engages (drive.sim.driver)
+    world_params = world_params or WorldParams(engage_at_s=None, driver_model=DriverModelParams())
     run = run_lockstep(
         scenario,
         section,
@@ -452,7 +470,14 @@ def _publish_route(
     daemon.submit_input(
         "input/pose", route.pose_payload(s.x_m, s.y_m, s.heading_rad, stamp_ns=wall_ns), now_ns
     )
-    daemon.submit_input("input/goal", route.goal_payload(s.x_m, s.y_m, stamp_ns=wall_ns), now_ns)
+    goal = route.goal_payload(
+        s.x_m,
+        s.y_m,
+        stamp_ns=wall_ns,
+        speed_mps=s.speed_mps,
+        traffic=world.traffic.states(world.t_s(now_ns)),
+    )
+    daemon.submit_input("input/goal", goal, now_ns)
 
 
 def _result(
@@ -500,6 +525,7 @@ def _result(
             "by_fault": dict(gate.by_fault),
         },
         "engage_pressed_s": run.engage_s,
+        "engaged_s": _first_true_s(arrays["t_s"], engaged),
         "engage_presses": run.engage_presses,
         "latency": "measured solve time" if latency_s is None else f"fixed {latency_s} s",
         "planner_failures": daemon.counters.planner_failures,
@@ -537,6 +563,12 @@ def _result(
         solve_ms=[s * 1e3 for s in solve_times],
     )
     return RunResult(row, trace)
+
+
+def _first_true_s(t_s: np.ndarray, flags: np.ndarray) -> float:
+    """When ``flags`` first holds (NaN: never)."""
+    hits = np.flatnonzero(flags > 0.5)
+    return float(t_s[hits[0]]) if len(hits) else math.nan
 
 
 def _solve_records(daemon: Any) -> list[tuple[int, float, str]]:

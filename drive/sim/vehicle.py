@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import bisect
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
@@ -142,6 +143,9 @@ class SimulatedVehicle:
         # Frames go out at the end of ticks: the first slot is after the first tick.
         self.scheduler = EmissionScheduler(start_ns=start_ns + round(p.tick_s * 1e9))
         self.driver = driver or DriverScript()
+        #: a closed-loop driver (:mod:`drive.sim.driver`): the script's inputs at a time, the
+        #: car's state and whether the kit is enabled -> the inputs the kit gets
+        self.manual: Callable[[float, DriverInputs, VehicleState, bool], DriverInputs] | None = None
         self._start_ns = start_ns
         self._t_ns = start_ns
         self._tick_ns = round(p.tick_s * 1e9)
@@ -192,6 +196,9 @@ class SimulatedVehicle:
                 self.dbw.receive(name, signals, valid=valid, now_ns=stamp)
             t_s = (self._t_ns - self._start_ns) * 1e-9
             self._driver_now = self.driver.at(t_s)
+            if self.manual is not None:
+                enabled = self.dbw.mode is DbwMode.ENABLED
+                self._driver_now = self.manual(t_s, self._driver_now, self.plant.state, enabled)
             self._last = self.dbw.update(self._t_ns, self._driver_now, self.plant.state.speed_mps)
             self.plant.step(self._last.command, self.params.tick_s)
             self._t_ns += self._tick_ns

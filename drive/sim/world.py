@@ -15,11 +15,13 @@ from dataclasses import dataclass, field
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from drive.sim.driver import DriverModel, DriverModelParams
 from drive.sim.geometry import FloatArray
 from drive.sim.metrics import RunMetrics, summarize_run
 from drive.sim.perception import PerceivedObject, PerceptionModel, PerceptionParams
+from drive.sim.plant import VehicleState
 from drive.sim.scenarios import Scenario
-from drive.sim.sensors import EmissionScheduler
+from drive.sim.sensors import DriverInputs, EmissionScheduler
 from drive.sim.vehicle import DriverScript, SimulatedVehicle, SimVehicleParams, VehicleFrame
 
 
@@ -33,6 +35,9 @@ class WorldParams(BaseModel):
     perception_period_ms: int = Field(100, ge=1)
     log_period_ms: int = Field(10, ge=1)
     engage_at_s: float | None = Field(0.05, ge=0.0)  # None: the driver never engages
+    # None: the driver does nothing but press buttons (the car coasts until amdrive drives);
+    # else the safety driver of drive.sim.driver drives until amdrive engages
+    driver_model: DriverModelParams | None = None
 
 
 @dataclass(frozen=True)
@@ -95,6 +100,17 @@ class SimWorld:
             start_ns=start_ns,
         )
         self.traffic = scenario.traffic_model()
+        self.driver_model: DriverModel | None = None
+        if p.driver_model is not None:
+            fp = scenario.ego_footprint
+            self.driver_model = DriverModel(
+                p.driver_model,
+                p.vehicle.plant.longitudinal,
+                desired_speed_mps=ego.speed_mps,
+                lane_width_m=scenario.lane_width_m,
+                ego_front_m=max(fp.offsets_m) + fp.radius_m,
+            )
+            self.vehicle.manual = self._manual_inputs
         self.perception = PerceptionModel(p.perception, seed=scenario.seed)
         self.log = GroundTruthLog()
         self._start_ns = start_ns
@@ -132,6 +148,14 @@ class SimWorld:
                     self._record(t)
             if target >= now_ns:
                 return out
+
+    def _manual_inputs(
+        self, t_s: float, scripted: DriverInputs, state: VehicleState, enabled: bool
+    ) -> DriverInputs:
+        assert self.driver_model is not None
+        return self.driver_model.inputs(
+            t_s, scripted, state, lambda: self.traffic.states(t_s), enabled=enabled
+        )
 
     def observe(self, now_ns: int) -> list[PerceivedObject]:
         """The perception object list at ``now_ns`` from the ego's current pose."""

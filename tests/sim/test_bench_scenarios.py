@@ -12,6 +12,7 @@ import math
 from pathlib import Path
 
 import can
+import numpy as np
 import pytest
 
 from can_dbc.codec import Codec
@@ -47,8 +48,12 @@ _KNOWN_PLANNER_ALONE: dict[str, str] = {}
 # The product (AEB on): what still collides although the gate brakes for it.
 _KNOWN_WITH_AEB: dict[str, str] = {}
 #: what every run keeps, planner alone or not (measured on these nominal runs: at least 3.9 m
-#: from every vehicle and 0.2 m inside the road)
+#: from every vehicle ahead and 0.2 m inside the road)
 MIN_GAP_M = 1.0
+#: in the lane change the rear car passes the yielding ego in the next lane: the circles'
+#: clearance across a lane is 3.5 - 2 x 1.21 = 1.08 m when both keep their lane centres
+#: (measured 0.94 m)
+MIN_GAP_M_BESIDE = 0.5
 
 
 def _marked(names: tuple[str, ...], known: dict[str, str]) -> list[object]:
@@ -78,7 +83,8 @@ def test_each_scenario_runs_to_completion_without_collision_first_order(
     row = _first_order_run(name, tmp_path, aeb=False)
     assert row["aeb_interventions"] == 0
     assert not row["collision"], f"{name}: min gap {row['min_gap_m']:.2f} m"
-    assert row["min_gap_m"] > MIN_GAP_M  # the following distance, not a graze
+    # the following distance, not a graze
+    assert row["min_gap_m"] > (MIN_GAP_M_BESIDE if name == "lane-change" else MIN_GAP_M)
     assert row["min_edge_gap_m"] > 0.0  # stayed on the road
 
 
@@ -87,6 +93,40 @@ def test_emergency_scenarios_in_the_product_keep_their_distance(name: str, tmp_p
     row = _first_order_run(name, tmp_path, aeb=True)
     assert not row["collision"], f"{name}: min gap {row['min_gap_m']:.2f} m"
     assert row["min_gap_m"] > MIN_GAP_M
+
+
+#: the overtake's start 17 m (bumpers) behind the van, 7 m/s slower: the AEB's reach at 15 m/s
+#: (0.4 s, then 6 m/s^2, the van braking as hard) is about 21 m
+INSIDE_AEB_REACH = {"van_gap_m": 22.0}
+
+
+def test_the_safety_driver_brakes_for_the_van_before_handing_over(tmp_path: Path) -> None:
+    sc = build_scenario("occluded-overtake", overrides={"duration_s": 3.0, **INSIDE_AEB_REACH})
+    res = run_scenario(sc, "first-order", IDENT, out_dir=tmp_path, latency_s=PLAN_PERIOD_S)
+    row = res.row
+    engaged_s = float(row["engaged_s"])
+    assert 0.0 < engaged_s < 3.0
+    k = int(np.searchsorted(res.trace.t_s, engaged_s))
+    assert res.trace.ego[k, 3] < sc.ego_start.speed_mps - 3.0  # the driver braked first
+    assert row["gate_counters"]["engage_refused"] == 0
+    assert row["aeb_interventions"] == 0  # handed over outside the AEB's envelope
+    assert not row["collision"]
+
+
+def test_without_a_driver_the_gate_refuses_to_engage_into_the_van(tmp_path: Path) -> None:
+    # nobody brakes: the car coasts at 15 m/s toward the van and every press is refused
+    sc = build_scenario("occluded-overtake", overrides={"duration_s": 1.5, **INSIDE_AEB_REACH})
+    run = run_lockstep(
+        sc,
+        actuator_section("first-order", IDENT),
+        out_dir=tmp_path,
+        stem="no-driver",
+        latency_s=PLAN_PERIOD_S,
+        world_params=WorldParams(engage_at_s=None),
+    )
+    counters = run.daemon.core.gate.counters
+    assert run.engage_presses >= 1 and counters.engage_refused == run.engage_presses
+    assert counters.engagements == 0 and counters.aeb_activations == 0
 
 
 def test_planner_latency_holds_plans_back_in_simulated_time(tmp_path: Path) -> None:
