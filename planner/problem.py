@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from typing import Annotated, Literal
+from typing import Annotated, Literal, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -239,6 +239,10 @@ class SolverSettings(_Frozen):
     osqp_polishing: bool = True
 
 
+#: a speed or an array of speeds (the RSS distances take either)
+ArrayOrFloat = TypeVar("ArrayOrFloat", float, NDArray[np.float64])
+
+
 class Safety(_Frozen):
     """``[planner.safety]``: the safe following distance every plan keeps.
 
@@ -283,6 +287,25 @@ class Safety(_Frozen):
     corridor_margin_m: float = Field(0.5, ge=0.0, allow_inf_nan=False)
     # w_f of the penalty w_f (φ + φ²) on the largest shortfall φ (metres)
     weight: float = Field(1e4, gt=0.0, allow_inf_nan=False)
+
+    def lead_distance_m(self, ego_mps: ArrayOrFloat, lead_mps: ArrayOrFloat) -> ArrayOrFloat:
+        """The ego's distance behind a lead, bumper to bumper (the margin included)."""
+        d = (
+            self.response_time_s * ego_mps
+            + ego_mps * ego_mps / (2.0 * self.ego_brake_mps2)
+            - lead_mps * lead_mps / (2.0 * self.lead_brake_mps2)
+        )
+        return np.maximum(d, 0.0) + self.distance_margin_m
+
+    def rear_distance_m(self, rear_mps: ArrayOrFloat, ego_mps: ArrayOrFloat) -> ArrayOrFloat:
+        """A rear car's distance behind the ego that merged in front of it (the margin
+        included): it responds late and brakes as a human does, the ego brakes hard."""
+        d = (
+            self.rear_response_time_s * rear_mps
+            + rear_mps * rear_mps / (2.0 * self.rear_brake_mps2)
+            - ego_mps * ego_mps / (2.0 * self.lead_brake_mps2)
+        )
+        return np.maximum(d, 0.0) + self.distance_margin_m
 
 
 class PlannerConfig(_Frozen):

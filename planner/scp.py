@@ -523,15 +523,13 @@ def _following(scene: Scene, traj: Trajectory) -> Following:
         -along[i, vehicle] + ego_rear - scene.vehicle_front_m[vehicle],
     )
     v_veh = scene.vehicle_speed[i, vehicle]
-    rho, b_ego, b_lead = safety.response_time_s, safety.ego_brake_mps2, safety.lead_brake_mps2
-    rho_r, b_rear = safety.rear_response_time_s, safety.rear_brake_mps2
 
     def distance(v: FloatArray) -> tuple[FloatArray, FloatArray]:
-        d_ahead = rho * v + v * v / (2.0 * b_ego) - v_veh * v_veh / (2.0 * b_lead)
-        d_rear = rho_r * v_veh + v_veh * v_veh / (2.0 * b_rear) - v * v / (2.0 * b_lead)
-        d = np.where(a, d_ahead, d_rear)
-        slope = np.where(a, rho + v / b_ego, -v / b_lead)
-        return np.maximum(d, 0.0) + safety.distance_margin_m, np.where(d > 0.0, slope, 0.0)
+        d = np.where(a, safety.lead_distance_m(v, v_veh), safety.rear_distance_m(v_veh, v))
+        slope = np.where(
+            a, safety.response_time_s + v / safety.ego_brake_mps2, -v / safety.lead_brake_mps2
+        )
+        return d, np.where(d > safety.distance_margin_m, slope, 0.0)
 
     required, slope = distance(traj.v_mps[i])
     # braking at ego_brake from now: the shortfall that even that leaves is allowed

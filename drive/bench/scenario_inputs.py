@@ -17,8 +17,9 @@ exactly the validation a message from the car's stack goes through
   will be at the horizon: a lead in the route's lane that drives about as fast as the desired
   speed (nothing to gain by passing it: a goal beyond it only makes the planner dodge
   sideways), and, where the route runs in another lane than the ego's, every vehicle ahead in
-  that lane once it is open, or every vehicle that blocks it until then (the ego merges behind
-  them: it yields to a faster car in the target lane);
+  that lane, and until the lane is open every vehicle that blocks it from behind or beside,
+  counted level with the ego (it yields to a faster car in the target lane and merges behind
+  it);
 - the pose (``input/pose``) is the simulator's ground-truth pose (a localization without
   error).
 """
@@ -44,8 +45,9 @@ class GapChoice:
     change takes), every vehicle in it keeps the planner's RSS distances (:class:`planner.
     problem.Safety`): one ahead of the ego the ego's following distance, one behind the
     distance that lets it stop behind the ego (the rule the plan keeps when it merges in front
-    of a car). While the lane is not open, the vehicles that block it count as ahead of the
-    ego: the goal drops back behind them, and the planner merges in once its own rules allow.
+    of a car). While the lane is not open, a vehicle that blocks it from behind or beside counts
+    as level with the ego: the goal eases the ego off behind it, and the planner merges in once
+    its own rules allow (a blocking vehicle ahead keeps its place).
     Once open, the lane stays open unless a gap falls below ``abort_fraction`` of its distance
     (a hysteresis, so that the goal does not flip while the ego is between the lanes). A lead
     in the route's lane more than ``pass_below_mps`` slower than the desired speed is one to
@@ -59,23 +61,11 @@ class GapChoice:
 
     def front_distance_m(self, ego_mps: float, lead_mps: float) -> float:
         """The ego's RSS distance behind a lead (bumper to bumper)."""
-        s = self.safety
-        d = (
-            s.response_time_s * ego_mps
-            + ego_mps**2 / (2.0 * s.ego_brake_mps2)
-            - lead_mps**2 / (2.0 * s.lead_brake_mps2)
-        )
-        return max(d, 0.0) + s.distance_margin_m
+        return float(self.safety.lead_distance_m(ego_mps, lead_mps))
 
     def rear_distance_m(self, rear_mps: float, ego_mps: float) -> float:
         """A rear car's RSS distance behind the ego (it responds late, the ego brakes hard)."""
-        s = self.safety
-        d = (
-            s.rear_response_time_s * rear_mps
-            + rear_mps**2 / (2.0 * s.rear_brake_mps2)
-            - ego_mps**2 / (2.0 * s.lead_brake_mps2)
-        )
-        return max(d, 0.0) + s.distance_margin_m
+        return float(self.safety.rear_distance_m(rear_mps, ego_mps))
 
     def gap_end_m(self, others: Sequence[tuple[float, float, float]], horizon_s: float) -> float:
         """How far ahead of the ego (along the lane, centre to centre) a goal ``horizon_s``
@@ -88,16 +78,17 @@ class GapChoice:
                 best = min(best, end)
         return best
 
-    def shortfall(
+    def shortfalls(
         self, ego_mps: float, others: Sequence[tuple[float, float, float]], *, fraction: float
-    ) -> float:
-        """The largest shortfall (m) of ``fraction`` times the RSS distance over the lane
-        change, for vehicles ``(along, speed, half length + ego half length)`` in the target
-        lane (``along``: centre to centre, positive ahead); 0 when the lane is open."""
-        worst = 0.0
-        for t in (0.0, 0.25 * self.duration_s, 0.5 * self.duration_s, 0.75 * self.duration_s,
-                  self.duration_s):  # fmt: skip
-            for along, speed, lengths in others:
+    ) -> list[float]:
+        """Per vehicle ``(along, speed, half length + ego half length)`` in the target lane
+        (``along``: centre to centre, positive ahead), the largest shortfall (m) of
+        ``fraction`` times its RSS distance over the lane change (0: it does not block)."""
+        times = [k * 0.25 * self.duration_s for k in range(5)]
+        out = []
+        for along, speed, lengths in others:
+            worst = 0.0
+            for t in times:
                 ahead = along + (speed - ego_mps) * t
                 gap = abs(ahead) - lengths
                 need = (
@@ -106,7 +97,8 @@ class GapChoice:
                     else self.rear_distance_m(speed, ego_mps)
                 )
                 worst = max(worst, fraction * need - gap)
-        return worst
+            out.append(worst)
+        return out
 
 
 class RouteInputs:
@@ -128,7 +120,7 @@ class RouteInputs:
         self.gaps = gaps or GapChoice()
         self._route = scenario.route_path()
         self._lengths = {v.id: 0.5 * v.footprint.length_m for v in scenario.traffic}
-        self._sent_over = False
+        self._open = False  # the route's lane was open at the last goal (the hysteresis)
 
     def goal_payload(
         self,
@@ -155,11 +147,9 @@ class RouteInputs:
                 # is followed (nothing to gain by passing it); a slower one is the planner's
                 # to pass or follow
                 leads = [o for o in others if o[1] >= speed - rules.pass_below_mps]
-            elif self._lane_open(speed_mps, others):
-                leads = others
+                self._open = False  # the next lane change decides afresh
             else:
-                # the gap behind the cars that block the route's lane: they count as ahead
-                leads = [(max(a, 1e-3), v, n) for a, v, n in others]
+                leads = self._gap_leads(speed_mps, others)
             along = max(min(along, rules.gap_end_m(leads, self.horizon_s)), 0.0)
         x, y, h = route.to_xy(min(s + along, route.length_m))
         return _dump(
@@ -189,11 +179,27 @@ class RouteInputs:
                 out.append((along, speed, self._lengths.get(v.id, ego_half) + ego_half))
         return out
 
-    def _lane_open(self, speed_mps: float, others: Sequence[tuple[float, float, float]]) -> bool:
-        gate = self.gaps
-        fraction = gate.abort_fraction if self._sent_over else 1.0
-        self._sent_over = gate.shortfall(speed_mps, others, fraction=fraction) <= 0.0
-        return self._sent_over
+    def _gap_leads(
+        self, speed_mps: float, others: Sequence[tuple[float, float, float]]
+    ) -> list[tuple[float, float, float]]:
+        """The vehicles of the route's lane the goal stays behind: those ahead, and while the
+        lane is not open those that block it from behind or beside, counted level with the
+        ego (the goal then asks the ego to ease off as if the car were beside it now, and the
+        planner's rules hold it back until the car has passed: a goal behind where that car
+        will be in a horizon would brake the ego to drop back a whole gap it need not)."""
+        gaps = self.gaps
+        short = gaps.shortfalls(
+            speed_mps, others, fraction=gaps.abort_fraction if self._open else 1.0
+        )
+        self._open = max(short, default=0.0) <= 0.0
+        leads = [o for o in others if o[0] > 0.0]
+        if not self._open:
+            leads += [
+                (1e-3, v, n)
+                for (a, v, n), f in zip(others, short, strict=True)
+                if f > 0.0 and a <= 0.0
+            ]
+        return leads
 
     @staticmethod
     def pose_payload(x_m: float, y_m: float, heading_rad: float, *, stamp_ns: int) -> bytes:

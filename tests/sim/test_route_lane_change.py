@@ -65,7 +65,7 @@ def test_a_faster_car_behind_in_the_target_lane_is_merged_behind() -> None:
     # 25 m behind at 15 m/s, the ego at 10: no gap in front of it
     x, y = goal(route(), 10.0, [car(-25.0, LANE_W, 15.0)])
     assert y == pytest.approx(LANE_W)
-    assert x == pytest.approx(behind(0.0, 15.0), abs=0.5)  # it counts as just ahead
+    assert x == pytest.approx(behind(0.0, 15.0), abs=0.5)  # it counts as level with the ego
     assert x < 10.0 * HORIZON_S  # so the ego eases off and lets it pass
 
 
@@ -74,6 +74,14 @@ def test_once_the_car_has_passed_the_gap_behind_it_is_where_it_is() -> None:
     x, y = goal(route(), 10.0, [car(15.0, LANE_W, 15.0)])
     assert y == pytest.approx(LANE_W)
     assert x == pytest.approx(behind(15.0, 15.0), abs=0.5)
+
+
+def test_only_the_cars_that_block_the_lane_hold_the_goal_back() -> None:
+    near = car(8.0, LANE_W, 10.0)  # 3.3 m of the 12.75 m it needs at 10 m/s: blocks
+    far_behind = car(-150.0, LANE_W, 10.0)  # cannot come near in a lane change
+    alone = goal(route(), 10.0, [near])[0]
+    assert alone == pytest.approx(behind(8.0, 10.0), abs=0.5)  # a blocker ahead keeps its place
+    assert goal(route(), 10.0, [near, far_behind])[0] == pytest.approx(alone, abs=1e-9)
 
 
 def test_the_lane_stays_open_unless_a_gap_closes_by_a_fifth() -> None:
