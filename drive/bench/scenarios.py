@@ -340,6 +340,10 @@ def run_lockstep(
                 press_at_ns = now
                 if driver is not None:
                     press_at_ns = START_NS + round(driver.lift_off(world.t_s(now)) * 1e9)
+                    # not again before the driver has the pedals back from this one
+                    next_press_ns = now + max(_ENGAGE_RETRY_NS, round(driver.hand_over_s * 1e9))
+            if press_at_ns is not None and driver is not None and not driver.calm:
+                press_at_ns = None  # the driver took the pedals back: no press
             if press_at_ns is not None and now >= press_at_ns:
                 press_at_ns = None
                 presses += 1

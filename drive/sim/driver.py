@@ -14,8 +14,10 @@ is first enabled, the driver drives as a person would.
 - Handing over: the driver hands the car over only when the traffic is calm (the IDM asks no
   harder braking than :attr:`DriverModelParams.calm_decel_mps2`): it lifts off the pedals
   (:meth:`DriverModel.lift_off`), presses ENGAGE a moment later, and drives on if amdrive did
-  not take the car. Once the kit has been enabled the driver never drives again: what follows
-  is amdrive's, and after a stop the kit's standstill hold.
+  not take the car, or at once if the traffic stops being calm before the press. Once the kit
+  has been enabled the driver never drives again: what follows is amdrive's, and after a stop
+  the kit's standstill hold. The driver holds the speed it started with (not the scenario's
+  schedule) and does not steer: it hands over within a second or two on every bench scenario.
 """
 
 from __future__ import annotations
@@ -118,8 +120,9 @@ class DriverModel:
         """The IDM's acceleration, clipped to the driver's braking."""
         p = self.params
         v = max(speed_mps, 0.0)
-        v0 = max(self.desired_speed_mps, 0.1)
-        free = 1.0 - (v / v0) ** p.accel_exponent
+        v0 = self.desired_speed_mps
+        # a car the driver holds at rest: the brake, not a creep
+        free = 1.0 - (v / v0) ** p.accel_exponent if v0 > 0.0 else -1.0
         interaction = 0.0
         if ahead is not None:
             gap, v_lead = ahead
@@ -147,8 +150,15 @@ class DriverModel:
         """Whether the driver would hand the car over now (its last demand is gentle)."""
         return not self.handed_over and self.demand_mps2 >= -self.params.calm_decel_mps2
 
+    @property
+    def hand_over_s(self) -> float:
+        """How long a hand-over keeps the driver off the pedals if it does not take."""
+        return self.params.lift_off_s + self.params.retake_after_s
+
     def lift_off(self, t_s: float) -> float:
-        """Release the pedals at ``t_s`` to hand over; returns when to press ENGAGE."""
+        """Release the pedals at ``t_s`` to hand over; returns when to press ENGAGE. The driver
+        takes the pedals back at once if the traffic stops being calm meanwhile (and then does
+        not press)."""
         self._lift_from_s = t_s
         return t_s + self.params.lift_off_s
 
@@ -171,7 +181,7 @@ class DriverModel:
         ahead = self.gap_ahead(state.x_m, state.y_m, state.heading_rad, traffic())
         self.demand_mps2 = self.idm_accel(state.speed_mps, ahead)
         lift = self._lift_from_s
-        if lift is not None and t_s < lift + self.params.lift_off_s + self.params.retake_after_s:
+        if lift is not None and t_s < lift + self.hand_over_s and self.calm:
             return scripted
         self._lift_from_s = None
         throttle, brake = self.pedals(self.demand_mps2, state.speed_mps)

@@ -40,6 +40,10 @@ class DriverEvent(_Frozen):
     cancel_button: bool = False
 
 
+#: a closed-loop driver: (time s, the script's inputs, the car's state, kit enabled) -> inputs
+ManualDriver = Callable[[float, DriverInputs, VehicleState, bool], DriverInputs]
+
+
 class DriverScript:
     """Piecewise-constant driver inputs over time (idle before the first event)."""
 
@@ -108,6 +112,9 @@ class SimulatedVehicle:
         Seeds the sensors' noise and biases and the plant's disturbances.
     driver
         The driver's inputs over time (default: idle, so nothing engages).
+    manual
+        A closed-loop driver (:mod:`drive.sim.driver`): the script's inputs at a time, the
+        car's state and whether the kit is enabled give the inputs the kit gets.
     start_ns
         The clock value the simulation starts at.
     """
@@ -122,6 +129,7 @@ class SimulatedVehicle:
         speed_mps: float = 0.0,
         seed: int = 0,
         driver: DriverScript | None = None,
+        manual: ManualDriver | None = None,
         start_ns: int = 0,
     ) -> None:
         self.params = params or SimVehicleParams()
@@ -143,9 +151,7 @@ class SimulatedVehicle:
         # Frames go out at the end of ticks: the first slot is after the first tick.
         self.scheduler = EmissionScheduler(start_ns=start_ns + round(p.tick_s * 1e9))
         self.driver = driver or DriverScript()
-        #: a closed-loop driver (:mod:`drive.sim.driver`): the script's inputs at a time, the
-        #: car's state and whether the kit is enabled -> the inputs the kit gets
-        self.manual: Callable[[float, DriverInputs, VehicleState, bool], DriverInputs] | None = None
+        self.manual = manual
         self._start_ns = start_ns
         self._t_ns = start_ns
         self._tick_ns = round(p.tick_s * 1e9)

@@ -89,6 +89,28 @@ class SimWorld:
         p = self.params
         ego = scenario.ego_start
         driver = DriverScript() if p.engage_at_s is None else DriverScript.engage_at(p.engage_at_s)
+        self.traffic = scenario.traffic_model()
+        self.driver_model: DriverModel | None = None
+        manual = None
+        if p.driver_model is not None:
+            fp = scenario.ego_footprint
+            model = DriverModel(
+                p.driver_model,
+                p.vehicle.plant.longitudinal,
+                desired_speed_mps=ego.speed_mps,
+                lane_width_m=scenario.lane_width_m,
+                ego_front_m=max(fp.offsets_m) + fp.radius_m,
+            )
+            traffic = self.traffic
+
+            def manual(
+                t_s: float, scripted: DriverInputs, state: VehicleState, enabled: bool
+            ) -> DriverInputs:
+                return model.inputs(
+                    t_s, scripted, state, lambda: traffic.states(t_s), enabled=enabled
+                )
+
+            self.driver_model = model
         self.vehicle = SimulatedVehicle(
             p.vehicle,
             x_m=ego.x_m,
@@ -97,20 +119,9 @@ class SimWorld:
             speed_mps=ego.speed_mps,
             seed=scenario.seed,
             driver=driver,
+            manual=manual,
             start_ns=start_ns,
         )
-        self.traffic = scenario.traffic_model()
-        self.driver_model: DriverModel | None = None
-        if p.driver_model is not None:
-            fp = scenario.ego_footprint
-            self.driver_model = DriverModel(
-                p.driver_model,
-                p.vehicle.plant.longitudinal,
-                desired_speed_mps=ego.speed_mps,
-                lane_width_m=scenario.lane_width_m,
-                ego_front_m=max(fp.offsets_m) + fp.radius_m,
-            )
-            self.vehicle.manual = self._manual_inputs
         self.perception = PerceptionModel(p.perception, seed=scenario.seed)
         self.log = GroundTruthLog()
         self._start_ns = start_ns
@@ -148,14 +159,6 @@ class SimWorld:
                     self._record(t)
             if target >= now_ns:
                 return out
-
-    def _manual_inputs(
-        self, t_s: float, scripted: DriverInputs, state: VehicleState, enabled: bool
-    ) -> DriverInputs:
-        assert self.driver_model is not None
-        return self.driver_model.inputs(
-            t_s, scripted, state, lambda: self.traffic.states(t_s), enabled=enabled
-        )
 
     def observe(self, now_ns: int) -> list[PerceivedObject]:
         """The perception object list at ``now_ns`` from the ego's current pose."""

@@ -141,3 +141,21 @@ def test_parameters_are_checked() -> None:
         )
     with pytest.raises(ValueError, match="time_headway_s"):
         DriverModelParams(time_headway_s=0.0)
+
+
+def test_a_hazard_during_the_hand_over_gives_the_driver_the_pedals_back_at_once() -> None:
+    from drive.sim.traffic import TrafficState
+
+    d = model(speed_mps=15.0)
+    idle = DriverInputs()
+    d.lift_off(1.0)
+    stopped = np.array([[9.0, 0.0, 1.0], [10.0, 0.0, 1.0], [11.0, 0.0, 1.0]])
+    ahead = [TrafficState(1, 1.1, 10.0, 0.0, 0.0, 0.0, stopped)]  # a stopped car 7 m ahead
+    out = d.inputs(1.1, idle, STATE_15, lambda: ahead, enabled=False)
+    assert not d.calm and out.brake_pedal_pct > 0.0  # braking, not lifted off
+
+
+def test_a_car_held_at_rest_is_braked_not_crept() -> None:
+    d = model(speed_mps=0.0)
+    assert d.idm_accel(0.0, None) < 0.0
+    assert d.pedals(d.idm_accel(0.0, None), 0.0)[0] == 0.0
