@@ -27,8 +27,9 @@ Transitions:
 
 - DISENGAGED → ENGAGED only on a rising edge of the engage request while every required input
   is fresh, the plan is fresh, no pedal or steering override is active, no fault is latched
-  and the emergency-braking check (when AEB is on) sees no imminent collision on the plan's
-  path: engaging never hands the car straight to the AEB.
+  and, when AEB is on and the car is at or above ``aeb.min_speed_mps``, the emergency-braking
+  check sees no imminent collision on the plan's path: engaging never hands the car straight
+  to the AEB.
   A held button never re-engages: re-engaging needs a new press.
 - Brake pedal, steering torque above threshold, a DBW override of brake or steering, or the
   cancel button → disengaged at once (the driver has the car). The accelerator pedal (or the

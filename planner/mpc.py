@@ -334,7 +334,8 @@ class MpcPlanner:
         when it is finite, not older than its horizon and still describes the car (its speed
         and position then within ``solver.warm_start_max_*`` of ``ego``); otherwise the cold guess
         (``solver.cold_guess``, by default a straight line at the current speed); a warm start
-        that fails is solved again from the cold guess, and a cold start that fails once more
+        that fails, or that keeps a shortfall of a penalized rule (:func:`penalized`), is solved
+        again from the cold guess (the cheaper plan kept), and a cold start that fails once more
         from the braking guess (``solver.cold_retry_braking``,
         :func:`planner.scp.braking_guess`), all within the deadline; a tick whose plan failed
         also tries ``solver.extra_guesses``. A failed solve

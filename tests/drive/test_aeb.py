@@ -498,7 +498,8 @@ def _press_engage(r: Road) -> None:
 
 
 def test_closed_loop_no_engagement_while_the_car_ahead_is_within_braking_reach() -> None:
-    # 12 m/s: 0.4 s of reaction and 6 m/s^2 take about 17 m, the stopped car is 14 m ahead
+    # 12 m/s: 0.4 s of reaction and 6 m/s^2 take about 17 m; the stopped car starts 14 m ahead
+    # and is about 8 m ahead when ENGAGE is pressed half a second later
     r = Road(_cfg(True), other_y_m=0.0, other_x_m=14.0, other_v=0.0)
     _press_engage(r)
     assert r.core.gate.state is SystemState.DISENGAGED

@@ -261,16 +261,16 @@ def test_a_warm_start_that_fails_is_solved_again_from_the_cold_guess_in_the_same
 
 
 @pytest.mark.parametrize(
-    ("term", "penalty", "cold_cheaper", "kept"),
+    ("term", "penalty", "cold_cheaper", "retried", "kept"),
     [
-        ("following", 500.0, True, "cold"),
-        ("following", 500.0, False, "warm"),
-        ("edge_margin", 500.0, True, "cold"),
-        ("following", 5.0, True, "warm"),  # 0.5 mm short of the distance: not retried
+        ("following", 500.0, True, True, "cold"),
+        ("following", 500.0, False, True, "warm"),
+        ("edge_margin", 500.0, True, True, "cold"),
+        ("following", 5.0, True, False, "warm"),  # 0.5 mm short of the distance: not retried
     ],
 )
 def test_a_warm_plan_that_breaks_a_penalized_rule_is_solved_cold_and_the_cheaper_kept(
-    term: str, penalty: float, cold_cheaper: bool, kept: str
+    term: str, penalty: float, cold_cheaper: bool, retried: bool, kept: str
 ) -> None:
     config = PlannerConfig.model_validate(
         {"actuator": {"model": "first-order", "tau_s": TAU_S}, "safety": {"following": True}}
@@ -294,10 +294,8 @@ def test_a_warm_plan_that_breaks_a_penalized_rule_is_solved_cold_and_the_cheaper
     mpc._solver.solve = warm_penalized  # type: ignore[method-assign]
     nxt = mpc.plan(ego, goal, [], stamp_s=0.1)
     assert nxt.ok
+    assert guesses[:2] == ([True, False] if retried else [True])
+    assert nxt.guesses == (2 if retried else 1)
+    assert nxt.warm_started is (kept == "warm")
     if kept == "cold":
-        assert guesses[:2] == [True, False] and not nxt.warm_started
         assert nxt.cost_terms.get(term, 0.0) == 0.0
-    elif penalty > 10.0:
-        assert guesses[:2] == [True, False] and nxt.warm_started  # tried, the warm one kept
-    else:
-        assert guesses[:1] == [True] and nxt.warm_started and nxt.guesses == 1
