@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from typing import Any
 
 import numpy as np
 import pytest
@@ -239,13 +240,23 @@ def test_the_warm_start_tolerances_must_be_positive(field: str) -> None:
     )
 
 
-def test_a_warm_start_that_fails_is_solved_again_from_the_cold_guess_in_the_same_tick() -> None:
-    config = PlannerConfig.model_validate({"actuator": {"model": "first-order", "tau_s": TAU_S}})
-    ego = EgoState(x_m=0.0, y_m=0.0, theta_rad=0.0, v_mps=10.0)
-    goal = Goal(x_m=50.0, y_m=0.0)
+EGO_10 = EgoState(x_m=0.0, y_m=0.0, theta_rad=0.0, v_mps=10.0)
+GOAL_50 = Goal(x_m=50.0, y_m=0.0)
+
+
+def _planned_once(**planner: Any) -> tuple[MpcPlanner, Any]:
+    """An MPC with one good plan behind it (the next tick warm-starts), and its solver's own
+    ``solve`` (to wrap)."""
+    config = PlannerConfig.model_validate(
+        {"actuator": {"model": "first-order", "tau_s": TAU_S}, **planner}
+    )
     mpc = MpcPlanner(config)
-    assert mpc.plan(ego, goal, [], stamp_s=0.0).ok
-    solve = mpc._solver.solve
+    assert mpc.plan(EGO_10, GOAL_50, [], stamp_s=0.0).ok
+    return mpc, mpc._solver.solve
+
+
+def test_a_warm_start_that_fails_is_solved_again_from_the_cold_guess_in_the_same_tick() -> None:
+    mpc, solve = _planned_once()
     guesses: list[bool] = []
 
     def warm_fails(scene, guess=None, **kw):
@@ -254,7 +265,7 @@ def test_a_warm_start_that_fails_is_solved_again_from_the_cold_guess_in_the_same
         return dataclasses.replace(plan, status="max_iterations") if guess is not None else plan
 
     mpc._solver.solve = warm_fails  # type: ignore[method-assign]
-    nxt = mpc.plan(ego, goal, [], stamp_s=0.1)
+    nxt = mpc.plan(EGO_10, GOAL_50, [], stamp_s=0.1)
     assert guesses[:2] == [True, False]  # the shifted plan first, then the cold guess
     assert nxt.ok and not nxt.warm_started
     assert nxt.guesses >= 2
@@ -272,14 +283,7 @@ def test_a_warm_start_that_fails_is_solved_again_from_the_cold_guess_in_the_same
 def test_a_warm_plan_that_breaks_a_penalized_rule_is_solved_cold_and_the_cheaper_kept(
     term: str, penalty: float, cold_cheaper: bool, retried: bool, kept: str
 ) -> None:
-    config = PlannerConfig.model_validate(
-        {"actuator": {"model": "first-order", "tau_s": TAU_S}, "safety": {"following": True}}
-    )
-    ego = EgoState(x_m=0.0, y_m=0.0, theta_rad=0.0, v_mps=10.0)
-    goal = Goal(x_m=50.0, y_m=0.0)
-    mpc = MpcPlanner(config)
-    assert mpc.plan(ego, goal, [], stamp_s=0.0).ok
-    solve = mpc._solver.solve
+    mpc, solve = _planned_once(safety={"following": True})
     guesses: list[bool] = []
 
     def warm_penalized(scene, guess=None, **kw):
@@ -292,7 +296,7 @@ def test_a_warm_plan_that_breaks_a_penalized_rule_is_solved_cold_and_the_cheaper
         return dataclasses.replace(plan, cost_terms={**plan.cost_terms, "total": plan.cost + extra})
 
     mpc._solver.solve = warm_penalized  # type: ignore[method-assign]
-    nxt = mpc.plan(ego, goal, [], stamp_s=0.1)
+    nxt = mpc.plan(EGO_10, GOAL_50, [], stamp_s=0.1)
     assert nxt.ok
     assert guesses[:2] == ([True, False] if retried else [True])
     assert nxt.guesses == (2 if retried else 1)
