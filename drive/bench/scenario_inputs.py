@@ -59,14 +59,6 @@ class GapChoice:
     abort_fraction: float = 0.8
     pass_below_mps: float = 1.0
 
-    def front_distance_m(self, ego_mps: float, lead_mps: float) -> float:
-        """The ego's RSS distance behind a lead (bumper to bumper)."""
-        return float(self.safety.lead_distance_m(ego_mps, lead_mps))
-
-    def rear_distance_m(self, rear_mps: float, ego_mps: float) -> float:
-        """A rear car's RSS distance behind the ego (it responds late, the ego brakes hard)."""
-        return float(self.safety.rear_distance_m(rear_mps, ego_mps))
-
     def gap_end_m(self, others: Sequence[tuple[float, float, float]], horizon_s: float) -> float:
         """How far ahead of the ego (along the lane, centre to centre) a goal ``horizon_s``
         ahead may lie: behind the nearest of ``others`` ahead (``(along, speed, half lengths)``)
@@ -74,7 +66,12 @@ class GapChoice:
         best = math.inf
         for along, speed, lengths in others:
             if along > 0.0:
-                end = along + speed * horizon_s - lengths - self.front_distance_m(speed, speed)
+                end = (
+                    along
+                    + speed * horizon_s
+                    - lengths
+                    - float(self.safety.lead_distance_m(speed, speed))
+                )
                 best = min(best, end)
         return best
 
@@ -91,10 +88,10 @@ class GapChoice:
             for t in times:
                 ahead = along + (speed - ego_mps) * t
                 gap = abs(ahead) - lengths
-                need = (
-                    self.front_distance_m(ego_mps, speed)
+                need = float(
+                    self.safety.lead_distance_m(ego_mps, speed)
                     if ahead > 0.0
-                    else self.rear_distance_m(speed, ego_mps)
+                    else self.safety.rear_distance_m(speed, ego_mps)
                 )
                 worst = max(worst, fraction * need - gap)
             out.append(worst)

@@ -45,13 +45,13 @@ from drive.bench.scenario_inputs import GapChoice, RouteInputs
 from drive.bench.scenario_summary import run_row
 from drive.config import PRODUCT_ACCEL_BOUND, DriveConfig, validate_config
 from drive.framelog import FrameLog, FrameLogConfig
+from drive.planner_adapter import planner_config
 from drive.sim.driver import DriverModelParams
 from drive.sim.metrics import gap_series_m, plan_tracking_m
 from drive.sim.progress import progress
 from drive.sim.scenarios import Scenario
 from drive.sim.vehicle import DriverEvent, DriverScript
 from drive.sim.world import SimWorld, WorldParams
-from planner import PlannerConfig
 
 ACTUATOR_NAMES: tuple[str, ...] = ("linear", "first-order", "tau-v")
 
@@ -277,8 +277,8 @@ def run_lockstep(
     world = SimWorld(scenario, world_params, start_ns=START_NS)
     if driver_events:
         world.vehicle.driver = DriverScript([*world.vehicle.driver.events, *driver_events])
-    planner_cfg = PlannerConfig.model_validate(cfg.planner)
-    route = RouteInputs(scenario, _horizon_s(cfg), GapChoice(safety=planner_cfg.safety))
+    safety = planner_config(cfg.planner, source="bench scenarios").safety
+    route = RouteInputs(scenario, _horizon_s(cfg), GapChoice(safety=safety))
     clock = _SimClock(START_NS)
     tap = _FrameTap(channel, log_path)
     ecu_bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
@@ -300,6 +300,7 @@ def run_lockstep(
     engaged_at_ns: int | None = None
     next_press_ns = START_NS
     press_at_ns: int | None = None
+    driver = world.driver_model  # the safety driver who drives until amdrive engages, if any
     presses = 0
     pace = _Pacer(realtime)
     try:
@@ -326,7 +327,6 @@ def run_lockstep(
                 on_step(daemon, ecu, now)
             daemon.step(now)
             tap.drain(now)
-            driver = world.driver_model
             if (
                 press_at_ns is None
                 and now >= next_press_ns

@@ -41,18 +41,18 @@ def route() -> RouteInputs:
 
 def behind(car_x: float, car_speed: float) -> float:
     """Where a goal behind a car ends: its place in one horizon less the ego's distance."""
-    return car_x + car_speed * HORIZON_S - LENGTHS - GAPS.front_distance_m(car_speed, car_speed)
+    return car_x + car_speed * HORIZON_S - LENGTHS - SAFETY.lead_distance_m(car_speed, car_speed)
 
 
 def test_the_distances_are_the_planners_rss_rules() -> None:
     # the ego behind a lead: rho v + v^2 / 2 b_ego - v_lead^2 / 2 b_lead + margin
-    assert GAPS.front_distance_m(15.0, 15.0) == pytest.approx(
+    assert SAFETY.lead_distance_m(15.0, 15.0) == pytest.approx(
         0.8 * 15 + 15**2 / 10 - 15**2 / 16 + 1.0
     )
     # a rear car behind the ego: it responds after 1 s and brakes at 4, the ego at 8
-    assert GAPS.rear_distance_m(15.0, 10.0) == pytest.approx(15 + 15**2 / 8 - 10**2 / 16 + 1.0)
+    assert SAFETY.rear_distance_m(15.0, 10.0) == pytest.approx(15 + 15**2 / 8 - 10**2 / 16 + 1.0)
     # never below the margin, however fast the lead drives away
-    assert GAPS.front_distance_m(5.0, 30.0) == SAFETY.distance_margin_m
+    assert SAFETY.lead_distance_m(5.0, 30.0) == SAFETY.distance_margin_m
 
 
 def test_an_empty_target_lane_is_the_route_point() -> None:
@@ -86,7 +86,7 @@ def test_only_the_cars_that_block_the_lane_hold_the_goal_back() -> None:
 
 def test_the_lane_stays_open_unless_a_gap_closes_by_a_fifth() -> None:
     r = route()
-    need = GAPS.rear_distance_m(10.0, 10.0)  # a car behind at the ego's speed
+    need = SAFETY.rear_distance_m(10.0, 10.0)  # a car behind at the ego's speed
 
     def goal_x(rear_gap: float) -> float:
         return goal(r, 10.0, [car(-(rear_gap + LENGTHS), LANE_W, 10.0)])[0]
