@@ -8,10 +8,13 @@ differentiation, warm-started from the same guess the SCP solvers get.
 To keep the NLP small the solver keeps, for every step, ego circle and obstacle, the
 ``circles_per_pair`` obstacle circles nearest to the guess, and for every road edge side the
 half-plane of the segment nearest to the guess (as the SCPs do); after the solve the true
-violation is checked against *all* circles and segments and, if any is violated, the selection
-is redone around the solution and the NLP solved again (``max_rounds``). The radii carry the
-SCPs' back-off (``solver.collision_backoff_m``), so all three solve the same problem. The NLP is
-built once per obstacle count and reused with new parameters, as a user of CasADi would.
+violation is checked against *all* circles and segments and, if any is violated or the solution
+reaches into the road edges' back-off and margin band (a tangent half-plane chosen on a curve
+at the guess lets the solution through the edge further along), the selection is redone around
+the solution and the NLP solved again (``max_rounds``, or until the selection repeats). The
+radii carry the SCPs' back-off (``solver.collision_backoff_m``), so all three solve the same
+problem. The NLP is built once per obstacle count and reused with new parameters, as a user of
+CasADi would.
 
 Warm start (:meth:`ReferenceSolver.solve` with ``warm``): the primal guess, and the multipliers
 of the previous solve re-timed by the elapsed steps, with ``warm_start_init_point`` and a small
@@ -38,6 +41,7 @@ from planner.scp import (
     Scene,
     cold_guess,
     edge_clearance,
+    edge_margin_depth_m,
     max_violation_m,
     nearest_per_group,
     roll,
@@ -269,6 +273,17 @@ class ReferenceSolver:
         orad = np.where(valid, scene.obstacle_radius_m[index] + backoff, 0.0).reshape(shape)
         return ox.ravel(), oy.ravel(), orad.ravel()
 
+    def _rows(self, scene: Scene, traj: Any) -> tuple[FloatArray, ...]:
+        """The NLP's obstacle and edge parameters selected around ``traj``."""
+        return (*self._select(scene, traj), *self._select_edges(scene, traj))
+
+    @staticmethod
+    def _keeps_rows(scene: Scene, traj: Any) -> bool:
+        """Whether ``traj`` keeps what the SCPs' rows keep: no circle or edge penetrated, and
+        the road edges' back-off and margin band kept (the cost's ``edge_margin`` term)."""
+        tol = scene.config.solver.violation_tolerance_m
+        return max_violation_m(scene, traj) <= tol and edge_margin_depth_m(scene, traj) <= tol
+
     def _select_edges(self, scene: Scene, traj: Any) -> tuple[FloatArray, FloatArray, FloatArray]:
         """Per (step, ego circle, side) the half-plane of the nearest edge segment."""
         n, n_ego = scene.n_steps, len(scene.ego_offsets_m)
@@ -320,9 +335,9 @@ class ReferenceSolver:
         if shift_steps is not None and self._duals is not None:
             duals = _shift_duals(self._duals, shift_steps, n, per_step)
         status, message, iterations = "error", "", 0
+        rows = self._rows(scene, traj)
         for _ in range(self.max_rounds):
-            ox, oy, orad = self._select(scene, traj)
-            ex, ey, ec = self._select_edges(scene, traj)
+            ox, oy, orad, ex, ey, ec = rows
             params = np.concatenate(
                 (
                     np.asarray(scene.state),
@@ -372,8 +387,14 @@ class ReferenceSolver:
                 np.asarray(sol["lam_g"], dtype=float).ravel(),
             )
             traj = roll(scene, z[:n], z[n : 2 * n])
-            if max_violation_m(scene, traj) <= scene.config.solver.violation_tolerance_m:
+            if self._keeps_rows(scene, traj):
                 break
+            # a selection made around the guess: the circles and edge segments nearest to the
+            # solution are others, so the NLP is solved again with those (until they repeat)
+            again = self._rows(scene, traj)
+            if all(np.array_equal(a, b) for a, b in zip(again, rows, strict=True)):
+                break
+            rows = again
         self._duals = duals if status in ("solved", "solved_inaccurate") else None
         return make_plan(
             scene,
