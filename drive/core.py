@@ -42,7 +42,7 @@ from drive.safety import (
     SafetyGate,
     SystemState,
 )
-from drive.telemetry_builders import obstacle_arrays, safety_state_msg, state_msg
+from drive.telemetry_builders import ObstacleTrack, safety_state_msg, state_msg
 from drive.zenoh_inputs import InputStore
 
 # which frame (watchdog group) each input quantity of the CAN mapping arrives in
@@ -134,6 +134,8 @@ class DriveCore:
         self._stamps: dict[str, int | None] = dict.fromkeys(cfg.safety.input_timeouts_s)
         self._last_tick_ns: int | None = None
         self._last_pose_stamp: int | None = None
+        # the obstacle message last read as arrays (the AEB resamples it every command tick)
+        self._tracks: tuple[ObstaclesMsg, list[ObstacleTrack]] | None = None
         n = int(cfg.planner.get("horizon_steps", 50))
         dt = float(cfg.planner.get("dt_s", 0.1))
         self._plan_grid_s: NDArray[np.float64] = np.asarray(np.arange(n + 1) * dt, np.float64)
@@ -167,6 +169,12 @@ class DriveCore:
         if age_s > self.cfg.zenoh.input_max_age_s and topic != "input/goal":
             return None  # a goal holds until replaced; obstacles and poses go stale
         return got.message, age_s
+
+    def _obstacle_tracks(self, message: ObstaclesMsg) -> list[ObstacleTrack]:
+        """The obstacles of ``message`` as arrays, read once per message."""
+        if self._tracks is None or self._tracks[0] is not message:
+            self._tracks = (message, [ObstacleTrack.of(o) for o in message.obstacles])
+        return self._tracks[1]
 
     def _update_external_pose(self, now_ns: int) -> None:
         if self.inputs is None or not self.cfg.zenoh.external_pose:
@@ -206,8 +214,8 @@ class DriveCore:
         obstacle_kwargs: list[dict[str, Any]] = []
         if obstacles is not None and isinstance(obstacles[0], ObstaclesMsg):
             obstacle_kwargs = [
-                obstacle_arrays(o, age_s=obstacles[1], t_grid_s=self._plan_grid_s)
-                for o in obstacles[0].obstacles
+                track.arrays(age_s=obstacles[1], t_grid_s=self._plan_grid_s)
+                for track in self._obstacle_tracks(obstacles[0])
             ]
         self.counters.requests += 1
         return (
@@ -313,11 +321,11 @@ class DriveCore:
             return None
         grid = self.aeb.t_grid_s
         obstacles = []
-        for o in message.obstacles:
-            arrays = obstacle_arrays(o, age_s=age_s, t_grid_s=grid)
+        for track in self._obstacle_tracks(message):
+            arrays = track.arrays(age_s=age_s, t_grid_s=grid)
             obstacles.append(
                 AebObstacle(
-                    id=o.id,
+                    id=track.obstacle.id,
                     x_m=arrays["x_m"],
                     y_m=arrays["y_m"],
                     theta_rad=arrays["theta_rad"],

@@ -11,6 +11,7 @@ the message's age (and ``road_side`` for a road edge's row of circles).
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -132,6 +133,45 @@ def solver_msg(plan: Any, *, overruns: int, failures: int, wall_ns: int) -> Solv
     )
 
 
+@dataclass(frozen=True, slots=True)
+class ObstacleTrack:
+    """An obstacle's prediction as arrays, read once per message: times relative to the
+    message, positions, and the heading unwrapped (interpolated the short way round)."""
+
+    obstacle: Obstacle
+    t_s: NDArray[np.float64]
+    x_m: NDArray[np.float64]
+    y_m: NDArray[np.float64]
+    theta_rad: NDArray[np.float64]
+
+    @classmethod
+    def of(cls, obstacle: Obstacle) -> ObstacleTrack:
+        """The arrays of ``obstacle``'s trajectory."""
+        points = obstacle.trajectory
+        return cls(
+            obstacle,
+            np.fromiter((p.t_s for p in points), dtype=float, count=len(points)),
+            np.fromiter((p.x_m for p in points), dtype=float, count=len(points)),
+            np.fromiter((p.y_m for p in points), dtype=float, count=len(points)),
+            np.unwrap(np.fromiter((p.theta_rad for p in points), dtype=float, count=len(points))),
+        )
+
+    def arrays(self, *, age_s: float, t_grid_s: NDArray[np.float64]) -> dict[str, Any]:
+        """:func:`obstacle_arrays` of this track."""
+        query = np.asarray(t_grid_s, dtype=float) + age_s
+        obstacle = self.obstacle
+        arrays: dict[str, Any] = {
+            "x_m": np.interp(query, self.t_s, self.x_m),
+            "y_m": np.interp(query, self.t_s, self.y_m),
+            "theta_rad": np.interp(query, self.t_s, self.theta_rad),
+            "circle_offsets_m": tuple(obstacle.circle_offsets_m),
+            "radius_m": obstacle.radius_m,
+        }
+        if obstacle.road_side is not None:
+            arrays["road_side"] = obstacle.road_side
+        return arrays
+
+
 def obstacle_arrays(
     obstacle: Obstacle, *, age_s: float, t_grid_s: NDArray[np.float64]
 ) -> dict[str, Any]:
@@ -140,20 +180,7 @@ def obstacle_arrays(
     ``age_s`` is the age of the obstacle message at the plan's stamp: the trajectory's time
     ``t_s`` is relative to the message, so the plan's ``t`` is the message's ``t + age_s``.
     Beyond the last predicted point the obstacle is held there (an obstacle with one point is
-    static); the heading is interpolated on the unwrapped angle.
+    static); the heading is interpolated on the unwrapped angle. A caller that resamples the
+    same message every tick keeps its :class:`ObstacleTrack` instead.
     """
-    t = np.asarray([p.t_s for p in obstacle.trajectory], dtype=float)
-    x = np.asarray([p.x_m for p in obstacle.trajectory], dtype=float)
-    y = np.asarray([p.y_m for p in obstacle.trajectory], dtype=float)
-    theta = np.unwrap(np.asarray([p.theta_rad for p in obstacle.trajectory], dtype=float))
-    query = np.asarray(t_grid_s, dtype=float) + age_s
-    arrays: dict[str, Any] = {
-        "x_m": np.interp(query, t, x),
-        "y_m": np.interp(query, t, y),
-        "theta_rad": np.interp(query, t, theta),
-        "circle_offsets_m": tuple(obstacle.circle_offsets_m),
-        "radius_m": obstacle.radius_m,
-    }
-    if obstacle.road_side is not None:
-        arrays["road_side"] = obstacle.road_side
-    return arrays
+    return ObstacleTrack.of(obstacle).arrays(age_s=age_s, t_grid_s=t_grid_s)

@@ -178,6 +178,39 @@ def test_planning_request_carries_obstacles_on_the_plan_grid_and_refuses_stale_o
     assert request is None and reason == "obstacles stale"
 
 
+def test_an_obstacle_message_is_read_once_however_many_ticks_resample_it(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """The AEB resamples the obstacles every command tick and the planner at every request:
+    each message's trajectories are read into arrays once (that reading was half of a tick's
+    time with the road edges' rows), and a new message is read afresh."""
+    from drive import telemetry_builders
+
+    reads: list[str] = []
+    of = telemetry_builders.ObstacleTrack.of.__func__  # type: ignore[attr-defined]
+
+    def counting(cls: Any, obstacle: Any) -> Any:
+        reads.append(obstacle.id)
+        return of(cls, obstacle)
+
+    monkeypatch.setattr(telemetry_builders.ObstacleTrack, "of", classmethod(counting))
+    b = Bench()
+    b.engage()
+    lead = {"id": "lead", "radius_m": 1.0, "circle_offsets_m": [-1.0, 1.0],
+            "trajectory": [{"t_s": 0.0, "x_m": b.plant.x + 60.0, "y_m": 1.0},
+                           {"t_s": 5.0, "x_m": b.plant.x + 110.0, "y_m": 1.0}]}  # fmt: skip
+    assert b.put("input/obstacles", {"obstacles": [lead]})
+    verdicts = []
+    for _ in range(10):  # two planning requests and ten AEB checks on the one message
+        b.step()
+        verdicts.append(b.core.aeb_check(b.core.estimator.state(b.now), b.now))
+    assert reads == ["lead"]
+    assert all(v is not None and v.obstacles_checked == 1 for v in verdicts)
+    assert b.put("input/obstacles", {"obstacles": [lead, {**lead, "id": "second"}]})
+    b.step()
+    assert reads == ["lead", "lead", "second"]
+
+
 def test_unknown_quantities_are_counted_not_used() -> None:
     core = DriveCore(CFG)
     core.on_frame("imu", {"yaw_rate_radps": 0.1, "bogus": 1.0}, T0)
