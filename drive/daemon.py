@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import gc
 import json
 import logging
 import math
@@ -256,6 +257,11 @@ class Daemon:
             self._link.start()
         if self.publisher is None:
             self.publisher = self._open_zenoh()
+        # the start-up's objects (the DBC, numpy, the Zenoh session...) kept out of the cyclic
+        # garbage collector's passes until close: a pass of its oldest generation over them
+        # stalled a command tick by 46 ms (two periods); what the loop makes is collected
+        gc.collect()
+        gc.freeze()
         self._started = True
 
     def _open_zenoh(self) -> TelemetryPublisher | NullPublisher:
@@ -302,6 +308,8 @@ class Daemon:
         self._close_session()
         if self.frame_log is not None:
             self.frame_log.stop()
+        if self._started:
+            gc.unfreeze()
 
     def __enter__(self) -> Daemon:
         self.start()

@@ -247,3 +247,34 @@ def test_the_daemons_threads_get_it_and_the_planner_process_its_own(
     started_after = {n: p for n, p in policies.items() if n == "can-link" or channel in n}
     assert "can-link" in started_after and len(started_after) >= 2, policies
     assert set(started_after.values()) == {os.SCHED_FIFO}, policies
+
+
+def test_the_loop_runs_with_the_start_ups_objects_out_of_the_collectors_passes() -> None:
+    """A pass of the garbage collector's oldest generation over everything the daemon loaded
+    stalled a tick by two command periods: the loop runs with those objects frozen (and the
+    daemon thaws them when it closes)."""
+    import gc
+    import uuid
+
+    import can
+
+    from drive.config import validate_config
+    from drive.daemon import Daemon
+
+    cfg = validate_config({"zenoh": {"enabled": False}})
+    bus = can.Bus(interface="virtual", channel=f"gc-{uuid.uuid4().hex[:8]}")
+    try:
+        daemon = Daemon(cfg, bus=bus, planner_mode="inline")
+        frozen: list[int] = []
+        step = daemon.step
+
+        def counting(now_ns: int) -> None:
+            frozen.append(gc.get_freeze_count())
+            step(now_ns)
+
+        daemon.step = counting  # type: ignore[method-assign]
+        assert daemon.run(duration_s=0.1) == 0
+    finally:
+        bus.shutdown()
+    assert frozen and min(frozen) > 10_000  # the modules, the DBC, numpy: all frozen
+    assert gc.get_freeze_count() == 0
