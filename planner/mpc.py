@@ -22,6 +22,7 @@ from planner.scp import (
     braking_guess,
     cold_guess,
     goal_arc_guess,
+    held_head_on,
     lateral_guess,
     make_scene,
     roll,
@@ -39,6 +40,10 @@ EXTRA_GUESSES: dict[str, Callable[[Scene], tuple[FloatArray, FloatArray]]] = {
     "left": lambda scene: lateral_guess(scene, scene.config.solver.lateral_guess_offset_m),
     "right": lambda scene: lateral_guess(scene, -scene.config.solver.lateral_guess_offset_m),
 }
+
+
+#: the guesses a plan held back head-on is solved from again (``solver.head_on_guesses``)
+HEAD_ON_GUESSES = ("left", "right")
 
 
 def shift_inputs(plan: Plan, elapsed_s: float, dt_s: float) -> tuple[FloatArray, FloatArray]:
@@ -170,6 +175,20 @@ def penalized(config: PlannerConfig, plan: Plan) -> bool:
     )
 
 
+def tick_work(chosen: Plan, solves: Sequence[Plan]) -> Plan:
+    """``chosen`` (one of ``solves``, the solves of one tick) with the work of them all: its
+    guesses, iterations, QP solves and QP times summed over them (each may be such a sum)."""
+    return dataclasses.replace(
+        chosen,
+        guesses=sum(p.guesses for p in solves),
+        iterations_angular=sum(p.iterations_angular for p in solves),
+        iterations_velocity=sum(p.iterations_velocity for p in solves),
+        qp_solves=sum(p.qp_solves for p in solves),
+        qp_time_s=sum(p.qp_time_s for p in solves),
+        build_time_s=sum(p.build_time_s for p in solves),
+    )
+
+
 def _reason(plan: Plan) -> str:
     """A failed plan's status and message, or its iterations and violation if it has none."""
     detail = plan.message or (
@@ -276,39 +295,51 @@ class MpcPlanner:
         took_s = failed.solve_time_s + (time.perf_counter() - t0)
         if retry.ok:
             return dataclasses.replace(
-                retry, solve_time_s=took_s, braking_retry=True, guesses=failed.guesses + 1
+                tick_work(retry, (failed, retry)), solve_time_s=took_s, braking_retry=True
             )
         message = f"{_reason(failed)}; from the braking guess: {_reason(retry)}"
         return dataclasses.replace(
-            failed,
+            tick_work(failed, (failed, retry)),
             solve_time_s=took_s,
             message=message,
             braking_retry=True,
-            guesses=failed.guesses + 1,
         )
 
-    def _extra_guesses(self, scene: Scene, first: Plan, t0: float, deadline_at: float) -> Plan:
-        """``solver.extra_guesses`` solved while the tick has time; the best feasible plan.
+    def _extra_guesses(
+        self,
+        scene: Scene,
+        first: Plan,
+        t0: float,
+        deadline_at: float,
+        names: Sequence[str] | None = None,
+    ) -> Plan:
+        """``names`` (default ``solver.extra_guesses``) solved while the tick has time; the
+        best feasible plan.
 
         Each guess is a basin the SCP may settle in (behind a slow lead, or past it); the plan
         of lowest true cost among those that are ``ok`` is kept, else the first plan.
         """
         best = first
-        tried = first.guesses
-        for name in self.config.solver.extra_guesses:
+        solves = [first]
+        for name in self.config.solver.extra_guesses if names is None else names:
             # a guess is not started unless a solve as long as the first one still fits
             if time.perf_counter() + first.solve_time_s >= deadline_at:
                 break
             guess = EXTRA_GUESSES[name](scene)
             plan = self._solve(scene, guess, deadline_at)
-            tried += 1
+            solves.append(plan)
             if plan.ok and (not best.ok or plan.cost < best.cost):
                 best = plan
         # a plan from an extra guess is a cold start, whatever the first one was
         warm = first.warm_started if best is first else False
         return dataclasses.replace(
-            best, solve_time_s=time.perf_counter() - t0, guesses=tried, warm_started=warm
+            tick_work(best, solves), solve_time_s=time.perf_counter() - t0, warm_started=warm
         )
+
+    @staticmethod
+    def _held_head_on(scene: Scene, plan: Plan) -> bool:
+        """:func:`planner.scp.held_head_on` of a plan of ``scene``."""
+        return held_head_on(scene, roll(scene, plan.theta_ddot_radps2, plan.v_cmd_mps))
 
     def warm_guess(
         self, ego: EgoState, stamp_s: float
@@ -386,9 +417,8 @@ class MpcPlanner:
                 message = cold.message if better else plan.message
             chosen = cold if better else plan
             plan = dataclasses.replace(
-                chosen,
+                tick_work(chosen, (plan, cold)),
                 message=message,
-                guesses=plan.guesses + 1,
                 warm_started=chosen is plan and plan.warm_started,
             )
             if failed and not cold.ok:
@@ -399,6 +429,9 @@ class MpcPlanner:
         due = guess is None or self._ticks % settings.extra_guesses_every == 0 or not plan.ok
         if settings.extra_guesses and due:
             plan = self._extra_guesses(scene, plan, t0, deadline_at)
+        if settings.head_on_guesses and plan.ok and self._held_head_on(scene, plan):
+            # behind a car in line with it: a saddle the SCP does not leave by itself
+            plan = self._extra_guesses(scene, plan, t0, deadline_at, HEAD_ON_GUESSES)
         self._ticks += 1
         plan = dataclasses.replace(plan, solve_time_s=time.perf_counter() - t0)
         if plan.ok:

@@ -30,9 +30,11 @@ class Plan:
         ``"solved" | "solved_inaccurate" | "deadline" | "max_iterations" | "infeasible" |
         "error"``.
     iterations_angular, iterations_velocity
-        QP solves of each layer (the joint solver counts its QPs in both).
+        QP solves of each layer (the joint solver counts its QPs in both). A plan of
+        :class:`~planner.mpc.MpcPlanner` counts every solve of its tick (its retries and extra
+        guesses too), as do ``qp_solves``, ``qp_time_s``, ``build_time_s`` and ``guesses``.
     solve_time_s
-        Wall time of the solve (``time.perf_counter``).
+        Wall time of the solve (``time.perf_counter``; the whole tick for an MPC plan).
     max_violation_m
         Largest penetration of the true (nonlinear) collision constraints, ``>= 0``.
     max_bound_violation

@@ -194,6 +194,11 @@ class SolverSettings(_Frozen):
     # ... on every this many ticks (the basins change slowly; the other ticks stay cheap)
     extra_guesses_every: int = Field(1, gt=0)
     lateral_guess_offset_m: float = Field(3.5, gt=0.0, allow_inf_nan=False)
+    # MPC: a plan that an obstacle circle ahead holds back head-on (planner.scp.held_head_on:
+    # a fixed point of the SCP, a saddle of the NLP) is solved again in the same tick from the
+    # "left" and "right" guesses, while they fit before the deadline; the feasible plan of
+    # lowest true cost is kept (the tick's time and iterations count every solve)
+    head_on_guesses: bool = True
     # MPC warm start only while the previous plan still describes the car: its speed and
     # position at the elapsed time within these of the measured state (else a cold start;
     # inf: no check). NaN is refused by gt.

@@ -725,6 +725,35 @@ def collision_rows(scene: Scene, traj: Trajectory, reach_m: FloatArray | None = 
     return Rows(i, e, c, np.stack((ux, uy), axis=-1), m)
 
 
+#: a collision row faces the ego head-on when its normal is within 10° of the ego's heading
+HEAD_ON_COS = math.cos(math.radians(10.0))
+#: ... and binds a plan that keeps at most this clearance to it (its back-off included)
+BINDING_M = 0.01
+
+
+def held_head_on(scene: Scene, traj: Trajectory) -> bool:
+    """Whether an obstacle circle ahead holds ``traj`` back head-on: a binding collision row
+    whose half-plane faces the ego's heading (:data:`HEAD_ON_COS`, :data:`BINDING_M`).
+
+    Linearized at a plan in line behind a circle, the row has no lateral component, and the
+    cost is symmetric about the line: every QP of either SCP keeps the plan on it. It is a
+    fixed point of the SCP but a saddle of the NLP, which IPOPT's second-order steps leave by
+    passing (measured: 30 % cheaper behind a slower car in the planner suite). Road edges do
+    not count (a road edge ahead is the road's end, not a car to pass).
+    """
+    n_circles = scene.obstacle_centres.shape[1]
+    if not n_circles:
+        return False
+    rows = collision_rows(scene, traj)
+    binding = (rows.source < n_circles) & (rows.margin_m <= BINDING_M)
+    if not binding.any():
+        return False
+    rows = rows.select(binding)
+    theta = traj.theta_rad[1:][rows.step]
+    facing = -(rows.normal[:, 0] * np.cos(theta) + rows.normal[:, 1] * np.sin(theta))
+    return bool(np.any(facing >= HEAD_ON_COS))
+
+
 def jerk_matrix(n_steps: int) -> FloatArray:
     """Second difference ``D`` (``N-1 x N``); term ``j`` is ``u_{j-1} - 2u_j + u_{j+1}``."""
     d = np.zeros((max(n_steps - 1, 0), n_steps))

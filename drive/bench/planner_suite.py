@@ -78,6 +78,9 @@ class Scenario:
         (``solver.cold_retry_braking``) and of a failed warm start from the cold guess
         (``solver.warm_retry_cold``) and its extra guesses are off: every solver, IPOPT
         too, gets the one guess, so the benchmark compares solvers, not numbers of attempts.
+        The SCPs' head-on guesses (``solver.head_on_guesses``) stay on: they are the SCP's
+        answer, on its own state, to a saddle it cannot leave (IPOPT's second-order steps
+        leave it), and their solves count in the tick's time and iterations.
         The MPC's check that the car is still on the previous plan (``solver.warm_start_max_*``)
         is off as well: warm mode warm-starts every tick from the previous plan, as
         :func:`run_ipopt` does (the suite's closed loop leaves its plans in the controlled

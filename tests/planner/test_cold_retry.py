@@ -28,8 +28,11 @@ TAU_S = 0.93
 
 
 def _saved() -> tuple[PlannerConfig, EgoState, Goal, list[Obstacle]]:
+    """The captured request, with the braking retry the only second guess: the head-on
+    guesses (``solver.head_on_guesses``, tested in ``test_mpc``) would pass the van."""
     _, config, ego, goal, obstacles = saved_request("overtake_cold_start.npz")
-    return config, ego, goal, obstacles
+    solver = config.solver.model_copy(update={"head_on_guesses": False})
+    return config.model_copy(update={"solver": solver}), ego, goal, obstacles
 
 
 def _without_retry(config: PlannerConfig) -> PlannerConfig:

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
+import pytest
 from numpy.testing import assert_allclose
 from planner_cases import EGO, GOAL_BEHIND_OBSTACLE, GOAL_CONFIG, REACHABLE_GOAL, static_obstacle
 
@@ -169,21 +172,50 @@ def test_a_lane_change_guess_moves_the_car_sideways_and_keeps_the_bounds() -> No
         assert_allclose(v_cmd, 13.0)
 
 
+def _with_solver(config: PlannerConfig, **update: Any) -> PlannerConfig:
+    return config.model_copy(update={"solver": config.solver.model_copy(update=update)})
+
+
 def test_extra_guesses_find_the_pass_that_the_shifted_plan_cannot() -> None:
     # a slower car ahead on an open road: from the straight guess the SCP stays behind it (the
     # tangent half-planes face the guess); the lane-change guess finds the pass, far cheaper
     ego = EgoState(x_m=0.0, y_m=0.0, theta_rad=0.0, v_mps=13.0)
     lead = constant_velocity_obstacle(22.0, 0.0, 0.0, 8.0, n_steps=50, dt_s=0.1)
     goal = Goal(x_m=75.0, y_m=0.0)
-    config = PlannerConfig()
+    config = _with_solver(PlannerConfig(), head_on_guesses=False)
     one = MpcPlanner(config).plan(ego, goal, [lead], stamp_s=0.0)
-    solver = config.solver.model_copy(update={"extra_guesses": ("left", "right")})
-    many = MpcPlanner(config.model_copy(update={"solver": solver})).plan(
+    many = MpcPlanner(_with_solver(config, extra_guesses=("left", "right"))).plan(
         ego, goal, [lead], stamp_s=0.0
     )
     assert one.ok and many.ok
     assert many.guesses == one.guesses + 2
+    assert many.iterations > one.iterations  # the tick's work: every solve of it
     # measured: cost 369 behind the car, 5.6 past it on its left
     assert many.cost < 0.1 * one.cost
     assert np.max(np.abs(one.y_m)) < 0.5 < np.max(many.y_m)
     assert many.max_violation_m <= config.solver.violation_tolerance_m
+
+
+@pytest.mark.parametrize("solver", ["am", "joint"])
+def test_a_plan_held_back_head_on_is_solved_again_from_both_sides(solver: str) -> None:
+    """Behind a slower car in line with it, both SCPs stay behind from the straight guess: the
+    linearized rows face the heading and the cost is symmetric (a saddle of the NLP). The
+    plan is held head-on, so the tick solves the lane-change guesses too and keeps the pass."""
+    from planner.scp import held_head_on, make_scene, roll
+
+    ego = EgoState(x_m=0.0, y_m=0.0, theta_rad=0.0, v_mps=13.0)
+    lead = constant_velocity_obstacle(22.0, 0.0, 0.0, 8.0, n_steps=50, dt_s=0.1)
+    goal = Goal(x_m=75.0, y_m=0.0)
+    off = _with_solver(PlannerConfig(), head_on_guesses=False)
+    behind = MpcPlanner(off, solver).plan(ego, goal, [lead], stamp_s=0.0)  # type: ignore[arg-type]
+    scene = make_scene(off, off.actuator.build(), ego=ego, goal=goal, obstacles=[lead])
+    assert held_head_on(scene, roll(scene, behind.theta_ddot_radps2, behind.v_cmd_mps))
+    past = MpcPlanner(PlannerConfig(), solver).plan(ego, goal, [lead], stamp_s=0.0)  # type: ignore[arg-type]
+    assert behind.ok and past.ok
+    assert np.max(np.abs(behind.y_m)) < 0.5 < np.max(np.abs(past.y_m))
+    assert past.cost < 0.1 * behind.cost
+    assert past.guesses == behind.guesses + 2 and past.iterations > behind.iterations
+    assert past.max_violation_m <= PlannerConfig().solver.violation_tolerance_m
+    # a free road holds nothing back: one solve
+    free = MpcPlanner(PlannerConfig(), solver).plan(ego, goal, [], stamp_s=0.0)  # type: ignore[arg-type]
+    assert free.guesses == 1
