@@ -222,11 +222,13 @@ class MpcPlanner:
         self._last: Plan | None = None
         self._last_stamp_s = 0.0
         self._ticks = 0
+        self._head_on_lost_at: int | None = None  # the tick the head-on guesses last lost
         self._trees: dict[int, tuple[StaticCircles, Any]] = {}
 
     def reset(self) -> None:
         """Forget the previous plan: the next tick is a cold start."""
         self._last = None
+        self._head_on_lost_at = None
 
     @property
     def last_plan(self) -> Plan | None:
@@ -311,30 +313,39 @@ class MpcPlanner:
         first: Plan,
         t0: float,
         deadline_at: float,
-        names: Sequence[str] | None = None,
-    ) -> Plan:
-        """``names`` (default ``solver.extra_guesses``) solved while the tick has time; the
-        best feasible plan.
+        *,
+        names: Sequence[str],
+        tried: set[str],
+    ) -> tuple[Plan, bool]:
+        """``names`` solved while the tick has time (those in ``tried``, solved earlier in the
+        tick, are not solved again; the others are added); the best feasible plan, and whether
+        it came from one of them.
 
         Each guess is a basin the SCP may settle in (behind a slow lead, or past it); the plan
-        of lowest true cost among those that are ``ok`` is kept, else the first plan.
+        of lowest true cost among those that are ``ok`` is kept, else the first plan. A guess is
+        not started unless a solve as long as the longest of the tick so far still fits.
         """
         best = first
         solves = [first]
-        for name in self.config.solver.extra_guesses if names is None else names:
-            # a guess is not started unless a solve as long as the first one still fits
-            if time.perf_counter() + first.solve_time_s >= deadline_at:
+        longest = first.solve_time_s / max(first.guesses, 1)
+        for name in names:
+            if name in tried:
+                continue
+            if time.perf_counter() + longest >= deadline_at:
                 break
+            tried.add(name)
             guess = EXTRA_GUESSES[name](scene)
             plan = self._solve(scene, guess, deadline_at)
+            longest = max(longest, plan.solve_time_s)
             solves.append(plan)
             if plan.ok and (not best.ok or plan.cost < best.cost):
                 best = plan
         # a plan from an extra guess is a cold start, whatever the first one was
         warm = first.warm_started if best is first else False
-        return dataclasses.replace(
+        plan = dataclasses.replace(
             tick_work(best, solves), solve_time_s=time.perf_counter() - t0, warm_started=warm
         )
+        return plan, best is not first
 
     @staticmethod
     def _held_head_on(scene: Scene, plan: Plan) -> bool:
@@ -380,8 +391,11 @@ class MpcPlanner:
         ``solver.deadline_s``; a solve stopped there returns its best iterate that keeps every
         true constraint (status ``deadline``, usable) or fails. ``solver.extra_guesses`` are
         solved (on a cold start and every ``solver.extra_guesses_every`` ticks) while a solve
-        as long as the first still fits, and the feasible plan of lowest cost is kept. The
-        plan's ``solve_time_s`` is the whole tick's.
+        as long as the longest of the tick still fits, and the feasible plan of lowest cost is
+        kept. A plan an obstacle ahead holds back head-on (:func:`planner.scp.held_head_on`)
+        is solved from both lane-change guesses as well (``solver.head_on_guesses``; after
+        they lost, again every ``solver.extra_guesses_every`` ticks). The plan's
+        ``solve_time_s`` is the whole tick's, and its iterations and QPs all its solves'.
         """
         t0 = time.perf_counter()
         guess = None
@@ -427,11 +441,23 @@ class MpcPlanner:
             plan = self._retry_braking(scene, plan, deadline_at)
         # the other basins on their ticks, and on every tick whose plan failed
         due = guess is None or self._ticks % settings.extra_guesses_every == 0 or not plan.ok
+        tried: set[str] = set()
         if settings.extra_guesses and due:
-            plan = self._extra_guesses(scene, plan, t0, deadline_at)
-        if settings.head_on_guesses and plan.ok and self._held_head_on(scene, plan):
-            # behind a car in line with it: a saddle the SCP does not leave by itself
-            plan = self._extra_guesses(scene, plan, t0, deadline_at, HEAD_ON_GUESSES)
+            plan, _ = self._extra_guesses(
+                scene, plan, t0, deadline_at, names=settings.extra_guesses, tried=tried
+            )
+        # behind a car in line with it: a saddle the SCP does not leave by itself. Once the
+        # lane-change plans lost to the held one, they are tried again every
+        # extra_guesses_every ticks (the basins change slowly)
+        rested = (
+            self._head_on_lost_at is None
+            or self._ticks - self._head_on_lost_at >= settings.extra_guesses_every
+        )
+        if settings.head_on_guesses and plan.ok and rested and self._held_head_on(scene, plan):
+            plan, left_it = self._extra_guesses(
+                scene, plan, t0, deadline_at, names=HEAD_ON_GUESSES, tried=tried
+            )
+            self._head_on_lost_at = None if left_it else self._ticks
         self._ticks += 1
         plan = dataclasses.replace(plan, solve_time_s=time.perf_counter() - t0)
         if plan.ok:

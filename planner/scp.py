@@ -725,7 +725,8 @@ def collision_rows(scene: Scene, traj: Trajectory, reach_m: FloatArray | None = 
     return Rows(i, e, c, np.stack((ux, uy), axis=-1), m)
 
 
-#: a collision row faces the ego head-on when its normal is within 10° of the ego's heading
+#: a collision row faces the ego head-on when its normal (from the obstacle circle to the
+#: ego's) is within 10° of the ego's reverse heading
 HEAD_ON_COS = math.cos(math.radians(10.0))
 #: ... and binds a plan that keeps at most this clearance to it (its back-off included)
 BINDING_M = 0.01
@@ -738,8 +739,7 @@ def held_head_on(scene: Scene, traj: Trajectory) -> bool:
     Linearized at a plan in line behind a circle, the row has no lateral component, and the
     cost is symmetric about the line: every QP of either SCP keeps the plan on it. It is a
     fixed point of the SCP but a saddle of the NLP, which IPOPT's second-order steps leave by
-    passing (measured: 30 % cheaper behind a slower car in the planner suite). Road edges do
-    not count (a road edge ahead is the road's end, not a car to pass).
+    passing. Road edges do not count (a road edge ahead is the road's end, not a car to pass).
     """
     n_circles = scene.obstacle_centres.shape[1]
     if not n_circles:

@@ -219,3 +219,41 @@ def test_a_plan_held_back_head_on_is_solved_again_from_both_sides(solver: str) -
     # a free road holds nothing back: one solve
     free = MpcPlanner(PlannerConfig(), solver).plan(ego, goal, [], stamp_s=0.0)  # type: ignore[arg-type]
     assert free.guesses == 1
+
+
+def test_a_binding_row_at_an_angle_is_not_head_on() -> None:
+    """A parked car 1.5 m to the side of the path binds the plan (it swerves round it), but its
+    rows face the ego at an angle the SCP can follow: one solve."""
+    from planner.scp import collision_rows, held_head_on, make_scene, roll
+
+    ego = EgoState(x_m=0.0, y_m=0.0, theta_rad=0.0, v_mps=13.0)
+    parked = constant_velocity_obstacle(30.0, 1.5, 0.0, 0.0, n_steps=50, dt_s=0.1)
+    goal = Goal(x_m=75.0, y_m=0.0)
+    config = PlannerConfig()
+    plan = MpcPlanner(config).plan(ego, goal, [parked], stamp_s=0.0)
+    scene = make_scene(config, config.actuator.build(), ego=ego, goal=goal, obstacles=[parked])
+    traj = roll(scene, plan.theta_ddot_radps2, plan.v_cmd_mps)
+    assert plan.ok and plan.guesses == 1
+    assert np.any(collision_rows(scene, traj).margin_m <= 0.01)  # it binds
+    assert not held_head_on(scene, traj)
+
+
+def test_head_on_guesses_that_lost_rest_for_extra_guesses_every_ticks() -> None:
+    """Behind a slower car on a one-lane road the lane-change plans leave the road and lose:
+    they are tried on the first tick, then only every ``extra_guesses_every`` ticks."""
+    from planner.problem import RoadEdge
+
+    x = np.array([-50.0, 300.0])
+    lane = [
+        RoadEdge(x_m=x, y_m=np.full(2, -2.0), road_side="left"),
+        RoadEdge(x_m=x, y_m=np.full(2, 2.0), road_side="right"),
+    ]
+    lead = constant_velocity_obstacle(22.0, 0.0, 0.0, 8.0, n_steps=50, dt_s=0.1)
+    mpc = MpcPlanner(_with_solver(PlannerConfig(), extra_guesses_every=3))
+    ego = EgoState(x_m=0.0, y_m=0.0, theta_rad=0.0, v_mps=13.0)
+    plans = [
+        mpc.plan(ego, Goal(x_m=75.0, y_m=0.0), [lead, *lane], stamp_s=0.1 * k) for k in range(7)
+    ]
+    assert all(p.ok and np.max(np.abs(p.y_m)) < 0.5 for p in plans)  # behind it, in the lane
+    # tick 0: the cold start, its braking retry and both guesses; then warm, rested 3 ticks
+    assert [p.guesses for p in plans] == [4, 1, 1, 3, 1, 1, 3]
