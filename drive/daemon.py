@@ -226,6 +226,7 @@ class Daemon:
         self._prev_step_end_ns: int | None = None
         self._realtime: RealtimeOutcome | None = None  # what [realtime] got from the OS
         self._planner_fifo: bool | None = None  # [realtime] planner_priority granted
+        self._thaw_at_close = False  # start() froze the process's objects (gc.freeze)
         if cfg.realtime.enabled and cfg.realtime.planner_priority is not None:
             self.planning.on_started = self._planner_realtime
 
@@ -257,9 +258,11 @@ class Daemon:
             self._link.start()
         if self.publisher is None:
             self.publisher = self._open_zenoh()
-        # the start-up's objects (the DBC, numpy, the Zenoh session...) kept out of the cyclic
+        # the start-up's objects (the DBC, numpy, the Zenoh session...) stay out of the cyclic
         # garbage collector's passes until close: a pass of its oldest generation over them
-        # stalled a command tick by 46 ms (two periods); what the loop makes is collected
+        # takes longer than a command period. What the loop makes is collected as usual. The
+        # process's first freezer thaws at its close (gc.freeze is process-wide)
+        self._thaw_at_close = gc.get_freeze_count() == 0
         gc.collect()
         gc.freeze()
         self._started = True
@@ -308,7 +311,7 @@ class Daemon:
         self._close_session()
         if self.frame_log is not None:
             self.frame_log.stop()
-        if self._started:
+        if self._started and self._thaw_at_close:
             gc.unfreeze()
 
     def __enter__(self) -> Daemon:

@@ -180,7 +180,8 @@ def obstacle_arrays(
     ``age_s`` is the age of the obstacle message at the plan's stamp: the trajectory's time
     ``t_s`` is relative to the message, so the plan's ``t`` is the message's ``t + age_s``.
     Beyond the last predicted point the obstacle is held there (an obstacle with one point is
-    static); the heading is interpolated on the unwrapped angle. A caller that resamples the
-    same message every tick keeps its :class:`ObstacleTrack` instead.
+    static); the heading is interpolated on the unwrapped angle. The daemon's core keeps each
+    message's :class:`ObstacleTrack` instead (it resamples the same message every tick); this
+    is the one-off form.
     """
     return ObstacleTrack.of(obstacle).arrays(age_s=age_s, t_grid_s=t_grid_s)
