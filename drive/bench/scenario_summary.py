@@ -148,6 +148,7 @@ def distribution(rows: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
             "actuator": actuator,
             "aeb": aeb,
             "runs": len(runs),
+            "failed": sum(bool(r.get("error")) for r in runs),
             "collisions": sum(bool(r["collision"]) for r in runs),
             "aeb_interventions": sum(int(r.get("aeb_interventions") or 0) for r in runs),
             "aeb_runs": sum(bool(r.get("aeb_interventions")) for r in runs),

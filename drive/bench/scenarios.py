@@ -603,6 +603,7 @@ def bench_scenarios(
     aeb: bool = True,
     accel_bound: str = PRODUCT_ACCEL_BOUND,
     jobs: int = 1,
+    cluster: tuple[str, int | str] | None = None,
     log: Callable[[str], None] = lambda _m: None,
 ) -> tuple[list[RunResult], dict[str, Any]]:
     """Every scenario x actuator model x seed; return the runs and the ``summary.json`` doc.
@@ -614,8 +615,11 @@ def bench_scenarios(
     the planner: measured with it off; the product's safety with it on). ``jobs > 1`` runs that
     many runs at once in a process pool (each run is independent and deterministic for a fixed
     ``latency_s``; with the measured latency, parallel runs slow each other's solves down);
-    the rows keep the serial order. ``accel_bound`` is the planner's acceleration bound in every
-    run (:func:`bench_config`).
+    the rows keep the serial order. ``cluster`` (:func:`drive.bench.cluster.parse_target`)
+    runs them as tasks on a Dask cluster instead: the frame logs come back with the rows and
+    are written to ``out_dir``, and a run that failed is a row with its ``error`` (only the
+    finished runs are returned as :class:`RunResult`). ``accel_bound`` is the planner's
+    acceleration bound in every run (:func:`bench_config`).
     """
     from drive.bench.scenario_summary import distribution
     from drive.sim.scenarios import build_scenario, scenario_variants
@@ -650,7 +654,30 @@ def bench_scenarios(
         return res
 
     results: list[RunResult] = []
-    if jobs <= 1 or len(runs) <= 1:
+    rows: list[dict[str, Any]] = []
+    if cluster is not None:
+        from drive.bench.cluster import client_for, error_row, map_runs
+
+        tasks = [
+            (run_name(sc, act, aeb=aeb, accel_bound=accel_bound), (sc, act, ident))
+            for sc, act in runs
+        ]
+        remote = {k: v for k, v in kwargs.items() if k != "out_dir"}
+        out_dir.mkdir(parents=True, exist_ok=True)
+        with client_for(cluster) as client:
+            done = map_runs(client, run_scenario, tasks, remote)
+        for (sc, act), task in zip(runs, done, strict=True):
+            if task.result is None:
+                log(f"{task.name}: FAILED: {task.error}")
+                fields = {"scenario": sc.name, "actuator": act, "seed": sc.seed, "aeb": aeb}
+                rows.append(error_row(task.name, fields, task.error))
+                continue
+            path = out_dir / f"{task.name}.log"
+            path.write_bytes(task.frame_log)
+            task.result.row["frame_log"] = str(path)
+            results.append(report(task.result))
+            rows.append(task.result.row)
+    elif jobs <= 1 or len(runs) <= 1:
         results = [report(run_scenario(sc, act, ident, **kwargs)) for sc, act in runs]
     else:
         import multiprocessing
@@ -661,7 +688,8 @@ def bench_scenarios(
         with ProcessPoolExecutor(max_workers=min(jobs, len(runs)), mp_context=context) as pool:
             futures = [pool.submit(run_scenario, sc, act, ident, **kwargs) for sc, act in runs]
             results = [report(f.result()) for f in futures]
-    rows = [r.row for r in results]
+    if cluster is None:
+        rows = [r.row for r in results]
     doc: dict[str, Any] = {
         "runs": rows,
         "distribution": distribution(rows) if seeds > 1 else [],
@@ -675,6 +703,7 @@ def bench_scenarios(
             "aeb": aeb,
             "accel_bound": accel_bound,
             "jobs": jobs,
+            "cluster": None if cluster is None else f"{cluster[0]}:{cluster[1]}",
             "step_ns": STEP_NS,
             "tau_s": ident.tau_s,
             "tau_v": dict(ident.tau_v),

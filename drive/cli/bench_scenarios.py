@@ -80,6 +80,24 @@ def add_subparser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser
         help="runs at once in a process pool (default 1; the machine's cores are shared)",
     )
     parser.add_argument(
+        "--scheduler",
+        default=None,
+        metavar="ADDRESS",
+        help="run every (scenario, model, seed) as a task on this Dask scheduler "
+        "(tcp://HOST:8786; workers: pip install 'amdrive[cluster]')",
+    )
+    parser.add_argument(
+        "--cluster",
+        default=None,
+        metavar="local:N",
+        help="the same on a Dask LocalCluster of N single-threaded worker processes started here",
+    )
+    parser.add_argument(
+        "--check",
+        action="store_true",
+        help="exit 1 if any run collides, leaves the road or fails (for CI and scripts)",
+    )
+    parser.add_argument(
         "--no-plots", action="store_true", help="skip the PNG figures (summary and logs only)"
     )
     parser.add_argument("--out", type=Path, default=Path("bench-out/scenarios"), help="folder")
@@ -112,6 +130,13 @@ def _run(args: argparse.Namespace) -> int:
         raise ValueError(f"--seeds: must be >= 1, got {args.seeds}")
     if args.jobs < 1:
         raise ValueError(f"--jobs: must be >= 1, got {args.jobs}")
+    cluster = None
+    if args.scheduler is not None or args.cluster is not None:
+        from drive.bench.cluster import parse_target
+
+        if args.jobs > 1:
+            raise ValueError("--jobs: the local process pool and a Dask cluster exclude each other")
+        cluster = parse_target(args.scheduler, args.cluster)
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
 
@@ -138,6 +163,7 @@ def _run(args: argparse.Namespace) -> int:
         aeb=args.aeb == "on",
         accel_bound=args.accel_bound,
         jobs=args.jobs,
+        cluster=cluster,
         log=log,
     )
     path = out / "summary.json"
@@ -150,7 +176,7 @@ def _run(args: argparse.Namespace) -> int:
         print(f"over {args.seeds} randomized seeds per scenario:")
         print(format_distribution(doc["distribution"]))
     print(f"wrote {path} and {len(results)} frame logs (candump) in {out}")
-    if not args.no_plots:
+    if not args.no_plots and results:
         from drive.bench.plots import write_plots
 
         first = [r.trace for r in results if r.row["seed"] == results[0].row["seed"]]
@@ -159,4 +185,14 @@ def _run(args: argparse.Namespace) -> int:
     collisions = sum(bool(r["collision"]) for r in doc["runs"])
     if collisions:
         print(f"{collisions} run(s) collided", file=sys.stderr)
-    return 0
+    off_road = sum(_below(r.get("min_edge_gap_m"), 0.0) for r in doc["runs"])
+    if off_road:
+        print(f"{off_road} run(s) left the road", file=sys.stderr)
+    failed = sum(bool(r.get("error")) for r in doc["runs"])
+    if failed:
+        print(f"{failed} run(s) failed (their rows say why)", file=sys.stderr)
+    return 1 if args.check and (collisions or off_road or failed) else 0
+
+
+def _below(value: object, limit: float) -> bool:
+    return isinstance(value, int | float) and value < limit
