@@ -48,7 +48,7 @@ def run_task(
     with tempfile.TemporaryDirectory(prefix="amdrive-task-") as tmp:
         try:
             result = run(*args, out_dir=Path(tmp), **kwargs)
-        except Exception as e:  # noqa: BLE001 - any failure of the run is its row's error
+        except Exception as e:  # any failure of the run is its row's error
             detail = traceback.format_exc(limit=-3).strip().splitlines()[-1]
             return TaskResult(name, None, b"", f"{type(e).__name__}: {e} ({detail})")
         log = Path(tmp) / f"{name}.log"
@@ -131,7 +131,7 @@ def map_runs(
         name = tasks[order[future.key]][0]
         try:
             res: TaskResult = future.result()
-        except Exception as e:  # noqa: BLE001 - the task failed for good: its row says so
+        except Exception as e:  # the task failed for good: its row says so
             res = TaskResult(name, None, b"", f"task failed: {type(e).__name__}: {e}")
         out[order[future.key]] = res
         on_done(res)

@@ -157,7 +157,7 @@ def test_no_scheduler_at_the_address_is_a_clear_error(tmp_path: Path) -> None:
     from drive.errors import DriveError
 
     start = time.monotonic()
-    with pytest.raises(DriveError, match="no Dask scheduler at"):  # noqa: SIM117
+    with pytest.raises(DriveError, match="no Dask scheduler at"):
         with client_for(("scheduler", f"tcp://127.0.0.1:{_free_port()}"), timeout_s=3.0):
             pass
     assert time.monotonic() - start < 30

@@ -277,3 +277,38 @@ def test_cli_rejects_unknown_names_with_exit_2(capsys: pytest.CaptureFixture[str
     with pytest.raises(SystemExit) as exc:
         main(["bench", "scenarios", "--aeb", "maybe"])  # argparse's own error
     assert exc.value.code == 2
+
+
+@pytest.mark.parametrize(
+    ("row", "flags", "status"),
+    [
+        ({"collision": True}, ["--check"], 1),
+        ({"collision": True}, [], 0),  # without --check the bench reports and exits 0
+        ({"collision": False, "min_edge_gap_m": -0.05}, ["--check"], 1),
+        ({"collision": None, "error": "task failed: KilledWorker"}, ["--check"], 1),
+        ({"collision": False, "min_edge_gap_m": 0.4}, ["--check"], 0),
+    ],
+)
+def test_check_exits_1_on_a_collision_a_run_off_the_road_or_a_failed_run(
+    monkeypatch: pytest.MonkeyPatch,
+    tmp_path: Path,
+    row: dict[str, object],
+    flags: list[str],
+    status: int,
+) -> None:
+    from drive.bench import scenarios
+
+    base = {"scenario": "curve", "actuator": "linear", "seed": 0}
+    doc = {"runs": [{**base, **row}], "distribution": [], "settings": {}}
+    monkeypatch.setattr(scenarios, "bench_scenarios", lambda *a, **k: ([], doc))
+    argv = ["bench", "scenarios", "--actuator", "linear", "--no-plots", "--out", str(tmp_path)]
+    assert main([*argv, *flags]) == status
+
+
+def test_the_process_pool_and_a_cluster_exclude_each_other(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    assert main(["bench", "scenarios", "--jobs", "2", "--cluster", "local:2"]) == 2
+    assert "exclude each other" in capsys.readouterr().err
+    assert main(["bench", "scenarios", "--cluster", "remote"]) == 2
+    assert "expected local:N" in capsys.readouterr().err
