@@ -605,6 +605,7 @@ def bench_scenarios(
     jobs: int = 1,
     cluster: tuple[str, int | str] | None = None,
     log: Callable[[str], None] = lambda _m: None,
+    on_run: Callable[[Mapping[str, Any]], None] = lambda _r: None,
 ) -> tuple[list[RunResult], dict[str, Any]]:
     """Every scenario x actuator model x seed; return the runs and the ``summary.json`` doc.
 
@@ -619,7 +620,8 @@ def bench_scenarios(
     runs them as tasks on a Dask cluster instead: the frame logs come back with the rows and
     are written to ``out_dir``, and a run that failed is a row with its ``error`` (only the
     finished runs are returned as :class:`RunResult`). ``accel_bound`` is the planner's
-    acceleration bound in every run (:func:`bench_config`).
+    acceleration bound in every run (:func:`bench_config`). ``on_run`` gets each run's row as
+    it finishes (a progress bar's hook; on a cluster in the order they finish).
     """
     from drive.bench.scenario_summary import distribution
     from drive.sim.scenarios import build_scenario, scenario_variants
@@ -651,6 +653,8 @@ def bench_scenarios(
             f"{r['overshoot_pct']:.1f} %, AEB brakes {r['aeb_interventions']}, solve p50 "
             f"{r['solve_ms_p50']:.0f} ms, {r['wall_s']:.1f} s wall"
         )
+        if cluster is None:
+            on_run(r)
         return res
 
     results: list[RunResult] = []
@@ -664,8 +668,12 @@ def bench_scenarios(
         ]
         remote = {k: v for k, v in kwargs.items() if k != "out_dir"}
         out_dir.mkdir(parents=True, exist_ok=True)
+
+        def arrived(task: Any) -> None:
+            on_run(task.result.row if task.result is not None else {"error": task.error})
+
         with client_for(cluster) as client:
-            done = map_runs(client, run_scenario, tasks, remote)
+            done = map_runs(client, run_scenario, tasks, remote, on_done=arrived)
         for (sc, act), task in zip(runs, done, strict=True):
             if task.result is None:
                 log(f"{task.name}: FAILED: {task.error}")

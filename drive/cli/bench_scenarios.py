@@ -11,7 +11,9 @@ import json
 import math
 import os
 import sys
+from collections.abc import Mapping
 from pathlib import Path
+from typing import Any
 
 from drive.config import PRODUCT_ACCEL_BOUND
 
@@ -140,8 +142,22 @@ def _run(args: argparse.Namespace) -> int:
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
 
+    bar = _progress(len(names) * len(actuators) * args.seeds)
+
     def log(message: str) -> None:
-        print(message, file=sys.stderr, flush=True)
+        if bar is None:
+            print(message, file=sys.stderr, flush=True)
+        else:
+            bar.write(message, file=sys.stderr)
+
+    seen = {"collisions": 0, "failed": 0}
+
+    def on_run(row: Mapping[str, Any]) -> None:
+        seen["collisions"] += bool(row.get("collision"))
+        seen["failed"] += bool(row.get("error"))
+        if bar is not None:
+            bar.set_postfix(seen, refresh=False)
+            bar.update(1)
 
     needs_tau = any(a != "linear" for a in actuators)
     if needs_tau and args.tau_from == "sysid":
@@ -165,7 +181,10 @@ def _run(args: argparse.Namespace) -> int:
         jobs=args.jobs,
         cluster=cluster,
         log=log,
+        on_run=on_run,
     )
+    if bar is not None:
+        bar.close()
     path = out / "summary.json"
     from sysid.files import write_atomic
 
@@ -192,6 +211,18 @@ def _run(args: argparse.Namespace) -> int:
     if failed:
         print(f"{failed} run(s) failed (their rows say why)", file=sys.stderr)
     return 1 if args.check and (collisions or off_road or failed) else 0
+
+
+def _progress(total: int) -> Any:
+    """A tqdm bar over the runs on stderr (done / total, ETA, collisions so far), or ``None``
+    where tqdm is not installed (it comes with the ``bench`` extra) or stderr is no terminal."""
+    try:
+        from tqdm import tqdm
+    except ImportError:
+        return None
+    if not sys.stderr.isatty():
+        return None
+    return tqdm(total=total, unit="run", file=sys.stderr, dynamic_ncols=True)
 
 
 def _below(value: object, limit: float) -> bool:

@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import math
 from pathlib import Path
+from typing import Any
 
 import can
 import numpy as np
@@ -312,3 +313,34 @@ def test_the_process_pool_and_a_cluster_exclude_each_other(
     assert "exclude each other" in capsys.readouterr().err
     assert main(["bench", "scenarios", "--cluster", "remote"]) == 2
     assert "expected local:N" in capsys.readouterr().err
+
+
+def test_a_terminal_gets_a_progress_bar_over_the_runs_with_the_collisions_so_far(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    import io
+    import sys
+
+    from drive.bench import scenarios
+
+    class Terminal(io.StringIO):
+        def isatty(self) -> bool:
+            return True
+
+    rows = [
+        {"scenario": "curve", "actuator": "linear", "seed": s, "collision": s == 1}
+        for s in range(3)
+    ]
+
+    def three_runs(*args: object, on_run: Any, **kwargs: object) -> Any:
+        for row in rows:
+            on_run(row)
+        return [], {"runs": rows, "distribution": [], "settings": {}}
+
+    terminal = Terminal()
+    monkeypatch.setattr(scenarios, "bench_scenarios", three_runs)
+    monkeypatch.setattr(sys, "stderr", terminal)
+    argv = ["bench", "scenarios", "--scenario", "curve", "--actuator", "linear", "--seeds", "3"]
+    assert main([*argv, "--no-plots", "--out", str(tmp_path)]) == 0
+    shown = terminal.getvalue()
+    assert "3/3" in shown and "collisions=1" in shown
