@@ -13,6 +13,7 @@ client and on every worker, the same version of amdrive).
 
 from __future__ import annotations
 
+import dataclasses
 import tempfile
 import traceback
 import uuid
@@ -49,8 +50,9 @@ def run_task(
         try:
             result = run(*args, out_dir=Path(tmp), **kwargs)
         except Exception as e:  # any failure of the run is its row's error
-            detail = traceback.format_exc(limit=-3).strip().splitlines()[-1]
-            return TaskResult(name, None, b"", f"{type(e).__name__}: {e} ({detail})")
+            where = traceback.extract_tb(e.__traceback__)[-1]
+            at = f"{Path(where.filename).name}:{where.lineno}"
+            return TaskResult(name, None, b"", f"{type(e).__name__}: {e} (at {at})")
         log = Path(tmp) / f"{name}.log"
         return TaskResult(name, result, log.read_bytes() if log.exists() else b"")
 
@@ -114,9 +116,10 @@ def map_runs(
     """Every ``(name, args)`` of ``tasks`` as a task (:func:`run_task`), in ``tasks``' order.
 
     The tasks' keys are the run names under one campaign id, so that two campaigns on one
-    scheduler never share a result. ``on_done`` is called as results arrive (in any order). A
-    task that failed for good (its worker died more often than the scheduler allows) is a
-    :class:`TaskResult` with the error.
+    scheduler never share a result. ``on_done`` gets each result as it arrives (in any order)
+    with its frame log, which is not kept after it (the caller writes it: a campaign's logs
+    are gigabytes), nor is the task's result on the cluster. A task that failed for good (its
+    worker died more often than the scheduler allows) is a :class:`TaskResult` with the error.
     """
     from distributed import as_completed
 
@@ -133,8 +136,9 @@ def map_runs(
             res: TaskResult = future.result()
         except Exception as e:  # the task failed for good: its row says so
             res = TaskResult(name, None, b"", f"task failed: {type(e).__name__}: {e}")
-        out[order[future.key]] = res
         on_done(res)
+        out[order[future.key]] = dataclasses.replace(res, frame_log=b"")
+        future.release()
     return [r for r in out if r is not None]
 
 

@@ -246,7 +246,11 @@ def min_gap_bars(rows: Sequence[Mapping[str, Any]], path: Path) -> Path:
             lo.append(m - min(gaps))
             hi.append(max(gaps) - m)
             xs.append(i + (j - (len(actuators) - 1) / 2) * width)
-            group = [r for r in rows if r["scenario"] == sc and r["actuator"] == act]
+            group = [
+                r
+                for r in rows
+                if r["scenario"] == sc and r["actuator"] == act and not r.get("error")
+            ]
             collided = sum(bool(r.get("collision")) for r in group)
             idle = sum(float(r.get("engaged_pct") or 0.0) < 1.0 for r in group)
             text = f"{m:.1f}" + (f"\n(n={len(gaps)})" if len(gaps) > 1 else "")

@@ -670,20 +670,25 @@ def bench_scenarios(
         out_dir.mkdir(parents=True, exist_ok=True)
 
         def arrived(task: Any) -> None:
-            on_run(task.result.row if task.result is not None else {"error": task.error})
+            # the frame log to its file as it arrives, not held for the whole campaign
+            if task.result is None:
+                log(f"{task.name}: FAILED: {task.error}")
+                on_run({"error": task.error})
+                return
+            path = out_dir / f"{task.name}.log"
+            path.write_bytes(task.frame_log)
+            task.result.row["frame_log"] = str(path)
+            report(task.result)
+            on_run(task.result.row)
 
         with client_for(cluster) as client:
             done = map_runs(client, run_scenario, tasks, remote, on_done=arrived)
         for (sc, act), task in zip(runs, done, strict=True):
             if task.result is None:
-                log(f"{task.name}: FAILED: {task.error}")
                 fields = {"scenario": sc.name, "actuator": act, "seed": sc.seed, "aeb": aeb}
                 rows.append(error_row(task.name, fields, task.error))
                 continue
-            path = out_dir / f"{task.name}.log"
-            path.write_bytes(task.frame_log)
-            task.result.row["frame_log"] = str(path)
-            results.append(report(task.result))
+            results.append(task.result)
             rows.append(task.result.row)
     elif jobs <= 1 or len(runs) <= 1:
         results = [report(run_scenario(sc, act, ident, **kwargs)) for sc, act in runs]

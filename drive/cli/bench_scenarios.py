@@ -166,25 +166,27 @@ def _run(args: argparse.Namespace) -> int:
     else:
         ident = fixed_identification()
     log(f"tau {ident.tau_s:.3f} s ({ident.source})")
-    results, doc = bench_scenarios(
-        names,
-        actuators,
-        seeds=args.seeds,
-        short=not args.full,
-        ident=ident,
-        duration_s=args.duration,
-        latency_s=args.latency,
-        out_dir=out,
-        realtime=args.realtime,
-        aeb=args.aeb == "on",
-        accel_bound=args.accel_bound,
-        jobs=args.jobs,
-        cluster=cluster,
-        log=log,
-        on_run=on_run,
-    )
-    if bar is not None:
-        bar.close()
+    try:
+        results, doc = bench_scenarios(
+            names,
+            actuators,
+            seeds=args.seeds,
+            short=not args.full,
+            ident=ident,
+            duration_s=args.duration,
+            latency_s=args.latency,
+            out_dir=out,
+            realtime=args.realtime,
+            aeb=args.aeb == "on",
+            accel_bound=args.accel_bound,
+            jobs=args.jobs,
+            cluster=cluster,
+            log=log,
+            on_run=on_run,
+        )
+    finally:
+        if bar is not None:
+            bar.close()
     path = out / "summary.json"
     from sysid.files import write_atomic
 

@@ -121,19 +121,32 @@ def test_a_killed_worker_loses_no_run_and_a_failing_run_is_a_row(tmp_path: Path)
     variants = scenario_variants("lane-change", 4, overrides={"duration_s": 1.5})
     tasks = [(run_name(sc, "first-order"), (sc, "first-order", ident)) for sc in variants]
     with _dask(2) as (address, workers), Client(address) as client:
-        killed: list[int] = []
+        pids = {w["pid"]: a for a, w in client.scheduler_info()["workers"].items()}
+        logs: dict[str, bytes] = {}
+        lost: list[str] = []  # the runs the killed worker held when it died
 
-        def kill_one(_result: TaskResult) -> None:
-            if not killed:  # a worker dies while the others' runs are under way
-                killed.append(workers[0].pid)
-                os.kill(workers[0].pid, signal.SIGKILL)
+        def kill_one(result: TaskResult) -> None:
+            logs[result.name] = result.frame_log
+            if lost:
+                return
+            busy = client.processing()
+            for proc in workers:  # a worker dies in the middle of a run
+                if busy.get(pids[proc.pid]):
+                    lost.extend(str(k) for k in busy[pids[proc.pid]])
+                    os.kill(proc.pid, signal.SIGKILL)
+                    assert proc.wait(timeout=10) == -signal.SIGKILL
+                    return
 
         done = map_runs(client, run_scenario, tasks, {"latency_s": 0.1}, on_done=kill_one)
-        assert killed and workers[0].wait(timeout=10) == -signal.SIGKILL
         failed = map_runs(client, crash, tasks[:1], {})
+    assert lost, "no worker was running a task to kill"
+    assert any(name in key for key in lost for name, _ in tasks)
     assert [r.name for r in done] == [name for name, _ in tasks]  # every run, once, in order
-    assert all(r.result is not None and not r.error and r.frame_log for r in done)
+    assert all(r.result is not None and not r.error for r in done)
+    assert sorted(logs) == sorted(name for name, _ in tasks) and all(logs.values())
+    assert not any(r.frame_log for r in done)  # handed to on_done, not kept for the campaign
     assert failed[0].result is None and "RuntimeError: no such vehicle" in failed[0].error
+    assert "(at test_bench_cluster.py:" in failed[0].error
 
 
 @pytest.mark.parametrize(
