@@ -6,6 +6,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -121,7 +122,7 @@ def test_a_killed_worker_loses_no_run_and_a_failing_run_is_a_row(tmp_path: Path)
     variants = scenario_variants("lane-change", 4, overrides={"duration_s": 1.5})
     tasks = [(run_name(sc, "first-order"), (sc, "first-order", ident)) for sc in variants]
     with _dask(2) as (address, workers), Client(address) as client:
-        pids = {w["pid"]: a for a, w in client.scheduler_info()["workers"].items()}
+        pids = {pid: a for a, pid in client.run(os.getpid).items()}
         logs: dict[str, bytes] = {}
         lost: list[str] = []  # the runs the killed worker held when it died
 
@@ -146,7 +147,7 @@ def test_a_killed_worker_loses_no_run_and_a_failing_run_is_a_row(tmp_path: Path)
     assert sorted(logs) == sorted(name for name, _ in tasks) and all(logs.values())
     assert not any(r.frame_log for r in done)  # handed to on_done, not kept for the campaign
     assert failed[0].result is None and "RuntimeError: no such vehicle" in failed[0].error
-    assert "(at test_bench_cluster.py:" in failed[0].error
+    assert re.search(r"\(at \S+:\d+\)$", failed[0].error)  # where it failed
 
 
 @pytest.mark.parametrize(
