@@ -23,8 +23,10 @@ planner's convention has width ``w·√2`` (converted here).
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
+import os
 import sys
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
@@ -33,6 +35,7 @@ from typing import Any
 import numpy as np
 
 from drive.bench.scenarios import START_NS, ActuatorIdentification
+from sysid.errors import OutputError
 from sysid.files import write_atomic
 
 #: The step test: a staircase of 1 m/s steps up from 8 to 16 m/s (the scenarios' speeds) and
@@ -57,6 +60,17 @@ STEP_SCHEDULE: tuple[tuple[float, float], ...] = tuple(
 #: τ without a step test: the ``[planner.actuator]`` default of ``deploy/actuator.toml``
 FIXED_TAU_S = 0.45
 
+#: what the step test's result depends on besides its schedule: the stack's source, the
+#: vehicle's CAN database and the deployment defaults (a change to any re-runs the test)
+_STEP_TEST_SOURCES: tuple[tuple[str, str], ...] = (
+    ("can_dbc", "*.py"),
+    ("can_dbc", "*.dbc"),
+    ("drive", "*.py"),
+    ("planner", "*.py"),
+    ("sysid", "*.py"),
+    ("deploy", "*.toml"),
+)
+
 
 def fixed_identification() -> ActuatorIdentification:
     """τ = :data:`FIXED_TAU_S` (``deploy/actuator.toml``), not identified on the simulated
@@ -75,13 +89,13 @@ def fixed_identification() -> ActuatorIdentification:
 
 def commanded_speed_mps(
     t_s: float,
-    schedule: Sequence[tuple[float, float]] = STEP_SCHEDULE,
+    schedule: Sequence[tuple[float, float]] | None = None,
     start_mps: float = STEP_START_MPS,
 ) -> float:
     """The step test's ``v_c`` at ``t_s`` after the start (``schedule``: ``(t_s, v)`` steps,
-    ``start_mps`` before the first)."""
+    default :data:`STEP_SCHEDULE`; ``start_mps`` before the first)."""
     v = start_mps
-    for t0, speed in schedule:
+    for t0, speed in STEP_SCHEDULE if schedule is None else schedule:
         if t_s >= t0:
             v = speed
     return v
@@ -93,21 +107,21 @@ class StepPlanner:
     (the speed controller follows ``v_c``; the predicted ``v`` only shapes its feed-forward).
 
     ``schedule`` is ``(t_s, v_c)`` steps after ``origin_ns`` (``None``: the first request's
-    stamp), ``start_mps`` the ``v_c`` before the first step.
+    stamp; default :data:`STEP_SCHEDULE`), ``start_mps`` the ``v_c`` before the first step.
     """
 
     def __init__(
         self,
         section: Mapping[str, Any],
         *,
-        schedule: Sequence[tuple[float, float]] = STEP_SCHEDULE,
+        schedule: Sequence[tuple[float, float]] | None = None,
         start_mps: float = STEP_START_MPS,
         origin_ns: int | None = START_NS,
     ) -> None:
         n = int(section.get("horizon_steps", 50))
         self.n = n
         self.dt_s = float(section.get("dt_s", 0.1))
-        self.schedule = tuple(schedule)
+        self.schedule = tuple(STEP_SCHEDULE if schedule is None else schedule)
         self.start_mps = float(start_mps)
         self.origin_ns = origin_ns
 
@@ -158,8 +172,9 @@ def make_step_planner(section: Mapping[str, Any]) -> StepPlanner:
     return StepPlanner(section)
 
 
-def step_test_log(out_dir: Path) -> Path:
-    """Run the step test through the stack; return its frame log (candump)."""
+def step_test_log(out_dir: Path, *, progress: Callable[[float, float], None] | None = None) -> Path:
+    """Run the step test through the stack; return its frame log (candump).
+    ``progress(done_s, total_s)`` is called with the simulated time, about once a second."""
     from drive.bench.scenarios import run_lockstep
     from drive.sim.scenarios import build_scenario
 
@@ -180,14 +195,86 @@ def step_test_log(out_dir: Path) -> Path:
         stem="step-test",
         latency_s=0.0,
         planner_factory="drive.bench.actuator_id:make_step_planner",
+        on_step=None if progress is None else _every_second(progress, duration),
     )
     return run.log_path
 
 
+def _every_second(
+    progress: Callable[[float, float], None], total_s: float
+) -> Callable[[Any, Any, int], None]:
+    """A lock-step ``on_step`` hook calling ``progress`` at each whole simulated second."""
+    state = {"next_s": 1}
+
+    def on_step(_daemon: Any, _ecu: Any, now_ns: int) -> None:
+        done_s = (now_ns - START_NS) / 1e9
+        if done_s >= state["next_s"]:
+            state["next_s"] = int(done_s) + 1
+            progress(min(done_s, total_s), total_s)
+
+    return on_step
+
+
+def default_cache_dir() -> Path:
+    """Where identifications are kept across campaigns: ``$AMDRIVE_CACHE_DIR``, else
+    ``$XDG_CACHE_HOME/amdrive``, else ``~/.cache/amdrive``."""
+    if os.environ.get("AMDRIVE_CACHE_DIR"):
+        return Path(os.environ["AMDRIVE_CACHE_DIR"])
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "amdrive"
+
+
+def step_test_key() -> str:
+    """The content hash of the step test's inputs: its schedule, the fallback τ it runs
+    with, the interpreter's and numerics' versions and every file of
+    :data:`_STEP_TEST_SOURCES` (name and bytes). Equal keys give the same identification."""
+    import scipy
+
+    root = Path(__file__).resolve().parents[2]
+    digest = hashlib.sha256()
+    head = {
+        "schedule": [list(step) for step in STEP_SCHEDULE],
+        "start_mps": STEP_START_MPS,
+        "fixed_tau_s": FIXED_TAU_S,
+        "python": sys.version,
+        "numpy": np.__version__,
+        "scipy": scipy.__version__,
+    }
+    digest.update(json.dumps(head, sort_keys=True).encode())
+    for folder, pattern in _STEP_TEST_SOURCES:
+        for path in sorted((root / folder).rglob(pattern)):
+            digest.update(str(path.relative_to(root)).encode() + b"\0")
+            digest.update(path.read_bytes() + b"\0")
+    return digest.hexdigest()
+
+
+def _cached(path: Path, key: str) -> ActuatorIdentification | None:
+    """The identification recorded in ``path`` for ``key``; ``None`` if absent, unreadable
+    or of other inputs."""
+    try:
+        doc = json.loads(path.read_text())
+        if doc.get("key") != key:
+            return None
+        return ActuatorIdentification(
+            tau_s=float(doc["tau_s"]), tau_v=dict(doc["tau_v"]), source=str(doc["source"])
+        )
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
 def identify_on_sim(
-    out_dir: Path, *, log: Callable[[str], None] = lambda m: print(m, file=sys.stderr)
+    out_dir: Path,
+    *,
+    log: Callable[[str], None] = lambda m: print(m, file=sys.stderr),
+    cache_dir: Path | None = None,
+    progress: Callable[[float, float], None] | None = None,
 ) -> ActuatorIdentification:
     """Step test on the simulated car and sysid's fit of τ and τ(v) (see the module docstring).
+
+    The result is written to ``out_dir/identification.json`` and kept in ``cache_dir``
+    (default :func:`default_cache_dir`) under :func:`step_test_key`: a later call with the
+    same inputs, in any output folder, reuses it instead of running the test again.
+    ``progress(done_s, total_s)`` follows the step test's simulated time.
 
     Raises
     ------
@@ -196,19 +283,18 @@ def identify_on_sim(
     """
     from sysid.identify import identify, read_inputs
 
-    cache = out_dir / "identification.json"
-    schedule = [list(step) for step in STEP_SCHEDULE]
-    if cache.exists():
-        try:
-            doc = json.loads(cache.read_text())
-            if doc.get("schedule") == schedule:
-                log(f"reusing {cache} (delete it to identify again)")
-                return ActuatorIdentification(
-                    tau_s=float(doc["tau_s"]), tau_v=doc["tau_v"], source=str(doc["source"])
-                )
-        except (OSError, ValueError, KeyError, TypeError):
-            pass  # unreadable: identify again
-    path = step_test_log(out_dir)
+    key = step_test_key()
+    record = out_dir / "identification.json"
+    kept = (cache_dir or default_cache_dir()) / f"identification-{key[:24]}.json"
+    for path in (record, kept):
+        hit = _cached(path, key)
+        if hit is not None:
+            log(f"reusing {path}: the same step test inputs (delete it to identify again)")
+            if path != record:
+                out_dir.mkdir(parents=True, exist_ok=True)
+                write_atomic(record, path.read_bytes())
+            return hit
+    path = step_test_log(out_dir, progress=progress)
     ident = identify(read_inputs([path], progress=False))
     planner_part = ident.summary.get("planner", {})
     tau_s = float(planner_part["tau_s"])
@@ -241,20 +327,21 @@ def identify_on_sim(
         tau_v=tau_v,
         source=f"sysid fit of a simulated step test ({len(ident.fits)} steps, {path})",
     )
-    write_atomic(
-        cache,
-        json.dumps(
-            {
-                "schedule": schedule,
-                "tau_s": tau_s,
-                "tau_v": tau_v,
-                "source": result.source,
-                "summary": _jsonable(ident.summary),
-            },
-            indent=2,
-        )
-        + "\n",
-    )
+    doc = {
+        "key": key,
+        "schedule": [list(step) for step in STEP_SCHEDULE],
+        "tau_s": tau_s,
+        "tau_v": tau_v,
+        "source": result.source,
+        "summary": _jsonable(ident.summary),
+    }
+    text = json.dumps(doc, indent=2) + "\n"
+    write_atomic(record, text)
+    try:
+        kept.parent.mkdir(parents=True, exist_ok=True)
+        write_atomic(kept, text)
+    except (OSError, OutputError) as e:  # the result stands; only its reuse is lost
+        log(f"warning: identification not kept for reuse: {e}")
     return result
 
 
