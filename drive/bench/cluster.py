@@ -74,12 +74,20 @@ def parse_target(scheduler: str | None, cluster: str | None) -> tuple[str, int |
     return "scheduler", scheduler.strip()
 
 
+#: a worker's Dask settings for the bench: no statistical profiler (it samples the running
+#: task's stack every 10 ms, which costs a single-threaded run ~5-10 % of its time); the
+#: README's worker command sets the same by its environment variable
+WORKER_CONFIG = {"distributed.worker.profile.enabled": False}
+
+
 @contextmanager
 def client_for(target: tuple[str, int | str], *, timeout_s: float = 30.0) -> Iterator[Any]:
     """A ``distributed.Client`` of ``target`` (:func:`parse_target`); a ``LocalCluster`` of
-    single-threaded worker processes is started for ``local`` and closed after. A scheduler
-    that does not answer within ``timeout_s`` is a :class:`~drive.errors.DriveError`."""
+    single-threaded worker processes is started for ``local`` and closed after (with
+    :data:`WORKER_CONFIG`). A scheduler that does not answer within ``timeout_s`` is a
+    :class:`~drive.errors.DriveError`."""
     try:
+        import dask
         from distributed import Client, LocalCluster
     except ImportError as e:
         raise DriveError(
@@ -88,6 +96,7 @@ def client_for(target: tuple[str, int | str], *, timeout_s: float = 30.0) -> Ite
     kind, value = target
     if kind == "local":
         with (
+            dask.config.set(WORKER_CONFIG),
             LocalCluster(
                 n_workers=int(value),
                 threads_per_worker=1,
