@@ -15,11 +15,27 @@ from pathlib import Path
 from sysid.errors import OutputError
 
 
+def _umask() -> int:
+    """The process's umask, read without changing it where Linux shows it (``os.umask`` can
+    only be read by setting it, which would race with other threads creating files)."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("Umask:"):
+                return int(line.split()[1], 8)
+    except (OSError, ValueError, IndexError):
+        pass
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
 def write_atomic(path: str | os.PathLike[str], content: bytes | str) -> Path:
     """Write ``content`` (``str`` as UTF-8) to ``path`` atomically; return the path.
 
     The folder must exist. The temporary file (``.<name>.*.tmp`` in the same folder, so the
-    rename stays on one file system) is flushed to the disk before it replaces ``path``.
+    rename stays on one file system) is flushed to the disk before it replaces ``path``. The
+    file's mode is what ``open`` would give it, 0666 less the process's umask (0644 under the
+    usual 022), so that a copy into ``/etc/amdrive/`` is readable by the service's user.
 
     Raises
     ------
@@ -31,6 +47,7 @@ def write_atomic(path: str | os.PathLike[str], content: bytes | str) -> Path:
     fd, tmp = -1, ""
     try:
         fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
+        os.fchmod(fd, 0o666 & ~_umask())
         with os.fdopen(fd, "wb") as f:
             fd = -1
             f.write(data)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import errno
 import json
 import os
+import stat
 from pathlib import Path
 
 import pytest
@@ -60,3 +61,13 @@ def test_the_bench_writers_use_it() -> None:
         text = (root / name).read_text()
         assert "write_atomic(" in text, name
         assert ".write_text(json" not in text and "os.replace(" not in text, name
+
+
+@pytest.mark.parametrize(("umask", "mode"), [(0o022, 0o644), (0o077, 0o600), (0o002, 0o664)])
+def test_a_written_file_has_the_mode_the_umask_gives(tmp_path: Path, umask: int, mode: int) -> None:
+    old = os.umask(umask)
+    try:
+        path = write_atomic(tmp_path / "actuator.toml", "tau_s = 0.2\n")
+    finally:
+        os.umask(old)
+    assert stat.S_IMODE(path.stat().st_mode) == mode
