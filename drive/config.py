@@ -516,7 +516,7 @@ def validate_config(data: Mapping[str, Any], *, source: str = "config") -> Drive
     try:
         return DriveConfig.model_validate(data)
     except ValidationError as e:
-        raise ConfigError(f"{source}: " + "; ".join(_format_errors(e))) from e
+        raise ConfigError(f"{source}: " + "; ".join(format_validation_errors(e))) from e
 
 
 def validate_section(model: type[_M], data: Any, *, path: str, source: str = "config") -> _M:
@@ -527,10 +527,12 @@ def validate_section(model: type[_M], data: Any, *, path: str, source: str = "co
     try:
         return model.model_validate(data)
     except ValidationError as e:
-        raise ConfigError(f"{source}: " + "; ".join(_format_errors(e, prefix=path))) from e
+        problems = format_validation_errors(e, prefix=path)
+        raise ConfigError(f"{source}: " + "; ".join(problems)) from e
 
 
-def _format_errors(error: ValidationError, prefix: str = "") -> list[str]:
+def format_validation_errors(error: ValidationError, prefix: str = "") -> list[str]:
+    """Each error of ``error`` as ``field.path: problem`` (``prefix`` before the path)."""
     lines = []
     for item in error.errors():
         parts = [str(p) for p in item["loc"] if not str(p).startswith("function-")]

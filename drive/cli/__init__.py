@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
+import re
 import sys
 import traceback
 from collections.abc import Sequence
@@ -73,18 +75,37 @@ def _is_bad_input(exc: BaseException) -> bool:
     return isinstance(exc, ValidationError | ValueError | FileNotFoundError)
 
 
+#: where a native library's message names its own source (``... at /root/.cargo/.../x.rs:447.``)
+_NATIVE_SOURCE = re.compile(r"\s+at \S+\.rs:\d+\.?$")
+
+
 def one_line(exc: BaseException) -> str:
     """The message of ``exc`` on one line (a quoted name may hold a newline); the exception's
-    type when it has no message (``MemoryError``)."""
-    return " ".join(str(exc).split()) or type(exc).__name__
+    type when it has no message (``MemoryError``). A pydantic ``ValidationError`` is said as
+    ``field: problem`` per error, without pydantic's types and links; a native library's
+    source location is left out."""
+    from pydantic import ValidationError
+
+    from drive.config import format_validation_errors
+
+    if isinstance(exc, ValidationError):
+        text = "; ".join(format_validation_errors(exc))
+    else:
+        text = str(exc)
+    return _NATIVE_SOURCE.sub("", " ".join(text.split())) or type(exc).__name__
 
 
 def check_out_dir(args: argparse.Namespace) -> None:
     """Refuse an ``--out`` that is a file before the work starts, not after it (a benchmark
     ran for minutes, then failed to create its folder and lost every result)."""
     out = getattr(args, "out", None)
-    if isinstance(out, Path) and out.exists() and not out.is_dir():
+    if not isinstance(out, Path):
+        return
+    if out.exists() and not out.is_dir():
         raise ValueError(f"--out {out}: exists and is not a folder")
+    above = next((p for p in out.parents if p.exists()), None)
+    if above is not None and not above.is_dir():
+        raise ValueError(f"--out {out}: {above} is not a folder")
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -97,6 +118,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("error: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:
+        # the reader went away (``amdrive config show | head``): not an error of ours; stdout
+        # is pointed at /dev/null so that the interpreter's final flush does not fail again
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return EXIT_OK
     except Exception as exc:  # the top-level handler: never a bare traceback
         if args.debug:
             traceback.print_exc()

@@ -41,3 +41,21 @@ def test_environment_override_shows_in_the_effective_config(
 def test_missing_file_exits_2(capsys: pytest.CaptureFixture[str]) -> None:
     assert cli.main(["config", "check", "/nonexistent/car.toml"]) == 2
     assert "no such config file" in capsys.readouterr().err
+
+
+def test_a_reader_that_goes_away_is_not_an_error() -> None:
+    # ``amdrive config show | head -1``: the pipe closes before the output is written
+    import subprocess
+    import sys
+
+    amdrive = Path(sys.executable).with_name("amdrive")
+    proc = subprocess.Popen(
+        [str(amdrive), "config", "show", str(DEPLOY / "car.toml")],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+    )
+    assert proc.stdout is not None and proc.stderr is not None
+    proc.stdout.close()
+    err = proc.stderr.read().decode()
+    assert proc.wait(timeout=60) == 0, err
+    assert err == ""

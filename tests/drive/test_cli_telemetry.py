@@ -100,4 +100,15 @@ def test_bad_count_is_a_usage_error(capsys: pytest.CaptureFixture[str]) -> None:
 def test_no_daemon_to_connect_to_is_an_error(capsys: pytest.CaptureFixture[str]) -> None:
     endpoint = f"tcp/127.0.0.1:{free_port()}"  # nobody listens there
     assert cli.main(["telemetry", "echo", "x/**", "--connect", endpoint, "--count", "1"]) == 1
-    assert "error: cannot connect to zenoh" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "error: cannot connect to zenoh" in err
+    assert ".rs:" not in err and ".cargo" not in err  # the library's own source is not ours
+
+
+def test_a_bad_endpoint_names_the_option_not_the_validator(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    assert cli.main(["telemetry", "echo", "x/**", "--connect", "garbage", "--count", "1"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: connect: 'garbage' is not a Zenoh endpoint")
+    assert "pydantic" not in err and "type=" not in err and len(err.splitlines()) == 1
