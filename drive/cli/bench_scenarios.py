@@ -142,30 +142,46 @@ def _run(args: argparse.Namespace) -> int:
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
 
-    bar = _progress(len(names) * len(actuators) * args.seeds)
+    bars: list[Any] = []  # the progress bar on the terminal, if any
 
     def log(message: str) -> None:
-        if bar is None:
+        if not bars:
             print(message, file=sys.stderr, flush=True)
         else:
-            bar.write(message, file=sys.stderr)
+            bars[-1].write(message, file=sys.stderr)
 
     seen = {"collisions": 0, "failed": 0}
 
     def on_run(row: Mapping[str, Any]) -> None:
         seen["collisions"] += bool(row.get("collision"))
         seen["failed"] += bool(row.get("error"))
-        if bar is not None:
-            bar.set_postfix(seen, refresh=False)
-            bar.update(1)
+        if bars:
+            bars[-1].set_postfix(seen, refresh=False)
+            bars[-1].update(1)
 
     needs_tau = any(a != "linear" for a in actuators)
     if needs_tau and args.tau_from == "sysid":
         log("identifying tau: speed step test on the simulated car, fitted with sysid ...")
-        ident = identify_on_sim(out / "sysid", log=log)
+        step = _progress(None, unit="s", desc="step test")
+
+        def step_done(done_s: float, total_s: float) -> None:
+            if step is not None:
+                step.total = round(total_s)
+                step.update(round(done_s) - step.n)
+
+        bars += [] if step is None else [step]
+        try:
+            ident = identify_on_sim(out / "sysid", log=log, progress=step_done)
+        finally:
+            if step is not None:
+                step.close()
+                bars.clear()
     else:
         ident = fixed_identification()
-    log(f"tau {ident.tau_s:.3f} s ({ident.source})")
+    if needs_tau:  # the linear model has no tau
+        log(f"tau {ident.tau_s:.3f} s ({ident.source})")
+    bar = _progress(len(names) * len(actuators) * args.seeds, unit="run", desc="runs")
+    bars += [] if bar is None else [bar]
     try:
         results, doc = bench_scenarios(
             names,
@@ -215,16 +231,17 @@ def _run(args: argparse.Namespace) -> int:
     return 1 if args.check and (collisions or off_road or failed) else 0
 
 
-def _progress(total: int) -> Any:
-    """A tqdm bar over the runs on stderr (done / total, ETA, collisions so far), or ``None``
-    where tqdm is not installed (it comes with the ``bench`` extra) or stderr is no terminal."""
+def _progress(total: int | None, *, unit: str, desc: str) -> Any:
+    """A tqdm bar on stderr (done / total, ETA; the runs' bar adds the collisions so far), or
+    ``None`` where tqdm is not installed (it comes with the ``bench`` extra) or stderr is no
+    terminal."""
     try:
         from tqdm import tqdm
     except ImportError:
         return None
     if not sys.stderr.isatty():
         return None
-    return tqdm(total=total, unit="run", file=sys.stderr, dynamic_ncols=True)
+    return tqdm(total=total, unit=unit, desc=desc, file=sys.stderr, dynamic_ncols=True)
 
 
 def _below(value: object, limit: float) -> bool:
