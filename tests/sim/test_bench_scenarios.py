@@ -344,3 +344,21 @@ def test_a_terminal_gets_a_progress_bar_over_the_runs_with_the_collisions_so_far
     assert main([*argv, "--no-plots", "--out", str(tmp_path)]) == 0
     shown = terminal.getvalue()
     assert "3/3" in shown and "collisions=1" in shown
+    assert "tau" not in shown  # the linear model has none
+
+    # a model with tau: the step test's bar over its simulated seconds comes first
+    from drive.bench import actuator_id
+
+    def step_test(out_dir: Path, *, log: Any, progress: Any, **kwargs: object) -> Any:
+        for done in range(1, 85):
+            progress(float(done), 84.0)
+        return actuator_id.fixed_identification()
+
+    monkeypatch.setattr(actuator_id, "identify_on_sim", step_test)
+    terminal.seek(0)
+    terminal.truncate()
+    argv[5] = "first-order"
+    assert main([*argv, "--no-plots", "--out", str(tmp_path)]) == 0
+    shown = terminal.getvalue()
+    assert "step test" in shown and "84/84" in shown
+    assert shown.index("84/84") < shown.index("3/3")
