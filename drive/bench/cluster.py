@@ -75,8 +75,8 @@ def parse_target(scheduler: str | None, cluster: str | None) -> tuple[str, int |
 
 
 #: a worker's Dask settings for the bench: no statistical profiler (it samples the running
-#: task's stack every 10 ms, which costs a single-threaded run ~5-10 % of its time); the
-#: README's worker command sets the same by its environment variable
+#: task's stack every 10 ms, for a dashboard the bench does not start); the README's worker
+#: command sets the same by its environment variable
 WORKER_CONFIG = {"distributed.worker.profile.enabled": False}
 
 
