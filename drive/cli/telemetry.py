@@ -4,14 +4,24 @@
 ``listen`` endpoints from the config (loopback by default) or to ``--connect`` endpoints (the
 car from a laptop), and never listen themselves. ``record`` writes MCAP with JSON messages and
 their JSON schemas (``jsonschema`` encoding), which Foxglove and PlotJuggler open.
+
+Both stop at ``--count``, ``--duration`` or a signal: SIGINT (Ctrl-C), SIGTERM (systemd, docker
+stop, ``timeout``) and SIGHUP (a closed terminal) end the recording with a complete MCAP file
+(summary and footer written) and exit status 0. ``record`` closes a chunk and hands it to the
+OS every ``--flush-interval`` seconds, so a SIGKILL or a power cut of the recorder loses at most
+that interval's messages, and the file read up to its last chunk holds the rest.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import signal
 import sys
+import threading
 import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, BinaryIO
 
@@ -44,6 +54,14 @@ def add_subparser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser
     record.add_argument(
         "--keyexpr", default="amdrive/**", help="key expression (default: amdrive/**)"
     )
+    record.add_argument(
+        "--flush-interval",
+        type=float,
+        default=1.0,
+        metavar="S",
+        help="close a chunk and write it out every S seconds (default 1.0): what a SIGKILL "
+        "of the recorder can lose",
+    )
     record.set_defaults(func=_record)
 
     schemas = subparsers.add_parser("schemas", help="write the JSON schemas of every message")
@@ -67,14 +85,43 @@ def _client_config(args: argparse.Namespace) -> Any:
     return zenoh_config(client)
 
 
-def _drain(args: argparse.Namespace, keyexpr: str, handle: Any) -> int:
-    """Subscribe and call ``handle(sample)`` until --count, --duration or Ctrl-C."""
+#: the signals that end ``echo`` and ``record`` cleanly
+_STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+
+
+@contextmanager
+def _stop_on_signals() -> Iterator[threading.Event]:
+    """An event set by SIGINT, SIGTERM or SIGHUP while inside (the previous handlers are put
+    back after). A flag, not an exception: a signal never interrupts the writing of a file."""
+    stop = threading.Event()
+    if threading.current_thread() is not threading.main_thread():
+        yield stop  # signal handlers can only be set in the main thread
+        return
+    before = {sig: signal.signal(sig, lambda _s, _f: stop.set()) for sig in _STOP_SIGNALS}
+    try:
+        yield stop
+    finally:
+        for sig, handler in before.items():
+            signal.signal(sig, handler)
+
+
+def _drain(
+    args: argparse.Namespace,
+    keyexpr: str,
+    handle: Any,
+    *,
+    every: tuple[float, Callable[[], None]] | None = None,
+) -> int:
+    """Subscribe and call ``handle(sample)`` until --count, --duration or a stop signal
+    (:data:`_STOP_SIGNALS`); ``every = (period_s, call)`` calls ``call`` each period."""
     import zenoh
 
     from drive.errors import TelemetryError
 
     if args.count is not None and args.count < 1:
         raise ValueError("--count must be >= 1")
+    if every is not None and not 0 < every[0] < float("inf"):
+        raise ValueError(f"--flush-interval must be a finite number > 0, got {every[0]}")
     conf = _client_config(args)
     try:
         session = zenoh.open(conf)
@@ -82,10 +129,14 @@ def _drain(args: argparse.Namespace, keyexpr: str, handle: Any) -> int:
         raise TelemetryError(f"cannot connect to zenoh: {e}") from e
     n = 0
     deadline = None if args.duration is None else time.monotonic() + args.duration
-    with session:
+    due = None if every is None else time.monotonic() + every[0]
+    with session, _stop_on_signals() as stop:
         sub = session.declare_subscriber(keyexpr, zenoh.handlers.RingChannel(1024))
         try:
-            while deadline is None or time.monotonic() < deadline:
+            while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
+                if every is not None and due is not None and time.monotonic() >= due:
+                    every[1]()
+                    due = time.monotonic() + every[0]
                 sample = sub.try_recv()
                 if sample is None:
                     time.sleep(_POLL_S)
@@ -94,8 +145,6 @@ def _drain(args: argparse.Namespace, keyexpr: str, handle: Any) -> int:
                 n += 1
                 if args.count is not None and n >= args.count:
                     break
-        except KeyboardInterrupt:
-            pass
         finally:
             sub.undeclare()
     return n
@@ -140,6 +189,10 @@ class McapJsonWriter:
         )  # fmt: skip
         self.messages += 1
 
+    def flush(self) -> None:
+        """Close the chunk in progress and hand everything to the OS (mcap's ``flush``)."""
+        self._writer.flush()
+
     def finish(self) -> None:
         """Write the summary; the file is complete after this."""
         self._writer.finish()
@@ -168,6 +221,7 @@ def _record(args: argparse.Namespace) -> int:
                 args,
                 args.keyexpr,
                 lambda s: writer.write(str(s.key_expr), s.payload.to_bytes(), time.time_ns()),
+                every=(args.flush_interval, writer.flush),
             )
         finally:
             writer.finish()  # a complete file even after Ctrl-C or an error

@@ -3,7 +3,11 @@
 from __future__ import annotations
 
 import json
+import signal
+import subprocess
+import sys
 import threading
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -112,3 +116,69 @@ def test_a_bad_endpoint_names_the_option_not_the_validator(
     err = capsys.readouterr().err
     assert err.startswith("error: connect: 'garbage' is not a Zenoh endpoint")
     assert "pydantic" not in err and "type=" not in err and len(err.splitlines()) == 1
+
+
+def _recorder(endpoint: str, out: Path) -> subprocess.Popen[bytes]:
+    """``amdrive telemetry record`` as its own process, flushing a chunk every 0.2 s, once it
+    has written its first chunk."""
+    amdrive = Path(sys.executable).with_name("amdrive")
+    proc = subprocess.Popen(
+        [str(amdrive), "telemetry", "record", str(out), "--keyexpr", "**", "--connect",
+         endpoint, "--flush-interval", "0.2"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+    )  # fmt: skip
+    deadline = time.monotonic() + 60
+    while _messages_so_far(out) < 20:
+        assert proc.poll() is None, proc.communicate()
+        assert time.monotonic() < deadline, "the recorder wrote no chunk"
+        time.sleep(0.1)
+    return proc
+
+
+def _messages_so_far(path: Path) -> int:
+    """The messages in the complete chunks of ``path``, read as a stream (no summary needed)."""
+    from mcap.exceptions import EndOfFile, InvalidMagic
+    from mcap.records import Message
+    from mcap.stream_reader import StreamReader
+
+    if not path.exists():
+        return 0
+    n = 0
+    with path.open("rb") as f:
+        try:
+            for record in StreamReader(f, emit_chunks=False).records:
+                n += isinstance(record, Message)
+        except (EndOfFile, InvalidMagic):
+            pass
+    return n
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGHUP, signal.SIGINT])
+def test_a_stop_signal_ends_the_recording_with_a_complete_file(
+    publishing: str, tmp_path: Path, sig: signal.Signals
+) -> None:
+    from mcap.reader import make_reader
+
+    out = tmp_path / "rec.mcap"
+    proc = _recorder(publishing, out)
+    proc.send_signal(sig)
+    _, err = proc.communicate(timeout=30)
+    assert proc.returncode == 0, err.decode()
+    with out.open("rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        messages = list(reader.iter_messages())
+    assert summary is not None and summary.statistics is not None
+    assert summary.statistics.message_count == len(messages) >= 20
+    assert f"{len(messages)} messages -> {out}" in err.decode()
+
+
+def test_a_killed_recorder_loses_at_most_its_last_chunk(publishing: str, tmp_path: Path) -> None:
+    out = tmp_path / "rec.mcap"
+    proc = _recorder(publishing, out)
+    before = _messages_so_far(out)
+    time.sleep(1.0)  # five more flush intervals of two 50 Hz channels: ~100 messages
+    proc.kill()
+    proc.communicate(timeout=30)
+    after = _messages_so_far(out)
+    assert after >= before + 40  # the chunks written in that second are readable

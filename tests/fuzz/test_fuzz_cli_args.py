@@ -74,6 +74,7 @@ BAD_ARGS: list[tuple[str, list[str]]] = [
     ("bench scenarios", ["--out", "/etc/passwd", "/dev/null/x"]),
     ("telemetry echo", ["--count", "0", "-1", "nan", "abc"]),
     ("telemetry record", ["--count", "0", "-1", "nan"]),
+    ("telemetry record", ["--flush-interval", "0", "-1", "nan", "inf", "abc"]),
     ("telemetry schemas", ["--out", "/etc/passwd"]),
     ("config check", ["file", "/nonexistent.toml", "/dev/zero", "/", "/etc/passwd"]),
     ("config show", ["file", "/nonexistent.toml", "/dev/zero", "/etc/passwd"]),
