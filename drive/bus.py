@@ -23,12 +23,13 @@ import threading
 import time
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any
 
 import can
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from can_dbc.codec import Frame
+from drive.config import BusInterface
 from drive.errors import BusError
 
 _LOG = logging.getLogger(__name__)
@@ -44,7 +45,7 @@ class BusConfig(BaseModel):
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
-    interface: Literal["socketcan", "virtual", "udp_multicast"] = "socketcan"
+    interface: BusInterface = "socketcan"
     channel: str = Field("vcan0", min_length=1)
     bitrate: int = Field(500_000, gt=0, description="set on the interface by deploy/, not here")
     receive_own_messages: bool = False

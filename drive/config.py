@@ -39,6 +39,7 @@ from pydantic import (
     ConfigDict,
     Field,
     ValidationError,
+    ValidationInfo,
     field_validator,
     model_validator,
 )
@@ -81,11 +82,18 @@ class VehicleConfig(_Section):
     )
 
 
+#: the python-can interfaces the daemon opens (drive/bus.py: reconnects, filters, echo rules)
+BusInterface = Literal["socketcan", "virtual", "udp_multicast"]
+#: the frame log's formats, by file extension (drive/framelog.py: python-can's writers that
+#: survive a kill and rotate)
+FrameLogFormat = Literal["blf", "asc", "log"]
+
+
 class BusConfig(_Section):
     """Where the CAN frames go; read by the bus module (``can.Bus(**...)``)."""
 
-    interface: str = "virtual"
-    channel: str = "vcan0"
+    interface: BusInterface = "virtual"
+    channel: Annotated[str, Field(min_length=1)] = "vcan0"
     bitrate: Annotated[int, Field(gt=0, le=8_000_000)] = 500_000
     udp_port: Annotated[int, Field(gt=0, lt=65536)] = 43113  # udp_multicast only
     # None: the DBC shipped with amdrive (can_dbc/amdrive_vehicle.dbc)
@@ -337,11 +345,22 @@ class LoggingConfig(_Section):
 
     level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = "INFO"
     frame_log_path: str | None = None  # None: no frame log
-    frame_log_format: Literal["blf", "asc", "log", "csv", "trc", "mf4"] = "blf"
+    frame_log_format: FrameLogFormat = "blf"
     rotation_max_bytes: Annotated[int, Field(gt=0)] = 64 * 1024 * 1024
     rotation_keep: Annotated[int, Field(ge=1, le=10_000)] = 20  # rotated files kept
     # text logs are pushed to the OS at least this often: what a SIGKILL can lose at most
     frame_log_flush_s: Annotated[float, Field(gt=0.0, le=60.0)] = 1.0
+
+    @field_validator("frame_log_format", mode="after")
+    @classmethod
+    def _format_is_the_extension(cls, fmt: str, info: ValidationInfo) -> str:
+        # python-can writes the format of the file's extension: never silently another
+        path = info.data.get("frame_log_path")
+        if path is not None and Path(path).suffix.lower().lstrip(".") != fmt:
+            raise ValueError(
+                f"{fmt!r} does not match frame_log_path {path!r} (the extension sets the format)"
+            )
+        return fmt
 
 
 #: ``planner.limits.accel_bound`` when the config does not set it (the paper's is ``"command"``)

@@ -52,9 +52,8 @@ from typing import Any, Literal
 import can
 from pydantic import ValidationError
 
-from can_dbc.codec import Codec
 from can_dbc.errors import CanDbcError
-from can_dbc.mapping import SYSTEM_STATES, default_mapping
+from can_dbc.mapping import SYSTEM_STATES
 from can_dbc.monitor import ReceptionMonitor
 from drive import sdnotify
 from drive.bus import BusConfig as LinkConfig
@@ -69,6 +68,7 @@ from drive.daemon_support import (
     link_config,
     neutral_values,
     shutdown_event,
+    vehicle_contract,
 )
 from drive.errors import ConfigError, TelemetryError
 from drive.framelog import FrameLog, FrameLogConfig
@@ -145,11 +145,7 @@ class Daemon:
         self.planner_config = planner_config(cfg.planner)
         self._clock = clock_ns
         self._wall = wall_clock_ns
-        try:
-            codec = Codec.from_file(cfg.bus.dbc) if cfg.bus.dbc else Codec.default()
-            self.mapping = default_mapping().bind(codec)
-        except CanDbcError as e:
-            raise ConfigError(f"bus.dbc: {e}") from e
+        codec, self.mapping = vehicle_contract(cfg)
         self.codec = codec
         self.monitor = ReceptionMonitor(codec, self.mapping.input_messages)
         # message -> [(watchdog group, quantities of the group in that message)]
@@ -185,13 +181,6 @@ class Daemon:
             except ValidationError as e:
                 msg = e.errors()[0]["msg"].removeprefix("Value error, ")
                 raise ConfigError(f"logging.frame_log_path: {msg}") from e
-            suffix = self._frame_log_config.path.suffix.lower().lstrip(".")
-            if suffix != cfg.logging.frame_log_format:
-                # python-can writes the format of the file's extension: never silently another
-                raise ConfigError(
-                    f"logging.frame_log_format: {cfg.logging.frame_log_format!r} does not match "
-                    f"frame_log_path {cfg.logging.frame_log_path!r} (the extension sets the format)"
-                )
         self.counters = DaemonCounters()
         self.ticks: list[TickRecord] = []
         self._record = record_ticks

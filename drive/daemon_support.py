@@ -12,7 +12,9 @@ from typing import Any
 
 from pydantic import ValidationError
 
-from can_dbc.mapping import SYSTEM_STATES
+from can_dbc.codec import Codec
+from can_dbc.errors import CanDbcError
+from can_dbc.mapping import SYSTEM_STATES, BoundMapping, default_mapping
 from drive.bus import BusConfig as LinkConfig
 from drive.config import DriveConfig
 from drive.core import TickOutput
@@ -91,6 +93,17 @@ def link_config(cfg: DriveConfig) -> LinkConfig:
         first = e.errors()[0]
         loc = ".".join(str(p) for p in first["loc"])
         raise ConfigError(f"bus.{loc}: {first['msg']}") from e
+
+
+def vehicle_contract(cfg: DriveConfig) -> tuple[Codec, BoundMapping]:
+    """The codec of ``bus.dbc`` (amdrive's own DBC when unset) and amdrive's mapping bound to
+    it (:class:`ConfigError` naming ``bus.dbc`` when the file cannot be read or lacks a
+    message or signal the mapping needs)."""
+    try:
+        codec = Codec.from_file(cfg.bus.dbc) if cfg.bus.dbc else Codec.default()
+        return codec, default_mapping().bind(codec)
+    except CanDbcError as e:
+        raise ConfigError(f"bus.dbc: {e}") from e
 
 
 def load_factory(factory: str) -> Callable[[Any], Any]:

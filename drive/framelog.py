@@ -41,13 +41,15 @@ import threading
 import time
 from datetime import datetime
 from pathlib import Path
+from typing import get_args
 
 import can
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
+from drive.config import FrameLogFormat
 from drive.errors import FrameLogError
 
-SUPPORTED_SUFFIXES = (".log", ".asc", ".blf")
+SUPPORTED_SUFFIXES = tuple(f".{fmt}" for fmt in get_args(FrameLogFormat))
 
 
 class FrameLogConfig(BaseModel):

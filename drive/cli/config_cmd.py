@@ -24,11 +24,14 @@ def add_subparser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser
 
 def _load(file: Path | None) -> Any:
     from drive.config import load_config
+    from drive.daemon_support import vehicle_contract
     from drive.planner_adapter import planner_config
 
     cfg = load_config(file)
-    # the daemon validates [planner] with the planner's own model: so does the check
+    # the daemon validates [planner] with the planner's own model and binds its mapping to
+    # bus.dbc: so does the check
     planner_config(cfg.planner, source=str(file or "defaults"))
+    vehicle_contract(cfg)
     return cfg
 
 

@@ -230,3 +230,62 @@ def test_sim_and_steptest_configs_unreadable_toml(
     status, _, err = run_cli(main, argv)
     assert_clean_failure(status, err)
     assert str(path) in err
+
+
+_DAEMON_SECTIONS = {
+    "bus": {
+        "interface": st.sampled_from(
+            ["socketcan", "virtual", "udp_multicast", "pcan", "", "VIRTUAL"]
+        ),
+        "channel": st.sampled_from(["vcan0", "can0", "", "amdrive-sim"]),
+        "bitrate": st.sampled_from([500_000, 0, -1, 1_000_000, 9_000_000]),
+        "udp_port": st.sampled_from([43113, 0, 65536, 1]),
+        "dbc": st.sampled_from(
+            [
+                str(Path(__file__).parents[2] / "can_dbc" / "amdrive_vehicle.dbc"),
+                "/etc/passwd",
+                "/nonexistent.dbc",
+                str(Path(__file__).parents[1] / "data" / "sysid_vehicle.dbc"),
+            ]
+        ),
+    },
+    "logging": {
+        "frame_log_path": st.sampled_from(
+            ["f.blf", "f.log", "f.asc", "f.csv", "f.LOG", "f", "d/f.trc"]
+        ),
+        "frame_log_format": st.sampled_from(["blf", "asc", "log", "csv", "trc", "mf4", "BLF"]),
+        "level": st.sampled_from(["INFO", "debug"]),
+    },
+}
+
+
+@st.composite
+def daemon_configs(draw: st.DrawFn) -> str:
+    """A config of plausible and nearly plausible [bus] and [logging] values."""
+    lines = []
+    for section, fields in _DAEMON_SECTIONS.items():
+        lines.append(f"[{section}]")
+        for name in draw(
+            st.lists(st.sampled_from(sorted(fields)), max_size=len(fields), unique=True)
+        ):
+            lines.append(f"{name} = {toml_value(draw(fields[name]))}")
+    return "\n".join(lines) + "\n"
+
+
+@fuzz_settings(80)
+@given(daemon_configs())
+def test_config_check_accepts_exactly_what_the_daemon_accepts(
+    tmp_path_factory: pytest.TempPathFactory, doc: str
+) -> None:
+    from drive.daemon import Daemon
+
+    folder = tmp_path_factory.mktemp("cfg")
+    path = folder / "car.toml"
+    path.write_text(doc.replace('frame_log_path = "', f'frame_log_path = "{folder}/'))
+    status, _, err = run_cli(main, ["config", "check", str(path)])
+    try:
+        Daemon(load_config(path, env={}), planner_mode="inline").close()
+    except ConfigError as e:
+        assert status == 2, f"config check said ok, the daemon refused: {e}"
+        return
+    assert status == 0, f"the daemon accepts what config check refused: {err}"
