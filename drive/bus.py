@@ -12,6 +12,11 @@ an exception ends the thread unless a listener's ``on_error`` handles it (python
 listeners it dispatches to, and its ``on_error`` -- reached only by errors of the bus itself --
 marks the bus failed; a supervisor thread then shuts it down and reopens it, waiting
 ``reconnect_initial_s`` doubling up to ``reconnect_max_s`` between attempts.
+
+A node never gets its own frames back from the link: ``socketcan`` and ``virtual`` do not
+return them (``receive_own_messages`` off), and on ``udp_multicast``, whose multicast loopback
+does, :class:`CanLink` drops each echo of a frame it sent (:class:`_OwnEchoes`). So a received
+frame with one of the daemon's transmit IDs was sent by another node.
 """
 
 from __future__ import annotations
@@ -115,6 +120,48 @@ class LinkStats:
     tx_frames: int = 0
     tx_errors: int = 0
     tx_dropped: int = 0
+    own_echoes: int = 0  # udp_multicast's loopback of our own frames, dropped
+
+
+#: how long a sent frame waits for its loopback echo on ``udp_multicast``
+ECHO_WINDOW_S = 1.0
+
+
+class _OwnEchoes:
+    """The frames a ``udp_multicast`` bus sent, until their echo comes back.
+
+    Every socket in the multicast group, the sender's own included, receives each datagram
+    (``IP_MULTICAST_LOOP``; python-can cannot turn it off), so there a node gets its own frames
+    back, which ``socketcan`` (without ``CAN_RAW_RECV_OWN_MSGS``) and ``virtual`` (without
+    ``receive_own_messages``) never give it. A received frame equal to one sent within
+    :data:`ECHO_WINDOW_S` (ID, width and data) is that echo, once. Another sender's frame of
+    the same ID would need the same counter and checksum in the same second to be mistaken for
+    one: its next frame would not.
+    """
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._sent: collections.deque[tuple[float, tuple[int, bool, bytes]]] = collections.deque()
+
+    def sent(self, msg: can.Message) -> None:
+        with self._lock:
+            self._sent.append((time.monotonic(), _frame_key(msg)))
+
+    def is_echo(self, msg: can.Message) -> bool:
+        key = _frame_key(msg)
+        with self._lock:
+            horizon = time.monotonic() - ECHO_WINDOW_S
+            while self._sent and self._sent[0][0] < horizon:
+                self._sent.popleft()
+            for i, (_, sent) in enumerate(self._sent):
+                if sent == key:
+                    del self._sent[i]
+                    return True
+        return False
+
+
+def _frame_key(msg: can.Message) -> tuple[int, bool, bytes]:
+    return (msg.arbitration_id, msg.is_extended_id, bytes(msg.data))
 
 
 class _RateLimitedLog:
@@ -145,6 +192,10 @@ class _Dispatch(can.Listener):
 
     def on_message_received(self, msg: can.Message) -> None:
         stats = self._link.stats
+        echoes = self._link._echoes
+        if echoes is not None and echoes.is_echo(msg):
+            stats.own_echoes += 1  # our own frame back, not a frame of the bus
+            return
         stats.rx_frames += 1
         if msg.is_error_frame:
             stats.error_frames += 1
@@ -202,6 +253,7 @@ class CanLink:
         self._filters = filters
         self._bus_factory = bus_factory
         self._dispatch = _Dispatch(self, self._listeners)
+        self._echoes = _OwnEchoes() if config.interface == "udp_multicast" else None
         self._bus: can.BusABC | None = None
         self._failed = threading.Event()
         self._stopping = threading.Event()
@@ -256,6 +308,8 @@ class CanLink:
         if bus is None or not self._connected.is_set():
             self.stats.tx_dropped += 1
             return False
+        if self._echoes is not None:
+            self._echoes.sent(msg)  # before: the echo can arrive before send() returns
         try:
             bus.send(msg)
         except can.CanError as e:

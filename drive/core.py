@@ -134,6 +134,8 @@ class DriveCore:
         self._stamps: dict[str, int | None] = dict.fromkeys(cfg.safety.input_timeouts_s)
         self._last_tick_ns: int | None = None
         self._last_pose_stamp: int | None = None
+        # the first frame another node sent with one of amdrive's transmit IDs (on_foreign_command)
+        self.foreign_sender: str | None = None
         # the obstacle message last read as arrays (the AEB resamples it every command tick)
         self._tracks: tuple[ObstaclesMsg, list[ObstacleTrack]] | None = None
         n = int(cfg.planner.get("horizon_steps", 50))
@@ -158,6 +160,13 @@ class DriveCore:
             self.estimator.on_imu(v["yaw_rate_radps"], v.get("accel_lon_mps2", 0.0), stamp_ns)
         elif group == "steering" and "steer_wheel_angle_rad" in v:
             self.estimator.on_steering(v["steer_wheel_angle_rad"], stamp_ns)
+
+    def on_foreign_command(self, detail: str) -> None:
+        """Another node sent a frame with one of amdrive's transmit IDs (``detail`` says which
+        and when). The first is kept until the process ends: the gate's fault
+        ``command_id_seen`` stays latched."""
+        if self.foreign_sender is None:
+            self.foreign_sender = detail
 
     def _latest_input(self, topic: str, now_ns: int) -> tuple[BaseModel, float] | None:
         if self.inputs is None:
@@ -292,6 +301,7 @@ class DriveCore:
                 planner_ok=self.plans.planner_ok,
                 request=request,
                 aeb=aeb,
+                foreign_sender=self.foreign_sender,
             ),
             now_ns,
         )

@@ -147,6 +147,11 @@ class Daemon:
         self._wall = wall_clock_ns
         codec, self.mapping = vehicle_contract(cfg)
         self.codec = codec
+        # the frames only amdrive may send: one of them received means another sender
+        self.own_ids: frozenset[tuple[int, bool]] = frozenset(
+            (spec.frame_id, spec.message.is_extended_frame)
+            for spec in map(codec.spec, self.mapping.command_messages)
+        )
         self.monitor = ReceptionMonitor(codec, self.mapping.input_messages)
         # message -> [(watchdog group, quantities of the group in that message)]
         self._groups: dict[str, list[tuple[str, tuple[str, ...]]]] = {}
@@ -241,7 +246,7 @@ class Daemon:
             self._link = CanLink(
                 self.link_config,
                 [self._on_link_frame],
-                filters=can_filters(self.monitor.frame_ids),
+                filters=can_filters((*self.monitor.frame_ids, *self.own_ids)),
                 sent_listeners=sent,
             )
             self._link.start()
@@ -418,6 +423,9 @@ class Daemon:
         self.counters.rx_frames += 1
         if self.frame_log is not None:
             self.frame_log.on_message_received(msg)
+        if (msg.arbitration_id, msg.is_extended_id) in self.own_ids:
+            self._foreign_command(msg, stamp_ns)
+            return None
         decoded = self.monitor.update(msg, stamp_ns)
         if decoded is None:
             self.counters.rx_rejected += 1
@@ -431,6 +439,19 @@ class Daemon:
             (group, {q: float(quantities[q]) for q in names})
             for group, names in self._groups.get(name, ())
         ]
+
+    def _foreign_command(self, msg: can.Message, stamp_ns: int) -> None:
+        # the bus does not give a node its own frames back (CanLink drops udp_multicast's
+        # loopback echo): this one came from another sender
+        self.counters.foreign_command_frames += 1
+        name = self.codec.spec_for(msg.arbitration_id, msg.is_extended_id)
+        detail = (
+            f"{name.name if name else hex(msg.arbitration_id)} (0x{msg.arbitration_id:X}#"
+            f"{bytes(msg.data).hex().upper()}) from another sender"
+        )
+        if self.core.foreign_sender is None:
+            log.error("another node sends amdrive's command frames: %s", detail)
+        self.core.on_foreign_command(detail)
 
     def _feed(
         self, groups: list[tuple[str, dict[str, float]]], stamp_ns: int, bus_ts: float
@@ -554,6 +575,7 @@ class Daemon:
             tx_frames=self.counters.tx_frames,
             tx_errors=self.counters.tx_failed,
             bus_errors=0 if link is None else link.stats.bus_errors,
+            foreign_command_frames=self.counters.foreign_command_frames,
         )
 
     def _warn(self, key: str, message: str, *args: object) -> None:

@@ -31,6 +31,7 @@ class DaemonCounters:
     rx_to_core: int = 0
     rx_rejected: int = 0  # bad checksum/counter/length/ID: counted by reason in the monitor
     rx_not_valid: int = 0  # good frame of a message not (yet) valid: not given to the core
+    foreign_command_frames: int = 0  # frames of amdrive's transmit IDs from another sender
     command_ticks: int = 0
     late_ticks: int = 0
     skipped_ticks: int = 0

@@ -165,6 +165,9 @@ class CanStatsMsg(_Msg):
     tx_frames: int
     tx_errors: int
     bus_errors: int
+    foreign_command_frames: int = Field(
+        0, description="frames of amdrive's own transmit IDs sent by another node"
+    )
 
 
 class TelemetryStatsMsg(_Msg):

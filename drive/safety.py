@@ -39,6 +39,10 @@ Transitions:
 - A required input older than its timeout, a non-finite input or request, a DBW fault or command
   timeout, or the DBW kit not enabled after engaging (and not reporting a driver override) →
   fault latched → STOPPING.
+- A frame with one of amdrive's own transmit IDs sent by another node (``foreign_sender``: a
+  stock ECU still connected, a relay that did not switch, a replayed log; panda's relay
+  malfunction) → fault ``command_id_seen`` → STOPPING, or FAULT while disengaged. It never
+  clears while the process runs: the bus is not trusted again before a restart.
 - Obstacles received once and then older than ``safety.perception_timeout_s`` → fault
   ``input_stale:obstacles`` → STOPPING (the plan was made from what can no longer be seen: it
   is not followed for the whole fallback horizon; a lead braking during the outage was hit).
@@ -384,6 +388,8 @@ class SafetyGate:
             )
         if inputs.dbw_fault_code != 0:
             found["dbw_fault"] = f"code {inputs.dbw_fault_code}"
+        if inputs.foreign_sender is not None:
+            found["command_id_seen"] = inputs.foreign_sender
         if self._state in _ACTIVE:
             # Only while we command: a kit keeps its timeout flag latched after a timeout stop
             # until the next engagement (PACMod-like), so checked while disengaged it would

@@ -40,6 +40,8 @@ class GateInputs:
     none arrived yet. ``plan_stamp_ns`` is the stamp of the newest good plan; ``planner_ok`` is
     false when the last solve failed. ``request`` may be ``None`` while there is no plan.
     ``aeb`` is this tick's emergency-braking check (``None``: not run, e.g. no obstacle input).
+    ``foreign_sender`` describes the first frame with one of amdrive's own transmit IDs that
+    another node sent (``None``: none since start): another sender commands the car.
     """
 
     input_stamps_ns: Mapping[str, int | None]
@@ -61,6 +63,7 @@ class GateInputs:
     planner_ok: bool = True
     request: ActuatorRequest | None = None
     aeb: AebVerdict | None = None
+    foreign_sender: str | None = None
 
 
 @dataclass(frozen=True, slots=True)

@@ -11,9 +11,11 @@ import subprocess
 import threading
 import time
 from collections.abc import Callable
+from pathlib import Path
 
 import can
 import pytest
+from drive_foreign_sender import check_a_foreign_sender_is_caught
 
 from can_dbc.codec import Codec
 from drive.config import validate_config
@@ -82,3 +84,11 @@ def test_daemon_resumes_sending_after_the_interface_goes_down_and_up(vcan_channe
         daemon.request_stop()
         thread.join(20.0)
     assert status == [0]
+
+
+def test_a_second_socket_sending_our_command_frames_is_caught(
+    vcan_channel: str, tmp_path: Path
+) -> None:
+    # a socket does not receive its own frames: the daemon's never fault it, another's do
+    section = {"interface": "socketcan", "channel": vcan_channel}
+    check_a_foreign_sender_is_caught(section, tmp_path / "frames.log")

@@ -359,6 +359,7 @@ def test_stalled_loop_does_not_buy_a_large_step() -> None:
         ({"steer_wheel_angle_rad": math.inf}, "nonfinite_input"),
         ({"dbw_fault_code": 3}, "dbw_fault"),
         ({"dbw_cmd_timeout": True}, "dbw_cmd_timeout"),
+        ({"foreign_sender": "THROTTLE_CMD (0x100#...) from another sender"}, "command_id_seen"),
     ],
 )
 def test_fault_starts_a_controlled_stop(kw: dict[str, Any], fault: str) -> None:
@@ -607,3 +608,19 @@ def test_obstacles_never_received_or_the_check_off_do_not_stop() -> None:
         off.tick(input_stamps_ns=_with_obstacles(off.now + PERIOD_NS, seen))
     assert off.gate.state is SystemState.ENGAGED
     assert not off.gate.faults
+
+
+def test_another_sender_of_our_frames_refuses_every_engagement_until_a_restart() -> None:
+    # the core keeps the first foreign frame for the process's life: the condition never ends
+    other = "THROTTLE_CMD (0x100#0000000000000000) from another sender"
+    d = Drive()
+    d.tick(foreign_sender=other)
+    assert d.gate.state is SystemState.FAULT and "command_id_seen" in d.gate.faults
+    clear_ticks = round(CFG.fault_clear_s * 1e9 / PERIOD_NS) + 5
+    d.run(clear_ticks, foreign_sender=other)
+    d.tick(engage_button=True, foreign_sender=other)
+    assert d.gate.state is SystemState.FAULT
+    refused = [e for e in d.events if e.kind == "engage_refused"]
+    assert refused and "command_id_seen" in refused[-1].reason
+    faults = [e for e in d.events if e.kind == "fault" and e.reason == "command_id_seen"]
+    assert len(faults) == 1 and faults[0].detail == other  # latched once, with the frame
