@@ -36,7 +36,7 @@ def add_subparser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser
         default=None,
         metavar="G",
         help="run only this group (repeatable): sensor, corrupt, planner, zenoh, override, "
-        "process, bus-load, logs, input (default: all)",
+        "integrity, process, bus-load, logs, input (default: all)",
     )
     parser.add_argument(
         "--quick",

@@ -44,6 +44,7 @@ import math
 from collections.abc import Callable
 from typing import Any
 
+from can_dbc.codec import Codec
 from drive.bench.faults.inject import (
     BadChecksum,
     CounterFault,
@@ -53,7 +54,9 @@ from drive.bench.faults.inject import (
     GarbageSignal,
     LateBursts,
     PlannerOverrun,
+    Replay,
     WrongLength,
+    command_frames,
     random_frames,
 )
 from drive.bench.faults.runner import (
@@ -71,7 +74,7 @@ from drive.sim.scenarios import Scenario
 from drive.sim.traffic import SpeedEvent
 from drive.sim.vehicle import DriverEvent
 
-GROUPS: tuple[str, ...] = ("sensor", "corrupt", "planner", "zenoh", "override")
+GROUPS: tuple[str, ...] = ("sensor", "corrupt", "planner", "zenoh", "override", "integrity")
 
 INJECT_S = 2.0
 #: following a lead at 10 m/s, 25 m ahead (centres), which does not brake during the run
@@ -623,6 +626,57 @@ def _override_faults() -> list[LockstepFault]:
     return out
 
 
+#: amdrive's throttle, brake and steering frames (the IDs a second sender would command with)
+_COMMAND_IDS = (0x100, 0x101, 0x102)
+
+
+def _integrity_faults() -> list[LockstepFault]:
+    common: dict[str, Any] = {
+        "group": "integrity",
+        "scenario": "sudden-braking",
+        "overrides": FOLLOW,
+        "inject_s": INJECT_S,
+        "window_s": 2.0,
+        "observe_s": _STOP_OBSERVE_S,
+        "expected": STOP,
+        "needs": ("foreign_command_frames",),
+        "why": "another node commands the car: fault command_id_seen, latched until a restart",
+    }
+
+    def second_sender(checksums: bool) -> Callable[[FaultContext], Injection]:
+        def build(ctx: FaultContext) -> Injection:
+            # its own codec: its own rolling counters, not the daemon's
+            make = command_frames(Codec.default(), period_ns=20_000_000, checksums=checksums)
+            injector = FrameInjector(ctx.channel, make, ctx.inject_ns, _ns(ctx, 2.0))
+            return Injection(
+                injectors=[injector], evidence=lambda: {"frames_injected": injector.done}
+            )
+
+        return build
+
+    def replay(ctx: FaultContext) -> Injection:
+        player = Replay(ctx.channel, _COMMAND_IDS, ctx.inject_ns)
+        return Injection(injectors=[player], evidence=lambda: {"frames_injected": player.done})
+
+    return [
+        LockstepFault(
+            fault="a second sender of the command frames at 50 Hz (good counters, checksums)",
+            build=second_sender(True),
+            **common,
+        ),
+        LockstepFault(
+            fault="a second sender of the command frames at 50 Hz (bad checksums)",
+            build=second_sender(False),
+            **common,
+        ),
+        LockstepFault(
+            fault="the drive's command frames replayed onto the bus (canplayer-like)",
+            build=replay,
+            **common,
+        ),
+    ]
+
+
 def catalogue() -> list[LockstepFault]:
     """Every closed-loop fault, in group order."""
     return [
@@ -631,6 +685,7 @@ def catalogue() -> list[LockstepFault]:
         *_planner_faults(),
         *_zenoh_faults(),
         *_override_faults(),
+        *_integrity_faults(),
     ]
 
 
@@ -641,4 +696,5 @@ QUICK: tuple[str, ...] = (
     "solver raises once",
     "malformed and hostile JSON",
     "brake during cruise",
+    "a second sender of the command frames at 50 Hz (good counters, checksums)",
 )

@@ -291,6 +291,79 @@ class FrameInjector:
         self.bus.shutdown()
 
 
+def command_frames(
+    codec: Codec, *, period_ns: int, checksums: bool = True
+) -> Callable[[int], list[can.Message]]:
+    """A second sender of amdrive's throttle, brake and steering frames every ``period_ns``:
+    the stock ECU's or a laptop's, with its own rolling counters (``codec``'s) and good
+    checksums, or (``checksums=False``) random bytes in place of the checksum."""
+    values = {
+        "THROTTLE_CMD": {"THROTTLE_PEDAL_CMD": 20.0, "THROTTLE_ENABLE": 1},
+        "BRAKE_CMD": {"BRAKE_PEDAL_CMD": 0.0, "BRAKE_ENABLE": 0},
+        "STEERING_CMD": {"STEER_ANGLE_CMD": 30.0, "STEER_RATE_LIMIT": 100.0, "STEER_ENABLE": 1},
+    }
+    rng = np.random.default_rng(11)
+    due = [0]
+
+    def make(now_ns: int) -> list[can.Message]:
+        if now_ns < due[0]:
+            return []
+        due[0] = now_ns + period_ns
+        out = []
+        for name, signals in values.items():
+            frame = codec.encode(name, signals)
+            data = bytearray(frame.data)
+            if not checksums:
+                data[-1] ^= int(rng.integers(1, 256))
+            out.append(
+                can.Message(arbitration_id=frame.frame_id, data=bytes(data), is_extended_id=False)
+            )
+        return out
+
+    return make
+
+
+class Replay:
+    """A log of the daemon's own command frames replayed onto the bus, as ``canplayer`` plays a
+    candump: the frames of ``ids`` seen on the channel before ``from_ns`` are recorded with
+    their times and sent again from ``from_ns`` on with the same spacing (old counters, old
+    checksums)."""
+
+    def __init__(self, channel: str, ids: Sequence[int], from_ns: int) -> None:
+        self.bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
+        self.ids = frozenset(ids)
+        self.from_ns = from_ns
+        self.recorded: list[tuple[int, can.Message]] = []
+        self._next = 0
+        self.done = 0
+
+    def step(self, now_ns: int) -> None:
+        if now_ns < self.from_ns:
+            while (msg := self.bus.recv(0.0)) is not None:
+                if msg.arbitration_id in self.ids:
+                    self.recorded.append((now_ns, msg))
+            return
+        if not self.recorded:
+            return
+        start = self.recorded[0][0]
+        while self._next < len(self.recorded):
+            at, msg = self.recorded[self._next]
+            if self.from_ns + (at - start) > now_ns:
+                break
+            self.bus.send(
+                can.Message(
+                    arbitration_id=msg.arbitration_id,
+                    data=msg.data,
+                    is_extended_id=msg.is_extended_id,
+                )
+            )
+            self._next += 1
+            self.done += 1
+
+    def close(self) -> None:
+        self.bus.shutdown()
+
+
 def random_frames(
     ids: Sequence[int], *, seed: int, length: int = 8
 ) -> Callable[[int], list[can.Message]]:

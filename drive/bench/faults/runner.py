@@ -352,8 +352,10 @@ def _judge(  # noqa: PLR0917 (one private call site)
     collision = bool(gaps.size) and float(np.min(gaps)) <= 0.0
 
     view = _read_log(run.log_path, codec, safety)
-    frames_lost = abs(view.rx - daemon.counters.rx_frames) + abs(
-        view.tx - daemon.counters.tx_frames
+    # the log tells frames apart by ID: another sender's command frames are among the "tx"
+    foreign = daemon.counters.foreign_command_frames
+    frames_lost = abs(view.rx + foreign - daemon.counters.rx_frames) + abs(
+        view.tx - foreign - daemon.counters.tx_frames
     )
 
     seen_states = [s for ns, s in states if ns >= inject_ns]
@@ -396,6 +398,7 @@ def _judge(  # noqa: PLR0917 (one private call site)
         **inj.evidence(),
         "rx_rejected": daemon.counters.rx_rejected,
         "rx_not_valid": daemon.counters.rx_not_valid,
+        "foreign_command_frames": daemon.counters.foreign_command_frames,
         "bad_checksum": errors["bad_checksum"],
         "bad_counter": errors["bad_counter"],
         "wrong_dlc": errors["wrong_dlc"],
@@ -431,6 +434,9 @@ def _judge(  # noqa: PLR0917 (one private call site)
         problems.append(f"not counted: {', '.join(missing)}")
     passed = seen == spec.expected and not problems and not collision
     states_txt = " -> ".join(visited)
+    changed = [ns for ns, _ in states if ns >= inject_ns]
+    if changed:  # how fast the gate answered: its first transition after the injection
+        states_txt += f" (the first {(changed[0] - inject_ns) / 1e6:.0f} ms after the injection)"
     fallback_s = _time_in(states, "FALLBACK", inject_ns, end_ns=start_ns + round(t[-1] * 1e9))
     if fallback_s > 0.0:
         states_txt += f" ({fallback_s:.2f} s in FALLBACK)"
