@@ -22,7 +22,7 @@ import dataclasses
 import logging
 from collections import deque
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import Any, Protocol
 
 import can
 import numpy as np
@@ -261,6 +261,14 @@ class TransmitFilter(can.BusABC):
     def shutdown(self) -> None:
         # the inner bus belongs to the bench, which shuts it down itself
         super().shutdown()
+
+
+class Injector(Protocol):
+    """A foreign node on the bench's channel, stepped with the bench's clock."""
+
+    def step(self, now_ns: int) -> None: ...
+
+    def close(self) -> None: ...
 
 
 class FrameInjector:

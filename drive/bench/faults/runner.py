@@ -42,8 +42,8 @@ from can_dbc.mapping import SYSTEM_STATES
 from drive.bench.fault_types import FaultOutcome
 from drive.bench.faults.inject import (
     FaultyPlanner,
-    FrameInjector,
     FrameRule,
+    Injector,
     PlannerOverrun,
     TransmitFilter,
 )
@@ -71,7 +71,7 @@ class Injection:
     """What one fault puts into the loop (built when the daemon has started)."""
 
     rules: list[FrameRule] = field(default_factory=list)
-    injectors: list[FrameInjector] = field(default_factory=list)
+    injectors: list[Injector] = field(default_factory=list)
     planner: FaultyPlanner | None = None
     overrun: PlannerOverrun | None = None
     # called every step: (daemon, now_ns) -> None, e.g. Zenoh messages into submit_input
