@@ -3,7 +3,8 @@
 ``echo`` and ``record`` join as a Zenoh *client* of the daemon: they connect to the daemon's
 ``listen`` endpoints from the config (loopback by default) or to ``--connect`` endpoints (the
 car from a laptop), and never listen themselves. ``record`` writes MCAP with JSON messages and
-their JSON schemas (``jsonschema`` encoding), which Foxglove and PlotJuggler open.
+their JSON schemas (``jsonschema`` encoding), which Foxglove and PlotJuggler open; a message's
+``log_time`` is when the recorder got it, its ``publish_time`` the message's own ``stamp_ns``.
 
 Both stop at ``--count``, ``--duration`` or a signal: SIGINT (Ctrl-C), SIGTERM (systemd, docker
 stop, ``timeout``) and SIGHUP (a closed terminal) end the recording with a complete MCAP file
@@ -163,6 +164,18 @@ def _echo(args: argparse.Namespace) -> int:
     return 0
 
 
+def _stamp_ns(payload: bytes, default_ns: int) -> int:
+    """The message's own ``stamp_ns`` (when it was made: MCAP's ``publish_time``), else
+    ``default_ns`` (a message without one, or not JSON)."""
+    try:
+        stamp = json.loads(payload).get("stamp_ns")
+    except (UnicodeDecodeError, json.JSONDecodeError, AttributeError):
+        return default_ns
+    if isinstance(stamp, int) and not isinstance(stamp, bool) and 0 <= stamp < 2**64:
+        return stamp
+    return default_ns
+
+
 class McapJsonWriter:
     """MCAP with one channel per key, JSON messages, the topic's JSON schema when known."""
 
@@ -184,9 +197,12 @@ class McapJsonWriter:
             )
             self._channels[key_expr] = channel
         self._writer.add_message(
-            channel, log_time=log_time_ns, data=payload, publish_time=log_time_ns,
+            channel,
+            log_time=log_time_ns,
+            data=payload,
+            publish_time=_stamp_ns(payload, log_time_ns),
             sequence=self.messages,
-        )  # fmt: skip
+        )
         self.messages += 1
 
     def flush(self) -> None:

@@ -88,7 +88,11 @@ def test_record_writes_mcap_with_schemas(publishing: str, tmp_path: Path) -> Non
         assert topics["elsewhere/raw"].schema_id == 0
     for _, ch, msg in messages:
         if ch.topic == "amdrive/t1/safety/event":
-            assert SafetyEventMsg.model_validate_json(msg.data).reason == "test"
+            event = SafetyEventMsg.model_validate_json(msg.data)
+            assert event.reason == "test"
+            assert msg.publish_time == event.stamp_ns  # when it was made, not when logged
+        else:
+            assert msg.publish_time == msg.log_time  # no stamp of its own
 
 
 def test_schemas_command_writes_every_schema(tmp_path: Path) -> None:
