@@ -344,14 +344,9 @@ class Daemon:
         """
         self._input_clock.set(now_ns)
         try:
-            ok = self.inputs.offer(topic, payload)
+            return self.inputs.offer(topic, payload)
         finally:
             self._input_clock.set(None)
-        if ok:
-            self.counters.inputs_accepted += 1
-        else:
-            self.counters.inputs_rejected += 1
-        return ok
 
     # ------------------------------------------------------------------ the step
     def _on_link_frame(self, msg: can.Message) -> None:
@@ -681,7 +676,12 @@ class Daemon:
     def exit_summary(self) -> dict[str, Any]:
         """JSON-ready counts: the daemon's counters, the monitor's, the frames logged."""
         return {
-            "counters": dataclasses.asdict(self.counters),
+            # the inputs as the store counted them, whichever path they came by
+            "counters": {
+                **dataclasses.asdict(self.counters),
+                "inputs_accepted": self.inputs.accepted_total,
+                "inputs_rejected": self.inputs.rejected_total,
+            },
             "monitor": self.monitor.errors.as_dict(),
             "received": {n: self.monitor.message_errors(n).good for n in self.monitor.messages},
             "frames_logged": None if self.frame_log is None else self.frame_log.frames,

@@ -46,8 +46,6 @@ class DaemonCounters:
     no_request: int = 0
     zenoh_unavailable: int = 0
     realtime_refused: int = 0  # [realtime] calls the OS refused (warned at start)
-    inputs_accepted: int = 0
-    inputs_rejected: int = 0
     timeouts: dict[str, int] = field(default_factory=dict)
 
 

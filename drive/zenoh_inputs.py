@@ -188,6 +188,18 @@ class InputStore:
             self.accepted[topic] += 1
         return True
 
+    @property
+    def accepted_total(self) -> int:
+        """Messages accepted, every topic and path (Zenoh or ``Daemon.submit_input``)."""
+        with self._lock:
+            return sum(self.accepted.values())
+
+    @property
+    def rejected_total(self) -> int:
+        """Messages rejected, every topic, reason and path."""
+        with self._lock:
+            return sum(sum(reasons.values()) for reasons in self.rejected.values())
+
     def count_error(self, topic: str) -> None:
         """Count a message of ``topic`` lost to an unexpected error (reason ``error``)."""
         with self._lock:

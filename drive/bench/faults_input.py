@@ -327,7 +327,7 @@ def _zenoh_rows() -> list[FaultOutcome]:
     try:
         for fault, topic, payload, reason in _zenoh_cases():
             before = daemon.inputs.rejected[topic][reason]
-            before_total = daemon.counters.inputs_rejected
+            before_total = daemon.inputs.rejected_total
             latest = daemon.inputs.latest(topic)
             error = ""
             t0 = time.perf_counter()
@@ -337,7 +337,7 @@ def _zenoh_rows() -> list[FaultOutcome]:
                 accepted, error = False, f"{type(e).__name__}: {e}"
             elapsed = time.perf_counter() - t0
             counted = daemon.inputs.rejected[topic][reason] - before
-            counted_total = daemon.counters.inputs_rejected - before_total
+            counted_total = daemon.inputs.rejected_total - before_total
             unused = daemon.inputs.latest(topic) is latest
             message = error or _rejection(topic, payload, _WALL0_NS + now["ns"], cfg)
             now["ns"] += 1_000_000

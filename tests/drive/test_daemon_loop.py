@@ -209,3 +209,17 @@ def test_obstacles_from_the_inputs_are_avoided_and_losing_them_stops_the_car() -
     stop = tr.first("STOPPING", after_s=9.0)
     assert stop is not None and 10.0 <= stop <= 10.2
     assert "input_stale:obstacles" in b.daemon.core.gate.faults
+
+
+def test_the_exit_summary_counts_the_inputs_of_either_path() -> None:
+    # Zenoh's subscription feeds the input store itself; submit_input is the other way in
+    with Bench() as bench:
+        bench.run(0.5)  # five goals through submit_input
+        goal = json.dumps(bench.goal()).encode()
+        assert bench.daemon.inputs.offer("input/goal", goal)  # as the Zenoh subscription does
+        assert not bench.daemon.inputs.offer("input/goal", b"{")
+        counters = bench.daemon.exit_summary()["counters"]
+        stats = bench.daemon.inputs.stats()
+    assert counters["inputs_accepted"] == sum(stats.accepted.values())
+    assert stats.accepted["input/goal"] == 6
+    assert counters["inputs_rejected"] == 1

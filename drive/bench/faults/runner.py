@@ -403,7 +403,7 @@ def _judge(  # noqa: PLR0917 (one private call site)
         "bad_counter": errors["bad_counter"],
         "wrong_dlc": errors["wrong_dlc"],
         "unknown_id": errors["unknown_id"],
-        "inputs_rejected": daemon.counters.inputs_rejected,
+        "inputs_rejected": daemon.inputs.rejected_total,
         "inputs_rejected_by_reason": {
             topic: {r: n for r, n in reasons.items() if n}
             for topic, reasons in daemon.inputs.rejected.items()
