@@ -13,10 +13,11 @@ listeners it dispatches to, and its ``on_error`` -- reached only by errors of th
 marks the bus failed; a supervisor thread then shuts it down and reopens it, waiting
 ``reconnect_initial_s`` doubling up to ``reconnect_max_s`` between attempts.
 
-A node never gets its own frames back from the link: ``socketcan`` and ``virtual`` do not
-return them (``receive_own_messages`` off), and on ``udp_multicast``, whose multicast loopback
-does, :class:`CanLink` drops each echo of a frame it sent (:class:`_OwnEchoes`). So a received
-frame with one of the daemon's transmit IDs was sent by another node.
+A node never gets its own frames back from the link: ``virtual`` does not return them
+(``receive_own_messages`` off), and where the bus does -- ``udp_multicast``'s multicast
+loopback, a ``socketcan`` frame still queued when the bus was reopened -- :class:`CanLink`
+drops the echo of each frame it sent (:class:`_OwnEchoes`). So a received frame with one of
+the daemon's transmit IDs was sent by another node.
 """
 
 from __future__ import annotations
@@ -120,44 +121,67 @@ class LinkStats:
     tx_frames: int = 0
     tx_errors: int = 0
     tx_dropped: int = 0
-    own_echoes: int = 0  # udp_multicast's loopback of our own frames, dropped
+    own_echoes: int = 0  # our own frames given back by the bus (see _OwnEchoes), dropped
 
 
-#: how long a sent frame waits for its loopback echo on ``udp_multicast``
-ECHO_WINDOW_S = 1.0
+#: the sent frames kept for their echo: about four seconds of the daemon's own traffic
+ECHO_MEMORY = 1024
 
 
 class _OwnEchoes:
-    """The frames a ``udp_multicast`` bus sent, until their echo comes back.
+    """The frames this link sent, until their echo comes back.
 
-    Every socket in the multicast group, the sender's own included, receives each datagram
-    (``IP_MULTICAST_LOOP``; python-can cannot turn it off), so there a node gets its own frames
-    back, which ``socketcan`` (without ``CAN_RAW_RECV_OWN_MSGS``) and ``virtual`` (without
-    ``receive_own_messages``) never give it. A received frame equal to one sent within
-    :data:`ECHO_WINDOW_S` (ID, width and data) is that echo, once. Another sender's frame of
-    the same ID would need the same counter and checksum in the same second to be mistaken for
-    one: its next frame would not.
+    Every socket in a ``udp_multicast`` group, the sender's own included, receives each
+    datagram (``IP_MULTICAST_LOOP``; python-can cannot turn it off), so there a node gets its
+    own frames back. ``socketcan`` (without ``CAN_RAW_RECV_OWN_MSGS``) hides a frame only from
+    the socket that sent it: a frame still queued in the driver when the link reopened its bus
+    comes back to the new socket. ``virtual`` never gives them back. A received frame equal to
+    one of the last :data:`ECHO_MEMORY` frames sent (ID, width and data) is its echo, once;
+    echoes come back in the order the frames went out, so the older frames still waiting are
+    dropped when a later one matches (their echoes were lost). Another sender's frame mistaken
+    for an echo takes that entry: the real echo then finds none and is taken for foreign, so a
+    second sender is caught a frame later, never missed.
     """
 
     def __init__(self) -> None:
         self._lock = threading.Lock()
-        self._sent: collections.deque[tuple[float, tuple[int, bool, bytes]]] = collections.deque()
+        self._sent: collections.deque[tuple[int, bool, bytes]] = collections.deque()
+        self._waiting: collections.Counter[tuple[int, bool, bytes]] = collections.Counter()
 
     def sent(self, msg: can.Message) -> None:
+        key = _frame_key(msg)
         with self._lock:
-            self._sent.append((time.monotonic(), _frame_key(msg)))
+            if len(self._sent) >= ECHO_MEMORY:
+                self._forget(self._sent.popleft())
+            self._sent.append(key)
+            self._waiting[key] += 1
+
+    def unsent(self, msg: can.Message) -> None:
+        """The frame of the last :meth:`sent` did not go out: no echo will come."""
+        key = _frame_key(msg)
+        with self._lock:
+            for i in range(len(self._sent) - 1, -1, -1):
+                if self._sent[i] == key:
+                    del self._sent[i]
+                    self._forget(key)
+                    return
 
     def is_echo(self, msg: can.Message) -> bool:
         key = _frame_key(msg)
         with self._lock:
-            horizon = time.monotonic() - ECHO_WINDOW_S
-            while self._sent and self._sent[0][0] < horizon:
-                self._sent.popleft()
-            for i, (_, sent) in enumerate(self._sent):
-                if sent == key:
-                    del self._sent[i]
+            if not self._waiting[key]:
+                return False
+            while self._sent:
+                oldest = self._sent.popleft()
+                self._forget(oldest)
+                if oldest == key:
                     return True
         return False
+
+    def _forget(self, key: tuple[int, bool, bytes]) -> None:
+        self._waiting[key] -= 1
+        if self._waiting[key] <= 0:
+            del self._waiting[key]
 
 
 def _frame_key(msg: can.Message) -> tuple[int, bool, bytes]:
@@ -192,8 +216,7 @@ class _Dispatch(can.Listener):
 
     def on_message_received(self, msg: can.Message) -> None:
         stats = self._link.stats
-        echoes = self._link._echoes
-        if echoes is not None and echoes.is_echo(msg):
+        if self._link._echoes.is_echo(msg):
             stats.own_echoes += 1  # our own frame back, not a frame of the bus
             return
         stats.rx_frames += 1
@@ -253,7 +276,7 @@ class CanLink:
         self._filters = filters
         self._bus_factory = bus_factory
         self._dispatch = _Dispatch(self, self._listeners)
-        self._echoes = _OwnEchoes() if config.interface == "udp_multicast" else None
+        self._echoes = _OwnEchoes()  # kept across reopens: a queued frame may echo after one
         self._bus: can.BusABC | None = None
         self._failed = threading.Event()
         self._stopping = threading.Event()
@@ -308,11 +331,11 @@ class CanLink:
         if bus is None or not self._connected.is_set():
             self.stats.tx_dropped += 1
             return False
-        if self._echoes is not None:
-            self._echoes.sent(msg)  # before: the echo can arrive before send() returns
+        self._echoes.sent(msg)  # before: the echo can arrive before send() returns
         try:
             bus.send(msg)
         except can.CanError as e:
+            self._echoes.unsent(msg)
             self.stats.tx_errors += 1
             self._log.warning("send 0x%X failed: %s", msg.arbitration_id, e)
             # Only if this bus is still the current one (not one the supervisor just closed).

@@ -105,7 +105,9 @@ class Daemon:
         The validated config (``[planner]`` is validated here by ``planner.PlannerConfig``).
     bus
         An open python-can bus to use as is (the caller owns and closes it); ``None``: start()
-        opens ``[bus]`` through a reconnecting :class:`~drive.bus.CanLink`.
+        opens ``[bus]`` through a reconnecting :class:`~drive.bus.CanLink`. A given bus must
+        not return the daemon's own frames (``virtual`` or ``socketcan`` with
+        ``receive_own_messages`` off): one would latch ``command_id_seen``.
     planner_mode
         ``"process"``: a spawned planner process (default on the car); ``"inline"``: solved in
         :meth:`step` (lock-step benches on a simulated clock).

@@ -4,6 +4,7 @@ foreign-sender tests on ``virtual``, ``udp_multicast`` and, in the qemu guest, v
 from __future__ import annotations
 
 import os
+import socket
 import threading
 import time
 from collections.abc import Callable
@@ -37,7 +38,11 @@ def throttle_frame(counter: int = 3) -> can.Message:
 
 def bus_section(interface: str) -> dict[str, Any]:
     if interface == "udp_multicast":
-        port = 20000 + os.getpid() % 20000
+        # a port no one on this machine holds now (python-can binds the group's port on every
+        # address: another run's traffic on the same port would be ours)
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            s.bind(("", 0))
+            port = int(s.getsockname()[1])
         return {"interface": interface, "channel": "239.74.163.3", "udp_port": port}
     return {"interface": interface, "channel": f"amdrive-foreign-{os.getpid()}"}
 

@@ -262,3 +262,26 @@ def test_udp_multicast_between_processes() -> None:
         assert _wait(lambda: monitor.errors.good == 20, timeout_s=5.0)
     assert monitor.errors.frames == 20  # 0x7FF was filtered out before the monitor
     assert monitor.errors.bad_counter == 0
+
+
+def _frame(i: int) -> can.Message:
+    return can.Message(arbitration_id=0x100, data=bytes([i, 0, 0, 0]), is_extended_id=False)
+
+
+def test_own_echoes_are_matched_in_order_once_and_a_stranger_is_not_one() -> None:
+    from drive.bus import ECHO_MEMORY, _OwnEchoes
+
+    echoes = _OwnEchoes()
+    for i in range(3):
+        echoes.sent(_frame(i))
+    assert echoes.is_echo(_frame(1))  # frame 0's echo was lost: its entry goes with it
+    assert not echoes.is_echo(_frame(0))  # so a frame 0 now is another node's
+    assert echoes.is_echo(_frame(2)) and not echoes.is_echo(_frame(2))  # once
+    assert not echoes.is_echo(_frame(9))  # never sent
+    echoes.sent(_frame(4))
+    echoes.unsent(_frame(4))  # the send failed: no echo will come
+    assert not echoes.is_echo(_frame(4))
+    for i in range(ECHO_MEMORY + 1):
+        echoes.sent(can.Message(arbitration_id=0x101, data=i.to_bytes(4, "little")))
+    assert not echoes.is_echo(can.Message(arbitration_id=0x101, data=(0).to_bytes(4, "little")))
+    assert echoes.is_echo(can.Message(arbitration_id=0x101, data=(1).to_bytes(4, "little")))

@@ -611,7 +611,8 @@ def test_obstacles_never_received_or_the_check_off_do_not_stop() -> None:
 
 
 def test_another_sender_of_our_frames_refuses_every_engagement_until_a_restart() -> None:
-    # the core keeps the first foreign frame for the process's life: the condition never ends
+    # the gate's part: while the condition lasts the fault never clears (the core keeps it for
+    # the process's life: tests/drive/test_foreign_sender.py refuses a press without new frames)
     other = "THROTTLE_CMD (0x100#0000000000000000) from another sender"
     d = Drive()
     d.tick(foreign_sender=other)
