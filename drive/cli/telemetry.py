@@ -9,13 +9,15 @@ their JSON schemas (``jsonschema`` encoding), which Foxglove and PlotJuggler ope
 Both stop at ``--count``, ``--duration`` or a signal: SIGINT (Ctrl-C), SIGTERM (systemd, docker
 stop, ``timeout``) and SIGHUP (a closed terminal) end the recording with a complete MCAP file
 (summary and footer written) and exit status 0. ``record`` closes a chunk and hands it to the
-OS every ``--flush-interval`` seconds, so a SIGKILL or a power cut of the recorder loses at most
-that interval's messages, and the file read up to its last chunk holds the rest.
+OS every ``--flush-interval`` seconds, so a SIGKILL of the recorder loses at most that
+interval's messages, and the file read up to its last chunk holds the rest (the OS writes it
+to the disk in its own time: no ``fsync``).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import signal
 import sys
@@ -106,23 +108,30 @@ def _stop_on_signals() -> Iterator[threading.Event]:
             signal.signal(sig, handler)
 
 
+def _check_args(args: argparse.Namespace) -> None:
+    if args.count is not None and args.count < 1:
+        raise ValueError("--count must be >= 1")
+    flush_s = getattr(args, "flush_interval", 1.0)
+    if not 0 < flush_s < float("inf"):
+        raise ValueError(f"--flush-interval must be a finite number > 0, got {flush_s}")
+
+
 def _drain(
     args: argparse.Namespace,
     keyexpr: str,
     handle: Any,
     *,
     every: tuple[float, Callable[[], None]] | None = None,
+    stop: threading.Event | None = None,
 ) -> int:
     """Subscribe and call ``handle(sample)`` until --count, --duration or a stop signal
-    (:data:`_STOP_SIGNALS`); ``every = (period_s, call)`` calls ``call`` each period."""
+    (:data:`_STOP_SIGNALS`, or ``stop`` set by the caller's :func:`_stop_on_signals`);
+    ``every = (period_s, call)`` calls ``call`` each period."""
     import zenoh
 
     from drive.errors import TelemetryError
 
-    if args.count is not None and args.count < 1:
-        raise ValueError("--count must be >= 1")
-    if every is not None and not 0 < every[0] < float("inf"):
-        raise ValueError(f"--flush-interval must be a finite number > 0, got {every[0]}")
+    _check_args(args)
     conf = _client_config(args)
     try:
         session = zenoh.open(conf)
@@ -131,10 +140,11 @@ def _drain(
     n = 0
     deadline = None if args.duration is None else time.monotonic() + args.duration
     due = None if every is None else time.monotonic() + every[0]
-    with session, _stop_on_signals() as stop:
+    signals = contextlib.nullcontext(stop) if stop is not None else _stop_on_signals()
+    with session, signals as stopped:
         sub = session.declare_subscriber(keyexpr, zenoh.handlers.RingChannel(1024))
         try:
-            while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
+            while not stopped.is_set() and (deadline is None or time.monotonic() < deadline):
                 if every is not None and due is not None and time.monotonic() >= due:
                     every[1]()
                     due = time.monotonic() + every[0]
@@ -169,7 +179,7 @@ def _stamp_ns(payload: bytes, default_ns: int) -> int:
     ``default_ns`` (a message without one, or not JSON)."""
     try:
         stamp = json.loads(payload).get("stamp_ns")
-    except (UnicodeDecodeError, json.JSONDecodeError, AttributeError):
+    except (UnicodeDecodeError, json.JSONDecodeError, AttributeError, RecursionError):
         return default_ns
     if isinstance(stamp, int) and not isinstance(stamp, bool) and 0 <= stamp < 2**64:
         return stamp
@@ -229,8 +239,10 @@ class McapJsonWriter:
 
 
 def _record(args: argparse.Namespace) -> int:
+    _check_args(args)  # before the file is opened: a usage error leaves an old recording be
     args.file.parent.mkdir(parents=True, exist_ok=True)
-    with args.file.open("wb") as stream:
+    # the signals are caught from before the file is opened until after it is complete
+    with _stop_on_signals() as stop, args.file.open("wb") as stream:
         writer = McapJsonWriter(stream)
         try:
             _drain(
@@ -238,9 +250,10 @@ def _record(args: argparse.Namespace) -> int:
                 args.keyexpr,
                 lambda s: writer.write(str(s.key_expr), s.payload.to_bytes(), time.time_ns()),
                 every=(args.flush_interval, writer.flush),
+                stop=stop,
             )
         finally:
-            writer.finish()  # a complete file even after Ctrl-C or an error
+            writer.finish()  # a complete file even after a signal or an error
     print(f"{writer.messages} messages -> {args.file}", file=sys.stderr)
     return 0
 

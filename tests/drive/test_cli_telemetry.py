@@ -181,8 +181,10 @@ def test_a_killed_recorder_loses_at_most_its_last_chunk(publishing: str, tmp_pat
     out = tmp_path / "rec.mcap"
     proc = _recorder(publishing, out)
     before = _messages_so_far(out)
-    time.sleep(1.0)  # five more flush intervals of two 50 Hz channels: ~100 messages
+    deadline = time.monotonic() + 60
+    while (flushed := _messages_so_far(out)) < before + 40:  # more chunks out, while it runs
+        assert proc.poll() is None and time.monotonic() < deadline, "no further chunk written"
+        time.sleep(0.1)
     proc.kill()
     proc.communicate(timeout=30)
-    after = _messages_so_far(out)
-    assert after >= before + 40  # the chunks written in that second are readable
+    assert _messages_so_far(out) >= flushed  # what was written out survives the kill
