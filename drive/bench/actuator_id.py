@@ -70,6 +70,8 @@ _STEP_TEST_SOURCES: tuple[tuple[str, str], ...] = (
     ("sysid", "*.py"),
     ("deploy", "*.toml"),
 )
+#: the libraries whose versions are part of the step test's inputs (its numbers and its frames)
+_STEP_TEST_LIBRARIES = ("numpy", "scipy", "osqp", "python-can", "cantools", "pydantic")
 
 
 def fixed_identification() -> ActuatorIdentification:
@@ -226,19 +228,27 @@ def default_cache_dir() -> Path:
 
 def step_test_key() -> str:
     """The content hash of the step test's inputs: its schedule, the fallback τ it runs
-    with, the interpreter's and numerics' versions and every file of
-    :data:`_STEP_TEST_SOURCES` (name and bytes). Equal keys give the same identification."""
-    import scipy
+    with, the interpreter's version and those of the libraries the stack computes with, and
+    every file of :data:`_STEP_TEST_SOURCES` (name and bytes; a folder that is not there, as
+    ``deploy/`` in an installed wheel, is named as missing). Equal keys give the same
+    identification."""
+    from importlib import metadata
 
     root = Path(__file__).resolve().parents[2]
     digest = hashlib.sha256()
+    versions: dict[str, str | None] = {}
+    for dist in _STEP_TEST_LIBRARIES:
+        try:
+            versions[dist] = metadata.version(dist)
+        except metadata.PackageNotFoundError:
+            versions[dist] = None
     head = {
         "schedule": [list(step) for step in STEP_SCHEDULE],
         "start_mps": STEP_START_MPS,
         "fixed_tau_s": FIXED_TAU_S,
         "python": sys.version,
-        "numpy": np.__version__,
-        "scipy": scipy.__version__,
+        "libraries": versions,
+        "missing": sorted({f for f, _ in _STEP_TEST_SOURCES if not (root / f).is_dir()}),
     }
     digest.update(json.dumps(head, sort_keys=True).encode())
     for folder, pattern in _STEP_TEST_SOURCES:
@@ -253,12 +263,13 @@ def _cached(path: Path, key: str) -> ActuatorIdentification | None:
     or of other inputs."""
     try:
         doc = json.loads(path.read_text())
-        if doc.get("key") != key:
+        if not isinstance(doc, dict) or doc.get("key") != key:
             return None
-        return ActuatorIdentification(
-            tau_s=float(doc["tau_s"]), tau_v=dict(doc["tau_v"]), source=str(doc["source"])
-        )
-    except (OSError, ValueError, KeyError, TypeError):
+        tau_s, tau_v = float(doc["tau_s"]), doc["tau_v"]
+        if not (math.isfinite(tau_s) and tau_s > 0.0 and isinstance(tau_v, dict)):
+            return None  # not a record this function wrote: identify again
+        return ActuatorIdentification(tau_s=tau_s, tau_v=dict(tau_v), source=str(doc["source"]))
+    except (OSError, UnicodeDecodeError, ValueError, KeyError, TypeError, RecursionError):
         return None
 
 

@@ -54,13 +54,25 @@ def test_the_identification_is_kept_and_reused_for_the_same_inputs(
         identify_on_sim(tmp_path / "c", log=lambda _m: None, cache_dir=cache)
 
 
+@pytest.mark.parametrize(
+    "text",
+    [
+        '{"key": "KEY", "tau_s": ',
+        "[]",
+        "null",
+        '{"key": "KEY", "tau_s": NaN, "tau_v": {}, "source": "x"}',
+        '{"key": "KEY", "tau_s": -0.5, "tau_v": {}, "source": "x"}',
+        '{"key": "KEY", "tau_s": 0.5, "tau_v": [], "source": "x"}',
+    ],
+    ids=["cut", "list", "null", "nan", "negative", "tau-v-list"],
+)
 def test_an_unreadable_kept_identification_is_identified_again(
-    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path, text: str
 ) -> None:
     cache = tmp_path / "cache"
     cache.mkdir()
     key = step_test_key()
-    (cache / f"identification-{key[:24]}.json").write_text('{"key": "' + key + '", "tau_s": ')
+    (cache / f"identification-{key[:24]}.json").write_text(text.replace("KEY", key))
     ran: list[Path] = []
 
     def step_test(out_dir: Path, **kwargs: object) -> Path:
