@@ -345,7 +345,8 @@ class LoggingConfig(_Section):
 
     level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = "INFO"
     frame_log_path: str | None = None  # None: no frame log
-    frame_log_format: FrameLogFormat = "blf"
+    # validated with its default too: a path of another extension needs the format said
+    frame_log_format: Annotated[FrameLogFormat, Field(validate_default=True)] = "blf"
     rotation_max_bytes: Annotated[int, Field(gt=0)] = 64 * 1024 * 1024
     rotation_keep: Annotated[int, Field(ge=1, le=10_000)] = 20  # rotated files kept
     # text logs are pushed to the OS at least this often: what a SIGKILL can lose at most

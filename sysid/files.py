@@ -8,11 +8,27 @@ leaves the previous file or none, never half of one.
 
 from __future__ import annotations
 
+import errno
 import os
+import stat
 import tempfile
 from pathlib import Path
 
 from sysid.errors import OutputError
+
+
+def _set_mode(fd: int, target: Path) -> None:
+    """The replaced file's mode if there is one, else 0666 less the umask; left as it is on a
+    file system without modes (EPERM, ENOTSUP: vfat, some network mounts)."""
+    try:
+        mode = stat.S_IMODE(target.stat().st_mode)
+    except OSError:
+        mode = 0o666 & ~_umask()
+    try:
+        os.fchmod(fd, mode)
+    except OSError as e:
+        if e.errno not in (errno.EPERM, errno.ENOTSUP):
+            raise
 
 
 def _umask() -> int:
@@ -33,9 +49,10 @@ def write_atomic(path: str | os.PathLike[str], content: bytes | str) -> Path:
     """Write ``content`` (``str`` as UTF-8) to ``path`` atomically; return the path.
 
     The folder must exist. The temporary file (``.<name>.*.tmp`` in the same folder, so the
-    rename stays on one file system) is flushed to the disk before it replaces ``path``. The
+    rename stays on one file system) is flushed to the disk before it replaces ``path``. A new
     file's mode is what ``open`` would give it, 0666 less the process's umask (0644 under the
-    usual 022), so that a copy into ``/etc/amdrive/`` is readable by the service's user.
+    usual 022), so that a copy into ``/etc/amdrive/`` is readable by the service's user; a
+    replaced file keeps its mode.
 
     Raises
     ------
@@ -47,7 +64,7 @@ def write_atomic(path: str | os.PathLike[str], content: bytes | str) -> Path:
     fd, tmp = -1, ""
     try:
         fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
-        os.fchmod(fd, 0o666 & ~_umask())
+        _set_mode(fd, target)
         with os.fdopen(fd, "wb") as f:
             fd = -1
             f.write(data)

@@ -15,6 +15,7 @@ import argparse
 import importlib
 import os
 import re
+import select
 import sys
 import traceback
 from collections.abc import Sequence
@@ -95,9 +96,20 @@ def one_line(exc: BaseException) -> str:
     return _NATIVE_SOURCE.sub("", " ".join(text.split())) or type(exc).__name__
 
 
+def _stdout_closed() -> bool:
+    """Whether stdout is a pipe whose reader has gone (``poll`` reports an error on it)."""
+    try:
+        fd = sys.stdout.fileno()
+        poller = select.poll()
+        poller.register(fd, select.POLLOUT)
+        return any(events & select.POLLERR for _, events in poller.poll(0))
+    except (OSError, ValueError, AttributeError):  # no file descriptor (captured), no poll
+        return False
+
+
 def check_out_dir(args: argparse.Namespace) -> None:
-    """Refuse an ``--out`` that is a file before the work starts, not after it (a benchmark
-    ran for minutes, then failed to create its folder and lost every result)."""
+    """Refuse an ``--out`` that cannot be a folder before the work starts, not after it: a
+    result is never computed only to be lost."""
     out = getattr(args, "out", None)
     if not isinstance(out, Path):
         return
@@ -118,9 +130,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("error: interrupted", file=sys.stderr)
         return 130
-    except BrokenPipeError:
-        # the reader went away (``amdrive config show | head``): not an error of ours; stdout
-        # is pointed at /dev/null so that the interpreter's final flush does not fail again
+    except BrokenPipeError as exc:
+        if not _stdout_closed():
+            # another pipe broke (a child process, a socket): an error like any other
+            if args.debug:
+                traceback.print_exc()
+            print(f"error: {one_line(exc)}", file=sys.stderr)
+            return EXIT_FAILURE
+        # the reader of our output went away (``amdrive config show | head``): not an error;
+        # stdout is pointed at /dev/null so that the interpreter's final flush does not fail
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return EXIT_OK
     except Exception as exc:  # the top-level handler: never a bare traceback

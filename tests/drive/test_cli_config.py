@@ -59,3 +59,16 @@ def test_a_reader_that_goes_away_is_not_an_error() -> None:
     err = proc.stderr.read().decode()
     assert proc.wait(timeout=60) == 0, err
     assert err == ""
+
+
+def test_a_broken_pipe_that_is_not_our_output_is_an_error(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from drive.cli import config_cmd
+
+    def broken(_args: object) -> int:
+        raise BrokenPipeError(32, "Broken pipe")  # a child process's pipe, say
+
+    monkeypatch.setattr(config_cmd, "_load", broken)
+    assert cli.main(["config", "show", str(DEPLOY / "car.toml")]) == 1
+    assert capsys.readouterr().err.startswith("error: ")

@@ -71,3 +71,10 @@ def test_a_written_file_has_the_mode_the_umask_gives(tmp_path: Path, umask: int,
     finally:
         os.umask(old)
     assert stat.S_IMODE(path.stat().st_mode) == mode
+
+
+def test_a_replaced_file_keeps_its_mode(tmp_path: Path) -> None:
+    path = write_atomic(tmp_path / "fit.json", "{}\n")
+    path.chmod(0o600)
+    write_atomic(path, '{"tau_s": 0.2}\n')
+    assert stat.S_IMODE(path.stat().st_mode) == 0o600
