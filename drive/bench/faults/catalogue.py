@@ -626,10 +626,6 @@ def _override_faults() -> list[LockstepFault]:
     return out
 
 
-#: amdrive's throttle, brake and steering frames (the IDs a second sender would command with)
-_COMMAND_IDS = (0x100, 0x101, 0x102)
-
-
 def _integrity_faults() -> list[LockstepFault]:
     common: dict[str, Any] = {
         "group": "integrity",
@@ -655,7 +651,9 @@ def _integrity_faults() -> list[LockstepFault]:
         return build
 
     def replay(ctx: FaultContext) -> Injection:
-        player = Replay(ctx.channel, _COMMAND_IDS, ctx.inject_ns)
+        # every frame amdrive sends (commands, heartbeat, status), as a candump of it holds
+        own = [s.frame_id for s in ctx.codec.specs if "AMDRIVE" in s.message.senders]
+        player = Replay(ctx.channel, own, ctx.inject_ns)
         return Injection(injectors=[player], evidence=lambda: {"frames_injected": player.done})
 
     return [

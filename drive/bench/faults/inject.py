@@ -321,8 +321,9 @@ def command_frames(
         for name, signals in values.items():
             frame = codec.encode(name, signals)
             data = bytearray(frame.data)
-            if not checksums:
-                data[-1] ^= int(rng.integers(1, 256))
+            checksum_byte = codec.spec(name).checksum_byte
+            if not checksums and checksum_byte is not None:
+                data[checksum_byte] ^= int(rng.integers(1, 256))
             out.append(
                 can.Message(arbitration_id=frame.frame_id, data=bytes(data), is_extended_id=False)
             )
@@ -346,10 +347,10 @@ class Replay:
         self.done = 0
 
     def step(self, now_ns: int) -> None:
+        while (msg := self.bus.recv(0.0)) is not None:  # drained always: no queue builds up
+            if now_ns < self.from_ns and msg.arbitration_id in self.ids:
+                self.recorded.append((now_ns, msg))
         if now_ns < self.from_ns:
-            while (msg := self.bus.recv(0.0)) is not None:
-                if msg.arbitration_id in self.ids:
-                    self.recorded.append((now_ns, msg))
             return
         if not self.recorded:
             return
