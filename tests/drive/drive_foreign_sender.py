@@ -7,11 +7,11 @@ import os
 import socket
 import threading
 import time
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import can
+from drive_zenoh_helpers import wait_for
 
 from can_dbc.codec import Codec
 from drive.config import validate_config
@@ -19,15 +19,6 @@ from drive.daemon import Daemon
 from drive.safety_types import SystemState
 
 THROTTLE = {"THROTTLE_PEDAL_CMD": 30.0, "THROTTLE_ENABLE": 1}
-
-
-def wait_for(predicate: Callable[[], bool], timeout_s: float) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.01)
-    return predicate()
 
 
 def throttle_frame(counter: int = 3) -> can.Message:
