@@ -38,7 +38,14 @@ from typing import Any
 
 def add_subparser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     parser = subparsers.add_parser(
-        "sim", help="run the simulated vehicle (ECU emulator, traffic, perception) in real time"
+        "sim",
+        help="run the simulated vehicle (ECU emulator, traffic, perception) in real time",
+        description="The simulated vehicle of one scenario on the configured bus, in real "
+        "time: its CAN frames, and its perception objects and route goal over Zenoh, for an "
+        "'amdrive run' on the same bus (the bus and the Zenoh endpoints must match).",
+        epilog="signals: SIGUSR1 presses ENGAGE (0.2 s, as a safety driver would); SIGUSR2 "
+        "takes the simulator's Zenoh peer away, and the next SIGUSR2 brings it back; SIGTERM "
+        "or SIGINT stop it cleanly (exit 0) with its counters as one JSON line on stdout.",
     )
     parser.add_argument("--config", type=Path, help="sim config TOML (default: the defaults)")
     parser.set_defaults(func=_run)

@@ -340,3 +340,16 @@ def test_faults_in_the_config(tmp_path: Path, capsys: pytest.CaptureFixture[str]
     bad = _write(tmp_path, '[[faults]]\nt_s = 2.0\ncode = "FLAT_TYRE"\n')
     assert main(["sim", "--config", str(bad)]) == 2
     assert "faults.0.code:" in capsys.readouterr().err
+
+
+def test_the_help_says_what_the_simulator_is_and_its_signals(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    from drive.cli import main
+
+    with pytest.raises(SystemExit) as done:
+        main(["sim", "--help"])
+    assert done.value.code == 0
+    shown = " ".join(capsys.readouterr().out.split())
+    assert "The simulated vehicle of one scenario" in shown
+    assert "SIGUSR1 presses ENGAGE" in shown and "SIGUSR2" in shown and "SIGTERM" in shown
