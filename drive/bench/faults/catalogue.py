@@ -69,6 +69,7 @@ from drive.bench.faults.runner import (
     FaultContext,
     Injection,
     LockstepFault,
+    amdrive_frame_ids,
 )
 from drive.sim.scenarios import Scenario
 from drive.sim.traffic import SpeedEvent
@@ -652,8 +653,7 @@ def _integrity_faults() -> list[LockstepFault]:
 
     def replay(ctx: FaultContext) -> Injection:
         # every frame amdrive sends (commands, heartbeat, status), as a candump of it holds
-        own = [s.frame_id for s in ctx.codec.specs if "AMDRIVE" in s.message.senders]
-        player = Replay(ctx.channel, own, ctx.inject_ns)
+        player = Replay(ctx.channel, sorted(amdrive_frame_ids(ctx.codec)), ctx.inject_ns)
         return Injection(injectors=[player], evidence=lambda: {"frames_injected": player.done})
 
     return [

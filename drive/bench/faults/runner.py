@@ -218,9 +218,14 @@ class _LogView:
     order: list[tuple[float, str, dict[str, float]]] = field(default_factory=list)
 
 
+def amdrive_frame_ids(codec: Codec) -> frozenset[int]:
+    """The IDs of the frames amdrive sends (the DBC's messages of node ``AMDRIVE``)."""
+    return frozenset(s.frame_id for s in codec.specs if "AMDRIVE" in s.message.senders)
+
+
 def _read_log(path: Path, codec: Codec, limits: Any) -> _LogView:
     view = _LogView()
-    own = {s.frame_id for s in codec.specs if "AMDRIVE" in s.message.senders}
+    own = amdrive_frame_ids(codec)
     with can.LogReader(path) as reader:
         for msg in reader:
             if msg.arbitration_id in own:
