@@ -653,8 +653,7 @@ def bench_scenarios(
             f"{r['overshoot_pct']:.1f} %, AEB brakes {r['aeb_interventions']}, solve p50 "
             f"{r['solve_ms_p50']:.0f} ms, {r['wall_s']:.1f} s wall"
         )
-        if cluster is None:
-            on_run(r)
+        on_run(r)
         return res
 
     results: list[RunResult] = []
@@ -679,7 +678,6 @@ def bench_scenarios(
             path.write_bytes(task.frame_log)
             task.result.row["frame_log"] = str(path)
             report(task.result)
-            on_run(task.result.row)
 
         with client_for(cluster) as client:
             done = map_runs(client, run_scenario, tasks, remote, on_done=arrived)
