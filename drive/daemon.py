@@ -421,7 +421,7 @@ class Daemon:
         if self.frame_log is not None:
             self.frame_log.on_message_received(msg)
         if (msg.arbitration_id, msg.is_extended_id) in self.own_ids:
-            self._foreign_command(msg, stamp_ns)
+            self._foreign_command(msg)
             return None
         decoded = self.monitor.update(msg, stamp_ns)
         if decoded is None:
@@ -437,13 +437,13 @@ class Daemon:
             for group, names in self._groups.get(name, ())
         ]
 
-    def _foreign_command(self, msg: can.Message, stamp_ns: int) -> None:
-        # the bus does not give a node its own frames back (CanLink drops udp_multicast's
-        # loopback echo): this one came from another sender
+    def _foreign_command(self, msg: can.Message) -> None:
+        # no node gets its own frames back (CanLink drops the echoes a bus gives back): this
+        # one came from another sender
         self.counters.foreign_command_frames += 1
-        name = self.codec.spec_for(msg.arbitration_id, msg.is_extended_id)
+        spec = self.codec.spec_for(msg.arbitration_id, msg.is_extended_id)
         detail = (
-            f"{name.name if name else hex(msg.arbitration_id)} (0x{msg.arbitration_id:X}#"
+            f"{spec.name if spec else hex(msg.arbitration_id)} (0x{msg.arbitration_id:X}#"
             f"{bytes(msg.data).hex().upper()}) from another sender"
         )
         if self.core.foreign_sender is None:
