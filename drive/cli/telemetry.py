@@ -17,7 +17,6 @@ to the disk in its own time: no ``fsync``).
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import signal
 import sys
@@ -121,17 +120,16 @@ def _drain(
     keyexpr: str,
     handle: Any,
     *,
+    stop: threading.Event,
     every: tuple[float, Callable[[], None]] | None = None,
-    stop: threading.Event | None = None,
 ) -> int:
-    """Subscribe and call ``handle(sample)`` until --count, --duration or a stop signal
-    (:data:`_STOP_SIGNALS`, or ``stop`` set by the caller's :func:`_stop_on_signals`);
-    ``every = (period_s, call)`` calls ``call`` each period."""
+    """Subscribe and call ``handle(sample)`` until --count, --duration or ``stop`` (set by
+    the caller's :func:`_stop_on_signals`); ``every = (period_s, call)`` calls ``call`` each
+    period. The caller has checked ``args`` (:func:`_check_args`)."""
     import zenoh
 
     from drive.errors import TelemetryError
 
-    _check_args(args)
     conf = _client_config(args)
     try:
         session = zenoh.open(conf)
@@ -140,11 +138,10 @@ def _drain(
     n = 0
     deadline = None if args.duration is None else time.monotonic() + args.duration
     due = None if every is None else time.monotonic() + every[0]
-    signals = contextlib.nullcontext(stop) if stop is not None else _stop_on_signals()
-    with session, signals as stopped:
+    with session:
         sub = session.declare_subscriber(keyexpr, zenoh.handlers.RingChannel(1024))
         try:
-            while not stopped.is_set() and (deadline is None or time.monotonic() < deadline):
+            while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
                 if every is not None and due is not None and time.monotonic() >= due:
                     every[1]()
                     due = time.monotonic() + every[0]
@@ -170,7 +167,9 @@ def _echo(args: argparse.Namespace) -> int:
             text = json.dumps({"raw": payload.hex()})
         print(f"{sample.key_expr} {text}", flush=True)
 
-    _drain(args, args.keyexpr, handle)
+    _check_args(args)
+    with _stop_on_signals() as stop:
+        _drain(args, args.keyexpr, handle, stop=stop)
     return 0
 
 
