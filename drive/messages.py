@@ -131,6 +131,11 @@ class SafetyStateMsg(_Msg):
 
     state: str
     faults: list[str]
+    #: whether an ENGAGE press now would engage (disengaged, no fault, a fresh plan, no
+    #: override): what a safety driver waits for before pressing
+    ready: bool = False
+    #: why a press now would be refused (the refusal's reasons, or the active state); "" if ready
+    not_ready: str = ""
     counters: dict[str, int]
     faults_by_name: dict[str, int]
     commands: SafetyCommandsMsg

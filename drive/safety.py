@@ -191,6 +191,7 @@ class SafetyGate:
         self._aeb_clear_since_ns: int | None = None
         self.last_aeb: AebVerdict | None = None
         self.counters = GateCounters()
+        self._not_ready = "no update yet"
 
     # ------------------------------------------------------------------ queries
     @property
@@ -207,6 +208,18 @@ class SafetyGate:
     def faults(self) -> frozenset[str]:
         """The names of the latched faults."""
         return frozenset(self._faults)
+
+    @property
+    def ready(self) -> bool:
+        """Whether an ENGAGE press at the last tick would have engaged (the "ready" lamp a
+        safety driver waits for)."""
+        return not self._not_ready
+
+    @property
+    def not_ready(self) -> str:
+        """Why an ENGAGE press at the last tick would not have engaged (the refusal it would
+        have got, or the active state it is in); ``""`` when :attr:`ready`."""
+        return self._not_ready
 
     def steer_rate_limit_radps(self, speed_mps: float) -> float:
         """The steering-wheel rate limit at a speed (interpolated over the config table)."""
@@ -327,15 +340,17 @@ class SafetyGate:
                 self._go(
                     resting, "faults latched" if self._faults else "faults cleared", now_ns, events
                 )
+            # judged at every tick, pressed or not: the ready lamp is the refusal a press gets
+            refusal = self._engage_refusal(
+                inputs,
+                plan_fresh=plan_fresh,
+                brake_override=brake_override,
+                steer_override=steer_override,
+                accel_override=accel_pressed,
+                imminent=aeb if aeb_imminent else None,
+            )
+            self._not_ready = refusal
             if press:
-                refusal = self._engage_refusal(
-                    inputs,
-                    plan_fresh=plan_fresh,
-                    brake_override=brake_override,
-                    steer_override=steer_override,
-                    accel_override=accel_pressed,
-                    imminent=aeb if aeb_imminent else None,
-                )
                 if refusal:
                     self.counters.engage_refused += 1
                     st = self._state.value
@@ -346,6 +361,8 @@ class SafetyGate:
                     self._last = _Last(steer_rad=self._measured_steer(inputs))
                     self._go(SystemState.ENGAGED, "engage_request", now_ns, events)
 
+        if self._state in _ACTIVE:
+            self._not_ready = f"already {self._state.value}"
         commands = self._commands(inputs, speed_for_limits, dt_s, accel_override)
         return commands, events
 

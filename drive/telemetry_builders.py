@@ -62,6 +62,8 @@ def safety_state_msg(gate: SafetyGate, commands: GateCommands, *, wall_ns: int) 
         stamp_ns=wall_ns,
         state=gate.state.value,
         faults=sorted(gate.faults),
+        ready=gate.ready,
+        not_ready=gate.not_ready,
         counters={
             "ticks": c.ticks,
             "engagements": c.engagements,

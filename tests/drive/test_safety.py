@@ -138,11 +138,35 @@ def test_reengage_needs_a_new_press() -> None:
 def test_engage_refused(kw: dict[str, Any], reason: str) -> None:
     d = Drive()
     d.tick(engage_button=False, **kw)
+    # the ready lamp, before any press, says what the press will be told
+    assert not d.gate.ready and reason in d.gate.not_ready
+    lamp = d.gate.not_ready
     d.tick(engage_button=True, **kw)
     assert d.gate.state is SystemState.DISENGAGED
     refused = [e for e in d.events if e.kind == "engage_refused"]
     assert len(refused) == 1 and reason in refused[0].reason
+    assert refused[0].reason == lamp
     assert d.gate.counters.engage_refused == 1
+
+
+def test_the_ready_lamp_is_lit_exactly_when_a_press_would_engage() -> None:
+    d = Drive()
+    assert not d.gate.ready and d.gate.not_ready  # before the first tick
+    d.tick(engage_button=False)
+    assert d.gate.ready and d.gate.not_ready == ""
+    d.tick(engage_button=True)
+    assert d.gate.state is SystemState.ENGAGED
+    assert not d.gate.ready and d.gate.not_ready == "already ENGAGED"
+    d.tick(brake_pressed=True)  # the driver takes over: disengaged, and a press is refused
+    d.tick(brake_pressed=True)
+    assert d.gate.state is SystemState.DISENGAGED
+    assert not d.gate.ready and "brake pressed" in d.gate.not_ready
+    d.tick(brake_pressed=False)
+    assert d.gate.ready
+    stale = dict.fromkeys(INPUTS, T0)
+    d.run(5, input_stamps_ns=stale)
+    assert d.gate.state is SystemState.FAULT
+    assert not d.gate.ready and "fault input_stale" in d.gate.not_ready
 
 
 def test_engage_refused_while_an_input_is_stale_until_the_fault_clears() -> None:
