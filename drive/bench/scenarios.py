@@ -46,7 +46,7 @@ from drive.bench.scenario_summary import run_row
 from drive.config import PRODUCT_ACCEL_BOUND, DriveConfig, validate_config
 from drive.framelog import FrameLog, FrameLogConfig
 from drive.planner_adapter import planner_config
-from drive.sim.driver import DriverModelParams
+from drive.sim.driver import DriverModelParams, EngagePress
 from drive.sim.metrics import gap_series_m, plan_tracking_m
 from drive.sim.progress import progress
 from drive.sim.scenarios import Scenario
@@ -298,11 +298,18 @@ def run_lockstep(
     wall0 = time.perf_counter()
     next_route_ns = START_NS
     engaged_at_ns: int | None = None
-    next_press_ns = START_NS
-    press_at_ns: int | None = None
-    driver = world.driver_model  # the safety driver who drives until amdrive engages, if any
+    # the safety driver who drives until amdrive engages, if any, and when it presses ENGAGE
+    press = EngagePress(
+        world.driver_model,
+        retry_ns=_ENGAGE_RETRY_NS,
+        world_ns=lambda t_s: START_NS + round(t_s * 1e9),
+    )
     presses = 0
     pace = _Pacer(realtime)
+
+    def ready_now() -> bool:
+        return _ready_to_engage(daemon, clock.now_ns)
+
     try:
         daemon.start()
         if setup is not None:
@@ -327,25 +334,10 @@ def run_lockstep(
                 on_step(daemon, ecu, now)
             daemon.step(now)
             tap.drain(now)
-            if (
-                press_at_ns is None
-                and now >= next_press_ns
-                and _ready_to_engage(daemon, now)
-                and (driver is None or driver.calm)
-            ):
-                # the safety driver presses ENGAGE when amdrive is ready (a driver who drives
-                # the car first waits for calm traffic and lifts off the pedals), and again
-                # after a while if it did not take (a refusal: the plan went stale in between)
-                next_press_ns = now + _ENGAGE_RETRY_NS
-                press_at_ns = now
-                if driver is not None:
-                    press_at_ns = START_NS + round(driver.lift_off(world.t_s(now)) * 1e9)
-                    # not again before the driver has the pedals back from this one
-                    next_press_ns = now + max(_ENGAGE_RETRY_NS, round(driver.hand_over_s * 1e9))
-            if press_at_ns is not None and driver is not None and not driver.calm:
-                press_at_ns = None  # the driver took the pedals back: no press
-            if press_at_ns is not None and now >= press_at_ns:
-                press_at_ns = None
+            # the safety driver presses ENGAGE when amdrive is ready (a driver who drives the
+            # car first waits for calm traffic and lifts off the pedals), and again after a
+            # while if it did not take (a refusal: the plan went stale in between)
+            if press.due(now, world.t_s(now), ready_now):
                 presses += 1
                 engaged_at_ns = now if engaged_at_ns is None else engaged_at_ns
                 ecu.press_engage(now)

@@ -8,6 +8,11 @@ without one it runs ``sudden-braking`` on a ``virtual`` bus.
 
 SIGUSR1: the safety driver presses ENGAGE (for 0.2 s), as a bench operator would -- a new
 press, which the daemon's gate and the DBW kit both need to engage (after a restart too).
+With ``engage = "when_ready"`` the driver presses by itself when the daemon's
+``safety/state`` says ``ready`` (a press would engage: a fresh plan, no fault, no override),
+however long the daemon takes to start, and again a second later if it did not take; a
+driver model (``[world.driver_model]``) drives the car until then and lifts off the pedals
+first, in calm traffic only (:class:`drive.sim.driver.EngagePress`, as the bench's driver).
 
 SIGUSR2: the simulator's Zenoh peer goes away (its session closed, nothing published), and at
 the next SIGUSR2 comes back (a new session, connecting to the daemon again) while the car and
@@ -19,8 +24,9 @@ stdout, with the ground truth a fault bench needs from the car's side, on the mo
 (``CLOCK_MONOTONIC``, the same in every process of the machine): ``dbw_transitions`` (each DBW
 kit mode change: ``mono_ns``, ``from``, ``to``, ``reason``), ``standstill`` (each time the car
 came to a standstill, true speed at most the kit's ``standstill_speed_mps``: ``mono_ns``,
-``x_m``), ``engage_presses`` (``mono_ns`` of each SIGUSR1 press), and the run's
-``min_gap_m`` (surface to surface, ``Infinity`` without traffic) and ``collision``. A bad
+``x_m``), ``engage_presses`` (``mono_ns`` of each ENGAGE press), the run's ``min_gap_m``
+(surface to surface, ``Infinity`` without traffic) and ``collision``, and the car's ``final``
+``t_s``, ``x_m``, ``y_m``, ``heading_rad`` and ``speed_mps``. A bad
 config exits with status 2 naming the field; a bus that cannot be opened, 1.
 """
 
@@ -34,6 +40,9 @@ import sys
 import threading
 from pathlib import Path
 from typing import Any
+
+#: a press with ``engage = "when_ready"`` that did not take is repeated after this long
+ENGAGE_RETRY_NS = 1_000_000_000
 
 
 def add_subparser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -56,6 +65,7 @@ def _run(args: argparse.Namespace) -> int:
 
     from drive.bus import open_bus
     from drive.sim.dbw import FaultCode
+    from drive.sim.driver import EngagePress
     from drive.sim.ecu import EcuEmulator
     from drive.sim.ecu_config import load_sim_config
     from drive.sim.ecu_perception import InputMessage
@@ -89,7 +99,12 @@ def _run(args: argparse.Namespace) -> int:
                 from drive.sim.zenoh_link import ZenohLink
                 from drive.telemetry import open_session
 
-                zlink = link = ZenohLink(cfg.zenoh, cfg.vehicle_id, open_session)
+                zlink = link = ZenohLink(
+                    cfg.zenoh,
+                    cfg.vehicle_id,
+                    open_session,
+                    watch_safety_state=cfg.engage == "when_ready",
+                )
                 stack.callback(zlink.close)
                 signal.signal(signal.SIGUSR2, lambda _s, _f: zlink.toggle())
 
@@ -98,7 +113,10 @@ def _run(args: argparse.Namespace) -> int:
 
             # The world's clock starts now, when everything is open (no catch-up burst).
             start_ns = time.monotonic_ns()
-            world = SimWorld(scenario, cfg.world, start_ns=start_ns)
+            world_params = cfg.world
+            if cfg.engage == "when_ready":  # the press waits for the daemon, not a clock
+                world_params = world_params.model_copy(update={"engage_at_s": None})
+            world = SimWorld(scenario, world_params, start_ns=start_ns)
             ecu = EcuEmulator(
                 bus,
                 world,
@@ -119,8 +137,22 @@ def _run(args: argparse.Namespace) -> int:
                 flush=True,
             )
 
+            ready_press = None
+            if link is not None and cfg.engage == "when_ready":
+                # the safety driver (and its driver model, if it drives) presses ENGAGE when
+                # the daemon's safety/state says ready, and again if it did not take
+                ready_press = EngagePress(
+                    world.driver_model,
+                    retry_ns=ENGAGE_RETRY_NS,
+                    world_ns=lambda t_s: start_ns + round(t_s * 1e9),
+                )
+            gate_ready = link.gate_ready if link is not None else (lambda: False)
+
             def on_tick(now_ns: int) -> None:
-                if press.is_set():
+                pressed = press.is_set()
+                if ready_press is not None:
+                    pressed |= ready_press.due(now_ns, world.t_s(now_ns), gate_ready)
+                if pressed:
                     press.clear()
                     truth.presses.append(now_ns)
                     ecu.press_engage(now_ns)
@@ -159,7 +191,7 @@ class _GroundTruth:
 
     def update(self, now_ns: int) -> None:
         state = self.ecu.world.vehicle.state
-        still = state.speed_mps <= self._threshold_mps
+        still = bool(state.speed_mps <= self._threshold_mps)  # a numpy bool is never `False`
         if still and self._still is False:
             self.standstill.append({"mono_ns": now_ns, "x_m": state.x_m})
         self._still = still
@@ -185,4 +217,8 @@ class _GroundTruth:
             "engage_presses": self.presses,
             "min_gap_m": gap.min_gap_m,
             "collision": gap.collision,
+            "final": {
+                name: float(getattr(world.vehicle.state, name))
+                for name in ("t_s", "x_m", "y_m", "heading_rad", "speed_mps")
+            },
         }

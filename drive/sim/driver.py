@@ -190,3 +190,51 @@ class DriverModel:
             brake_pedal_pct=max(brake, scripted.brake_pedal_pct),
             accel_pedal_pct=max(throttle, scripted.accel_pedal_pct),
         )
+
+
+class EngagePress:
+    """When the safety driver presses ENGAGE: when amdrive says it is ready (its "ready"
+    lamp), and, for a driver who drives (:class:`DriverModel`), only in calm traffic and a
+    moment after lifting off the pedals (:meth:`DriverModel.lift_off`); a press that did not
+    take is repeated after ``retry_ns`` (or once the driver has the pedals back). No press is
+    made while the driver took the pedals back because the traffic stopped being calm.
+
+    ``world_ns(t_s)`` turns the world's time in seconds into the clock of :meth:`due`.
+    """
+
+    def __init__(
+        self,
+        driver: DriverModel | None,
+        *,
+        retry_ns: int,
+        world_ns: Callable[[float], int],
+    ) -> None:
+        self._driver = driver
+        self._retry_ns = retry_ns
+        self._world_ns = world_ns
+        self._next_ns: int | None = None
+        self._press_at_ns: int | None = None
+
+    def due(self, now_ns: int, t_s: float, ready: Callable[[], bool]) -> bool:
+        """Whether ENGAGE is pressed at ``now_ns`` (world time ``t_s``); ``ready()`` is asked
+        only when a press could start."""
+        driver = self._driver
+        if (
+            self._press_at_ns is None
+            and (self._next_ns is None or now_ns >= self._next_ns)
+            and ready()
+            and (driver is None or driver.calm)
+        ):
+            self._next_ns = now_ns + self._retry_ns
+            self._press_at_ns = now_ns
+            if driver is not None:
+                self._press_at_ns = self._world_ns(driver.lift_off(t_s))
+                # not again before the driver has the pedals back from this one
+                hand_over_ns = round(driver.hand_over_s * 1e9)
+                self._next_ns = now_ns + max(self._retry_ns, hand_over_ns)
+        if self._press_at_ns is not None and driver is not None and not driver.calm:
+            self._press_at_ns = None  # the driver took the pedals back: no press
+        if self._press_at_ns is not None and now_ns >= self._press_at_ns:
+            self._press_at_ns = None
+            return True
+        return False

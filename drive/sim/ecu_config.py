@@ -12,6 +12,9 @@ Example (every field optional; the defaults run on any machine, on a ``virtual``
     channel = "239.74.163.2"
     udp_port = 43113
 
+    engage = "scripted"           # ENGAGE as [[driver]] says; "when_ready": once the
+                                  # daemon's safety/state says a press would engage
+
     [zenoh]                       # drive.config.ZenohConfig: where the daemon listens
     listen = ["tcp/127.0.0.1:7448"]
     connect = ["tcp/127.0.0.1:7447"]
@@ -42,7 +45,7 @@ import tomllib
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from can_dbc.monitor import MonitorConfig
 from drive.bus import BusConfig
@@ -93,7 +96,25 @@ class SimConfig(BaseModel):
     # The driver also presses ENGAGE once when amdrive first asks to engage (the daemon may
     # start after the simulator, later than engage_at_s plus the kit's engage window).
     engage_on_request: bool = True
+    # When the safety driver presses ENGAGE: "scripted" at world.engage_at_s (or as the
+    # [[driver]] events say); "when_ready" whenever the daemon's safety/state says a press would
+    # engage and the car is not engaged (over Zenoh: needs zenoh.enabled; no scripted press)
+    engage: Literal["scripted", "when_ready"] = "scripted"
     faults: list[FaultEvent] = Field(default_factory=list)
+
+    @model_validator(mode="after")
+    def _ready_needs_zenoh(self) -> SimConfig:
+        if self.engage == "when_ready" and not self.zenoh.enabled:
+            raise ValueError(
+                "engage: 'when_ready' reads the daemon's safety/state over Zenoh; "
+                "zenoh.enabled is false"
+            )
+        if self.engage == "when_ready" and self.driver is not None:
+            raise ValueError(
+                "engage: 'when_ready' presses ENGAGE itself; remove the [[driver]] events "
+                "or use engage = 'scripted'"
+            )
+        return self
 
     @field_validator("scenario")
     @classmethod

@@ -11,6 +11,10 @@ whose frames must keep their period meanwhile.
 
 Every change is recorded with its ``CLOCK_MONOTONIC`` stamp (``outages``: ``down_mono_ns``,
 ``up_mono_ns``), so a bench can measure from the moment publishing stopped.
+
+With ``watch_safety_state`` the session also subscribes to the daemon's ``safety/state``
+(the latest message kept): :meth:`ZenohLink.gate_ready` tells whether the daemon says an
+ENGAGE press would engage now, which a safety driver waits for before pressing.
 """
 
 from __future__ import annotations
@@ -21,7 +25,10 @@ import time
 from collections.abc import Callable
 from typing import Any
 
+from pydantic import ValidationError
+
 from drive.config import ZenohConfig
+from drive.messages import SafetyStateMsg, key
 from drive.sim.ecu_perception import InputMessage, ZenohInputPublisher
 
 log = logging.getLogger(__name__)
@@ -41,17 +48,28 @@ class ZenohLink:
         The key space of the inputs.
     opener
         Opens a session for ``cfg`` (:func:`drive.telemetry.open_session`).
+    watch_safety_state
+        Also subscribe to the daemon's ``safety/state`` (:meth:`gate_ready`).
     """
 
     def __init__(
-        self, cfg: ZenohConfig, vehicle_id: str, opener: Callable[[ZenohConfig], Any]
+        self,
+        cfg: ZenohConfig,
+        vehicle_id: str,
+        opener: Callable[[ZenohConfig], Any],
+        *,
+        watch_safety_state: bool = False,
     ) -> None:
         self._cfg = cfg
         self._vehicle_id = vehicle_id
         self._opener = opener
+        self._watch = watch_safety_state
         self._lock = threading.Lock()
         self._session: Any = None
         self._publisher: ZenohInputPublisher | None = None
+        self._state_sub: Any = None
+        self._ready = False
+        self.bad_safety_states = 0  # safety/state payloads that did not validate
         self.published = 0  # over every session
         self.errors = 0
         self.withheld = 0  # messages not sent while the session was down
@@ -85,6 +103,23 @@ class ZenohLink:
             else:
                 self.errors += 1
 
+    def gate_ready(self) -> bool:
+        """Whether the newest ``safety/state`` received says ``ready`` (``False`` before any,
+        while the session is down, and without ``watch_safety_state``)."""
+        with self._lock:
+            sub = self._state_sub
+            if sub is None:
+                return False
+            sample = sub.try_recv()
+            if sample is not None:
+                try:
+                    msg = SafetyStateMsg.model_validate_json(sample.payload.to_bytes())
+                    self._ready = msg.ready
+                except ValidationError:
+                    self.bad_safety_states += 1
+                    self._ready = False
+            return self._ready
+
     def toggle(self) -> None:
         """Take the session down, or bring it back (async-signal safe: sets a flag)."""
         self._wanted_up = not self._wanted_up
@@ -106,6 +141,7 @@ class ZenohLink:
             "sessions": self.sessions,
             "open_failures": self.open_failures,
             "outages": list(self.outages),
+            "bad_safety_states": self.bad_safety_states,
         }
 
     # ------------------------------------------------------------------ the worker
@@ -128,27 +164,43 @@ class ZenohLink:
                 log.warning("zenoh: session open again (peer back)")
 
     def _open(self) -> None:
+        import zenoh
+
         session = self._opener(self._cfg)
         try:
             publisher = ZenohInputPublisher(session, self._vehicle_id)
+            state_sub = (
+                session.declare_subscriber(
+                    key(self._vehicle_id, "safety/state"), zenoh.handlers.RingChannel(1)
+                )
+                if self._watch
+                else None
+            )
         except Exception:
             session.close()
             raise
         with self._lock:
             self._session, self._publisher = session, publisher
+            self._state_sub, self._ready = state_sub, False
             self.sessions += 1
             if self.outages and self.outages[-1]["up_mono_ns"] is None:
                 self.outages[-1]["up_mono_ns"] = time.monotonic_ns()
 
     def _down(self, *, outage: bool = True) -> None:
         with self._lock:
-            session, publisher = self._session, self._publisher
-            self._session = self._publisher = None
+            session, publisher, state_sub = self._session, self._publisher, self._state_sub
+            self._session = self._publisher = self._state_sub = None
+            self._ready = False
             if publisher is not None and outage:
                 self.outages.append({"down_mono_ns": time.monotonic_ns(), "up_mono_ns": None})
         # closing (which may take a while) outside the lock: publish() only counts meanwhile
         if publisher is not None:
             publisher.close()
+        if state_sub is not None:
+            try:
+                state_sub.undeclare()
+            except Exception as e:
+                log.debug("undeclare: %s", e)
         if session is not None:
             try:
                 session.close()

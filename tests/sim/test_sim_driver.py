@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import numpy as np
 import pytest
 
 from drive.sim.dbw import DbwMode
-from drive.sim.driver import DriverModel, DriverModelParams
+from drive.sim.driver import DriverModel, DriverModelParams, EngagePress
 from drive.sim.metrics import gap_series_m
 from drive.sim.plant import PlantCommand, PlantParams, VehiclePlant
 from drive.sim.scenarios import build_scenario
@@ -159,3 +160,31 @@ def test_a_car_held_at_rest_is_braked_not_crept() -> None:
     d = model(speed_mps=0.0)
     assert d.idm_accel(0.0, None) < 0.0
     assert d.pedals(d.idm_accel(0.0, None), 0.0)[0] == 0.0
+
+
+MS = 1_000_000
+
+
+def _press_times(press: EngagePress, ready: Callable[[int], bool], until_ms: int) -> list[int]:
+    """The milliseconds at which ``press`` presses ENGAGE on a 1 ms clock (world t = now)."""
+    return [t for t in range(1, until_ms) if press.due(t * MS, t / 1e3, lambda t=t: ready(t))]
+
+
+def test_without_a_driver_model_engage_is_pressed_when_ready_and_again_after_the_retry() -> None:
+    press = EngagePress(None, retry_ns=1000 * MS, world_ns=lambda t_s: round(t_s * 1e9))
+    # not ready until 300 ms, then ready for ever (the press did not take)
+    assert _press_times(press, lambda t: t >= 300, 2500) == [300, 1300, 2300]
+
+
+def test_a_driver_who_drives_lifts_off_first_and_waits_for_calm_traffic() -> None:
+    d = model(speed_mps=15.0)
+    press = EngagePress(d, retry_ns=1000 * MS, world_ns=lambda t_s: round(t_s * 1e9))
+    lift_ms = round(PARAMS.lift_off_s * 1e3)
+    hand_over_ms = round(d.hand_over_s * 1e3)
+    assert d.calm
+    times = _press_times(press, lambda t: t >= 200, 200 + lift_ms + max(1000, hand_over_ms) + 5)
+    assert times[0] == 200 + lift_ms  # the lift-off's moment after the lamp lit
+    assert times[1] == 200 + max(1000, hand_over_ms) + lift_ms  # not before the pedals are back
+    d.demand_mps2 = -5.0  # the traffic is no longer calm: no press at all
+    press = EngagePress(d, retry_ns=1000 * MS, world_ns=lambda t_s: round(t_s * 1e9))
+    assert _press_times(press, lambda t: True, 3000) == []

@@ -66,6 +66,9 @@ def _free_port() -> int:
         ("[[driver]]\nt_s = 1.0\nbrake_pedal_pct = 150.0\n", "driver.0.brake_pedal_pct"),
         ('[zenoh]\nlisten = ["127.0.0.1:7448"]\n', "zenoh.listen"),
         ("colour = 3\n", "colour"),
+        ('engage = "soon"\n', "engage"),
+        ('engage = "when_ready"\n[zenoh]\nenabled = false\n', "engage"),  # needs safety/state
+        ('engage = "when_ready"\n[[driver]]\nt_s = 1.0\n', "engage"),  # presses by itself
     ],
 )
 def test_bad_config_exits_2_naming_the_field(
@@ -353,3 +356,25 @@ def test_the_help_says_what_the_simulator_is_and_its_signals(
     shown = " ".join(capsys.readouterr().out.split())
     assert "The simulated vehicle of one scenario" in shown
     assert "SIGUSR1 presses ENGAGE" in shown and "SIGUSR2" in shown and "SIGTERM" in shown
+
+
+def test_the_exit_line_records_the_standstill_of_a_car_that_stops() -> None:
+    """The simulated car's own speeds are numpy floats: the standstill is still recorded."""
+    from types import SimpleNamespace
+
+    from drive.cli.sim import _GroundTruth
+    from drive.sim.driver import DriverModelParams
+    from drive.sim.scenarios import build_scenario
+    from drive.sim.world import SimWorld, WorldParams
+
+    scenario = build_scenario("sudden-braking", seed=0, overrides={"brake_time_s": 1.0})
+    params = WorldParams(engage_at_s=None, driver_model=DriverModelParams())
+    world = SimWorld(scenario, params, start_ns=0)
+    truth = _GroundTruth(SimpleNamespace(world=world))
+    for k in range(1, 15_000):  # the driver stops behind the lead within 15 s
+        world.advance(k * 1_000_000)
+        truth.update(k * 1_000_000)
+    record = truth.as_json()
+    assert record["final"]["speed_mps"] <= 0.05
+    assert len(record["standstill"]) >= 1, record["final"]
+    assert record["standstill"][0]["x_m"] <= record["final"]["x_m"]
