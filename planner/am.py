@@ -6,7 +6,8 @@ out:
 1. **Angular layer** over ``θ̈`` (``v`` fixed at the guess): heading and yaw rate exact affine
    maps of ``θ̈`` (:func:`planner.models.angular_maps`), positions linearized in ``θ``; bounds on
    ``θ̈`` and on ``θ̇`` (``|θ̇| ≤ min(θ̇_max, κ_max v)`` with the current ``v``), a trust region
-   ``|θ - θ̄| ≤ rho_theta`` and slacked collision and road-edge rows.
+   ``|θ - θ̄| ≤ rho_theta`` (and the heading bound about the road's direction,
+   ``limits.heading_deviation_max_rad``, where set) and slacked collision and road-edge rows.
 2. **Velocity layer** over ``v_c`` (``θ`` fixed): body velocity (eqn. 5,
    :meth:`~planner.models.ActuatorModel.velocity_map`) and positions exactly affine in ``v_c``,
    no trust region; bounds on ``v_c``, on the acceleration (``Limits.accel_bound``), curvature
@@ -55,6 +56,7 @@ from planner.scp import (
     collision_rows,
     cost_terms,
     following,
+    heading_bounds,
     heading_directions,
     jerk_matrix,
     lever_bound,
@@ -459,6 +461,20 @@ def tightest_edge_rows(rows: Rows, n_circles: int) -> IntArray:
     return keep
 
 
+def heading_box(scene: Scene, traj: Trajectory, rho: float) -> tuple[FloatArray, FloatArray]:
+    """The bounds on ``δθ`` at steps ``1..N``: the trust region ``|δθ| ≤ rho`` and the heading
+    bound (:func:`~planner.scp.heading_bounds`) about ``traj``; where ``traj`` breaks the
+    heading bound a step may not make it worse (a QP is never asked for more than it can)."""
+    n = scene.n_steps
+    lower, upper = np.full(n, -rho), np.full(n, rho)
+    bounds = heading_bounds(scene, traj)
+    if bounds is not None:
+        th = traj.theta_rad[1:]
+        lower = np.maximum(lower, np.minimum(bounds[0] - th, 0.0))
+        upper = np.minimum(upper, np.maximum(bounds[1] - th, 0.0))
+    return lower, upper
+
+
 class CondensedQP:
     """A QP of one SCP step: its config, the step of every per-step row, and the active set
     of its last solve (which warm-starts the next)."""
@@ -501,7 +517,7 @@ class AngularLayer(CondensedQP):
             ub_inputs=lim.yaw_accel_max_radps2 - u,
             blocks=[
                 (t_rate, -rate_lim - rate, rate_lim - rate, self.steps),
-                (t_theta, np.full(n, -rho), np.full(n, rho), self.steps),
+                (t_theta, *heading_box(scene, traj, rho), self.steps),
             ],
             rows=rows,
             row_jacobian=coef,

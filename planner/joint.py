@@ -27,6 +27,7 @@ from planner.am import (
     deadline_from,
     finish,
     following_rows,
+    heading_box,
     jerk_terms,
     row_jacobian,
     velocity_map,
@@ -114,7 +115,7 @@ class JointQP(CondensedQP):
             (np.hstack((t_rate, -kappa * gain)), -inf, reach_rate - rate + kappa * v_lin, k),
             (np.hstack((-t_rate, -kappa * gain)), -inf, reach_rate + rate + kappa * v_lin, k),
             (np.hstack((zeros, acc_mat)), acc_lo, acc_hi, k),
-            (np.hstack((t_theta, zeros)), np.full(n, -rho_t), np.full(n, rho_t), k),
+            (np.hstack((t_theta, zeros)), *heading_box(scene, traj, rho_t), k),
             (np.hstack((zeros, gain)), -rho_v - (v_lin - v), rho_v - (v_lin - v), k),
         ]
         # how far a circle can move: speed within its trust region (or the speed envelope,

@@ -42,6 +42,7 @@ from planner.scp import (
     cold_guess,
     edge_clearance,
     edge_margin_depth_m,
+    heading_bounds,
     max_violation_m,
     nearest_per_group,
     roll,
@@ -331,6 +332,10 @@ class ReferenceSolver:
         ubx = ubx.copy()
         lbx[2 * n : 3 * n] = -rate_max
         ubx[2 * n : 3 * n] = rate_max
+        heading = heading_bounds(scene, traj)
+        if heading is not None:  # about the road's direction at the guess, as the SCPs' QPs
+            lbx[3 * n : 4 * n] = heading[0]
+            ubx[3 * n : 4 * n] = heading[1]
         duals = None
         if shift_steps is not None and self._duals is not None:
             duals = _shift_duals(self._duals, shift_steps, n, per_step)

@@ -831,7 +831,47 @@ def bound_violation(scene: Scene, traj: Trajectory) -> float:
         lim.accel_min_mps2 - accel,
         np.abs(rate) - rate_lim,
     ]
+    heading = heading_bounds(scene, traj)
+    if heading is not None:
+        lower, upper = heading
+        th = traj.theta_rad[1:]
+        parts.append(np.maximum(lower - th, th - upper))
     return float(max(0.0, *(float(np.max(p)) for p in parts)))
+
+
+def heading_bounds(scene: Scene, traj: Trajectory) -> tuple[FloatArray, FloatArray] | None:
+    """``(lower, upper)`` of the heading at steps ``1..N`` (``limits.heading_deviation_max_rad``
+    about the road's direction), ``None`` where there is no such bound.
+
+    The road's direction at a step is that of the edge segment nearest to the ego circle
+    closest to the reference point at ``traj``'s pose there (on its right, else its left),
+    the way along it nearest to ``traj``'s heading. A car already turned further than the
+    bound (or turning: its yaw rate carries it ``θ̇_0²/(2 θ̈_max)`` further before ``θ̈_max``
+    stops it) has the bound widened to what it can keep, at every step alike. Steps with no
+    edge in reach are unbounded.
+    """
+    lim = scene.config.limits
+    dev = lim.heading_deviation_max_rad
+    if dev is None or not len(scene.edge_start):
+        return None
+    clear, seg = edge_clearance(scene, traj)
+    ref = int(np.argmin(np.abs(scene.ego_offsets_m)))
+    right, left = clear[:, ref, 0], clear[:, ref, 1]
+    use = np.where(np.isfinite(right), seg[:, ref, 0], seg[:, ref, 1])
+    known = np.isfinite(right) | np.isfinite(left)
+    d = scene.edge_dir[use]
+    raw = np.arctan2(d[:, 1], d[:, 0])
+    th = traj.theta_rad[1:]
+    # the segment's direction either way: the one within π/2 of the heading
+    off = np.mod(th - raw + 0.5 * np.pi, np.pi) - 0.5 * np.pi
+    road = th - off
+    theta0, rate0 = float(scene.state[2]), float(scene.state[3])
+    first = float(np.mod(theta0 - road[0] + 0.5 * np.pi, np.pi) - 0.5 * np.pi)
+    carry = rate0 * abs(rate0) / (2.0 * lim.yaw_accel_max_radps2)
+    width = max(dev, abs(first + carry) + 1e-6, abs(first) + 1e-6)
+    lower = np.where(known, road - width, -np.inf)
+    upper = np.where(known, road + width, np.inf)
+    return lower, upper
 
 
 def yaw_rate_limit(scene: Scene, v_mps: FloatArray) -> FloatArray:
