@@ -392,6 +392,19 @@ PRODUCT_SOLVER_DEFAULTS: dict[str, Any] = {
     "extra_guesses": ["left", "right"],
     "extra_guesses_every": 5,
 }
+#: ``planner.limits`` keys the car sets unless the config does: the body acceleration bound,
+#: and the heading within 0.35 rad (20°) of the road's direction (its nearest edge's). Slowed
+#: behind a car that braked to a stop, with the goal beyond it and the next lane free, the
+#: planner swerves round it; unbounded, at 2-4 m/s the swerve turned the car 0.55-0.63 rad
+#: across the road, towards the far edge, from where no plan kept the edge: 9 of 30
+#: full-length sudden-braking runs left the road (the planner alone, fixed latency 0.1 s),
+#: 0 of 30 with the bound. Unbounded, the lane change turns the car at most 0.07 rad and the
+#: occluded overtake's swerve 0.11-0.28 rad (5 seeds each); at walking speed 20° still passes
+#: a stopped car, more gently.
+PRODUCT_LIMITS_DEFAULTS: dict[str, Any] = {
+    "accel_bound": PRODUCT_ACCEL_BOUND,
+    "heading_deviation_max_rad": 0.35,
+}
 #: ``planner.safety`` keys the car sets unless the config does: the following distance in
 #: every plan (the paper's problem, the library's default, has none)
 PRODUCT_SAFETY_DEFAULTS: dict[str, Any] = {"following": True}
@@ -430,8 +443,8 @@ class DriveConfig(_Section):
         # can. On the car the limits bound the body speed step (v_i - v_{i-1}) unless the
         # config says otherwise (README status: the measured effect).
         limits = section.get("limits", {})
-        if isinstance(limits, Mapping) and "accel_bound" not in limits:
-            section = {**section, "limits": {**limits, "accel_bound": PRODUCT_ACCEL_BOUND}}
+        if isinstance(limits, Mapping):
+            section = {**section, "limits": {**PRODUCT_LIMITS_DEFAULTS, **limits}}
         # On the car a tick never holds the plan for longer than the deadline; the planner
         # library has none, so that its answers do not depend on the machine.
         solver = section.get("solver", {})

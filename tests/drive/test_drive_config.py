@@ -175,6 +175,24 @@ def test_the_car_bounds_the_body_acceleration_unless_the_config_says_otherwise(
     assert planner_config({}).limits.accel_bound == "command"
 
 
+@pytest.mark.parametrize(
+    ("toml", "expected"),
+    [
+        ("", 0.35),  # the car's
+        ('[planner.limits]\naccel_bound = "command"\n', 0.35),  # other limits: kept
+        ("[planner.limits]\nheading_deviation_max_rad = 0.5\n", 0.5),  # the config's own
+    ],
+)
+def test_the_car_keeps_its_heading_near_the_roads_unless_the_config_says_otherwise(
+    tmp_path: Path, toml: str, expected: float
+) -> None:
+    from drive.planner_adapter import planner_config
+
+    _, planner = _car_planner(tmp_path, toml)
+    assert planner.limits.heading_deviation_max_rad == expected
+    assert planner_config({}).limits.heading_deviation_max_rad is None  # the paper's: none
+
+
 def test_configs_built_in_code_get_the_products_bound_too() -> None:
     from drive.planner_adapter import planner_config
 
