@@ -31,17 +31,24 @@ Disengage
     valid frame for ``cmd_timeout_s`` -> ``STOPPING`` with ``dbw_cmd_timeout`` set. A latched
     fault -> ``STOPPING``.
 
-Faults (:class:`FaultCode`, the ``FAULT_CODE`` value table of the DBC) latch; a CANCEL press
-clears them while the kit is not enabled and the car is at standstill. The kit itself latches
-``INVALID_COMMAND_FRAMES`` after ``invalid_frames_to_fault`` consecutive bad frames of one kind
-and ``COMMAND_OUT_OF_RANGE`` for a NaN or out-of-range value in a frame with a good checksum
-(that frame is then ignored); actuator and sensor faults are injected by the simulator
-(:meth:`DbwKit.inject_fault`).
+Faults (:class:`FaultCode`, the ``FAULT_CODE`` value table of the DBC) latch, with what
+caused them (:attr:`DbwKit.fault_detail`); a CANCEL press clears them while the kit is not
+enabled and the car is at standstill. The kit itself latches ``COMMAND_INTEGRITY`` for
+``invalid_frames_to_fault`` consecutive bad frames of one kind, for a NaN or out-of-range value
+in a frame with a good checksum (that frame is then ignored), and for a second sender: two
+nodes sending one message interleave two counter sequences, so the sequence breaks at nearly
+every frame, where one sender's lost frame breaks it once. ``counter_breaks_to_fault`` breaks
+within the last ``counter_window_frames`` frames of a message latch the fault, and after any
+break the values of that message are not taken until ``counter_resync_frames`` frames came in
+sequence (a frame of the other sender that happens to continue the sequence is not applied).
+A log of an earlier drive replayed onto the bus beside the live sender is such a second
+sender. Actuator and sensor faults are injected by the simulator (:meth:`DbwKit.inject_fault`).
 """
 
 from __future__ import annotations
 
 import math
+from collections import deque
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from enum import IntEnum, StrEnum
@@ -54,15 +61,16 @@ from drive.sim.sensors import DriverInputs
 
 
 class FaultCode(IntEnum):
-    """``DBW_STATUS.FAULT_CODE`` value table."""
+    """``DBW_STATUS.FAULT_CODE``: the DBC's value table, names and values."""
 
     NONE = 0
-    INVALID_COMMAND_FRAMES = 1
-    COMMAND_OUT_OF_RANGE = 2
-    THROTTLE_ACTUATOR = 3
-    BRAKE_ACTUATOR = 4
-    STEER_ACTUATOR = 5
-    VEHICLE_SENSOR = 6
+    BRAKE = 1
+    THROTTLE = 2
+    STEER = 3
+    SENSOR = 4
+    COMMAND_INTEGRITY = 5
+    POWER = 6
+    WATCHDOG = 7
 
 
 class DbwMode(StrEnum):
@@ -99,6 +107,9 @@ class DbwParams(BaseModel):
     steer_override_torque_nm: float = Field(3.0, gt=0.0)
     steer_override_time_s: float = Field(0.05, ge=0.0)
     invalid_frames_to_fault: int = Field(5, ge=1)
+    counter_window_frames: int = Field(8, ge=2)
+    counter_breaks_to_fault: int = Field(2, ge=2)
+    counter_resync_frames: int = Field(2, ge=1)
     stop_brake_pct: float = Field(40.0, gt=0.0, le=100.0)
     stop_brake_ramp_pctps: float = Field(100.0, gt=0.0)
     standstill_speed_mps: float = Field(0.05, ge=0.0)
@@ -161,6 +172,10 @@ class _FrameTrack:
     last_valid_ns: int | None = None
     consecutive_invalid: int = 0
     signals: dict[str, float] = field(default_factory=dict)
+    #: per recent frame, whether its counter broke the sequence (newest last)
+    breaks: deque[bool] = field(default_factory=deque)
+    #: frames in sequence still needed before the values are taken again
+    resync: int = 0
 
 
 class DbwKit:
@@ -172,6 +187,7 @@ class DbwKit:
         self.params = params or DbwParams()
         self.mode = DbwMode.DISABLED
         self.fault = FaultCode.NONE
+        self.fault_detail = ""
         self.transitions: list[DbwTransition] = []
         self.invalid_frames = dict.fromkeys(COMMAND_FRAMES, 0)
         self._frames = {name: _FrameTrack() for name in COMMAND_FRAMES}
@@ -187,18 +203,34 @@ class DbwKit:
 
     # -- inputs ---------------------------------------------------------------------------
     def receive(
-        self, frame: str, signals: Mapping[str, float | bool], *, valid: bool, now_ns: int
+        self,
+        frame: str,
+        signals: Mapping[str, float | bool],
+        *,
+        valid: bool,
+        now_ns: int,
+        counter_break: bool = False,
     ) -> None:
-        """A command frame arrived; ``valid`` is the emulator's counter-and-checksum check."""
+        """A command frame arrived; ``valid`` is the emulator's counter-and-checksum check,
+        ``counter_break`` whether its rolling counter did not continue the message's sequence
+        (the frame is then not valid either)."""
         if frame not in COMMAND_FRAMES:
             raise SimConfigError(f"the DBW kit consumes no frame named {frame!r}")
         self._check_clock(now_ns)
+        p = self.params
         track = self._frames[frame]
-        if not valid:
+        self._sequence(frame, track, counter_break)
+        if not valid or counter_break:
             self.invalid_frames[frame] += 1
             track.consecutive_invalid += 1
-            if track.consecutive_invalid >= self.params.invalid_frames_to_fault:
-                self._latch(FaultCode.INVALID_COMMAND_FRAMES)
+            if track.consecutive_invalid >= p.invalid_frames_to_fault:
+                self._latch(
+                    FaultCode.COMMAND_INTEGRITY,
+                    f"{track.consecutive_invalid} invalid {frame} frames in a row",
+                )
+            return
+        if track.resync:  # in sequence again, but not yet for long enough to be taken
+            track.resync -= 1
             return
         values: dict[str, float] = {}
         for name, bounds in COMMAND_FRAMES[frame].items():
@@ -208,16 +240,33 @@ class DbwKit:
             if not math.isfinite(value) or (
                 bounds is not None and not bounds[0] <= value <= bounds[1]
             ):
-                self._latch(FaultCode.COMMAND_OUT_OF_RANGE)
+                self._latch(FaultCode.COMMAND_INTEGRITY, f"{frame}: {name} out of range")
                 return
             values[name] = value
         track.consecutive_invalid = 0
         track.last_valid_ns = now_ns
         track.signals = values
 
+    def _sequence(self, frame: str, track: _FrameTrack, counter_break: bool) -> None:
+        """Follow the message's counter sequence: latch the second sender's fault, and after
+        a break hold the message's values until it has come back in sequence."""
+        p = self.params
+        track.breaks.append(counter_break)
+        while len(track.breaks) > p.counter_window_frames:
+            track.breaks.popleft()
+        breaks = sum(track.breaks)
+        if breaks >= p.counter_breaks_to_fault:
+            self._latch(
+                FaultCode.COMMAND_INTEGRITY,
+                f"{frame}: the counter sequence broke {breaks} times in {len(track.breaks)} "
+                "frames (a second sender)",
+            )
+        if counter_break:
+            track.resync = p.counter_resync_frames
+
     def inject_fault(self, code: FaultCode) -> None:
         """Latch a fault (an actuator or sensor failure the simulator plays)."""
-        self._latch(code)
+        self._latch(code, "injected")
 
     # -- the tick -------------------------------------------------------------------------
     def update(self, now_ns: int, driver: DriverInputs, speed_mps: float) -> DbwOutput:
@@ -238,7 +287,7 @@ class DbwKit:
 
         if self.mode is DbwMode.ENABLED:
             if self.fault is not FaultCode.NONE:
-                self._enter_stopping(now_ns, f"fault {self.fault.name}")
+                self._enter_stopping(now_ns, f"fault {self.fault.name}: {self.fault_detail}")
             elif stale:
                 self._timeout_latched = True
                 self._enter_stopping(now_ns, "command timeout: " + ", ".join(sorted(stale)))
@@ -252,7 +301,7 @@ class DbwKit:
                 self._to(DbwMode.DISABLED, now_ns, "enable request withdrawn")
         else:
             if cancel_edge and standstill and self.fault is not FaultCode.NONE:
-                self.fault = FaultCode.NONE
+                self.fault, self.fault_detail = FaultCode.NONE, ""
             if self.mode is DbwMode.STOPPING and (
                 driver.brake_pedal_pct > p.brake_override_pct
                 or driver.accel_pedal_pct > p.accel_override_pct
@@ -289,9 +338,9 @@ class DbwKit:
             raise SimError(f"clock went backwards: {now_ns} < {self._last_now_ns} ns")
         self._last_now_ns = now_ns
 
-    def _latch(self, code: FaultCode) -> None:
+    def _latch(self, code: FaultCode, detail: str) -> None:
         if self.fault is FaultCode.NONE and code is not FaultCode.NONE:
-            self.fault = code
+            self.fault, self.fault_detail = code, detail
 
     def _stale(self, now_ns: int) -> list[str]:
         limit = round(self.params.cmd_timeout_s * 1e9)

@@ -232,10 +232,14 @@ class EcuEmulator:
             self._take(msg, now_ns)
 
     def _take(self, msg: can.Message, now_ns: int) -> None:
-        decoded = self.monitor.update(msg, now_ns)
         spec = self.codec.spec_for(msg.arbitration_id, msg.is_extended_id)
-        if spec is None or spec.name not in self.rejected:
+        known = spec is not None and spec.name in self.rejected
+        breaks = self.monitor.message_errors(spec.name).bad_counter if known and spec else 0
+        decoded = self.monitor.update(msg, now_ns)
+        if spec is None or not known:
             return  # not a command message (the monitor counted it as unknown)
+        # the frame's rolling counter did not continue its message's sequence
+        counter_break = self.monitor.message_errors(spec.name).bad_counter > breaks
         if decoded is None:
             self.rejected[spec.name] += 1
         kit_frame = self.commands.kit_frame.get(spec.name)
@@ -243,7 +247,7 @@ class EcuEmulator:
             return  # a command message the kit does not consume (AMD_CONTROL_STATUS)
         vehicle = self.world.vehicle
         if decoded is None:
-            vehicle.receive(kit_frame, {}, valid=False, now_ns=now_ns)
+            vehicle.receive(kit_frame, {}, valid=False, now_ns=now_ns, counter_break=counter_break)
         else:
             quantities = self.commands.quantities(decoded)
             vehicle.receive(kit_frame, dict(quantities), valid=True, now_ns=now_ns)

@@ -33,7 +33,7 @@ Example (every field optional; the defaults run on any machine, on a ``virtual``
 
     [[faults]]                    # the kit latches a fault (DBW_STATUS.FAULT_CODE name)
     t_s = 12.0
-    code = "BRAKE_ACTUATOR"
+    code = "BRAKE"
 
 An invalid value raises :class:`drive.errors.ConfigError` (a ``ValueError``: exit status 2)
 naming its field, e.g. ``sim.toml: seed: Input should be a valid integer``.
@@ -63,14 +63,7 @@ class FaultEvent(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
     t_s: Annotated[float, Field(ge=0.0)]
-    code: Literal[
-        "INVALID_COMMAND_FRAMES",
-        "COMMAND_OUT_OF_RANGE",
-        "THROTTLE_ACTUATOR",
-        "BRAKE_ACTUATOR",
-        "STEER_ACTUATOR",
-        "VEHICLE_SENSOR",
-    ]
+    code: Literal["BRAKE", "THROTTLE", "STEER", "SENSOR", "COMMAND_INTEGRITY", "POWER", "WATCHDOG"]
 
 
 class SimConfig(BaseModel):

@@ -156,7 +156,7 @@ class SimulatedVehicle:
         self._t_ns = start_ns
         self._tick_ns = round(p.tick_s * 1e9)
         self._driver_now = DriverInputs()
-        self._pending: deque[tuple[int, str, dict[str, float | bool], bool]] = deque()
+        self._pending: deque[tuple[int, str, dict[str, float | bool], bool, bool]] = deque()
         self._last: DbwOutput = self.dbw.update(start_ns, self._driver_now, speed_mps)
 
     @property
@@ -180,16 +180,23 @@ class SimulatedVehicle:
         return self.dbw.mode
 
     def receive(
-        self, frame: str, signals: dict[str, float | bool], *, valid: bool, now_ns: int
+        self,
+        frame: str,
+        signals: dict[str, float | bool],
+        *,
+        valid: bool,
+        now_ns: int,
+        counter_break: bool = False,
     ) -> None:
-        """A command frame from amdrive arrived at ``now_ns`` (not before :attr:`now_ns`).
+        """A command frame from amdrive arrived at ``now_ns`` (not before :attr:`now_ns`);
+        ``counter_break``: its rolling counter broke its message's sequence.
 
         The kit sees it at the first tick at or after its arrival.
         """
         latest = self._pending[-1][0] if self._pending else self._t_ns
         if now_ns < latest:
             raise SimError(f"frame at {now_ns} ns arrived before the last one at {latest} ns")
-        self._pending.append((now_ns, frame, dict(signals), valid))
+        self._pending.append((now_ns, frame, dict(signals), valid, counter_break))
 
     def advance(self, now_ns: int) -> list[VehicleFrame]:
         """Run the car up to ``now_ns`` (whole ticks) and return the frames that fell due."""
@@ -198,8 +205,8 @@ class SimulatedVehicle:
         frames: list[VehicleFrame] = []
         while self._t_ns + self._tick_ns <= now_ns:
             while self._pending and self._pending[0][0] <= self._t_ns:
-                stamp, name, signals, valid = self._pending.popleft()
-                self.dbw.receive(name, signals, valid=valid, now_ns=stamp)
+                stamp, name, signals, valid, broke = self._pending.popleft()
+                self.dbw.receive(name, signals, valid=valid, now_ns=stamp, counter_break=broke)
             t_s = (self._t_ns - self._start_ns) * 1e-9
             self._driver_now = self.driver.at(t_s)
             if self.manual is not None:

@@ -215,10 +215,10 @@ def test_invalid_frames_do_not_refresh_and_latch_a_fault() -> None:
     out = kit.update(9 * 20 * MS, IDLE, 10.0)
     assert out.mode is DbwMode.ENABLED
     send(kit, 200 * MS, valid=False)
-    assert kit.fault is FaultCode.INVALID_COMMAND_FRAMES
+    assert kit.fault is FaultCode.COMMAND_INTEGRITY
     out = kit.update(200 * MS, IDLE, 10.0)
     assert out.mode is DbwMode.STOPPING
-    assert out.status.dbw_fault_code == 1
+    assert out.status.dbw_fault_code == 5  # the DBC's COMMAND_INTEGRITY
     assert kit.invalid_frames["THROTTLE_CMD"] == 8
 
 
@@ -237,7 +237,7 @@ def test_invalid_frames_alone_time_out() -> None:
 def test_out_of_range_command_is_a_fault(bad: float) -> None:
     kit, _ = engaged_kit()
     send(kit, 20 * MS, throttle=bad)
-    assert kit.fault is FaultCode.COMMAND_OUT_OF_RANGE
+    assert kit.fault is FaultCode.COMMAND_INTEGRITY
     out = kit.update(20 * MS, IDLE, 10.0)
     assert out.mode is DbwMode.STOPPING
     assert out.command.throttle_pct == 0.0
@@ -245,7 +245,7 @@ def test_out_of_range_command_is_a_fault(bad: float) -> None:
     send(kit, 40 * MS)
     assert kit.update(40 * MS, PRESS, 0.0).mode is DbwMode.STOPPING
     kit.update(60 * MS, DriverInputs(cancel_button=True), 5.0)
-    assert kit.fault is FaultCode.COMMAND_OUT_OF_RANGE  # not at standstill
+    assert kit.fault is FaultCode.COMMAND_INTEGRITY  # not at standstill
     kit.update(80 * MS, IDLE, 0.0)
     kit.update(100 * MS, DriverInputs(cancel_button=True), 0.0)
     assert kit.fault is FaultCode.NONE
@@ -307,9 +307,7 @@ def test_steering_torque_override_needs_to_last() -> None:
     )
 
 
-@pytest.mark.parametrize(
-    "code", [FaultCode.BRAKE_ACTUATOR, FaultCode.STEER_ACTUATOR, FaultCode.VEHICLE_SENSOR]
-)
+@pytest.mark.parametrize("code", [FaultCode.BRAKE, FaultCode.STEER, FaultCode.SENSOR])
 def test_injected_fault_brakes_to_stop(code: FaultCode) -> None:
     kit, _ = engaged_kit()
     kit.inject_fault(code)
@@ -394,7 +392,7 @@ def test_enabled_only_when_handshake_fresh_and_no_override(
         if action != "keep":
             driver = drivers[action]
         if fault:
-            kit.inject_fault(FaultCode.STEER_ACTUATOR)
+            kit.inject_fault(FaultCode.STEER)
         was_enabled = kit.mode is DbwMode.ENABLED
         if driver.engage_button and not prev_press and not was_enabled:
             last_press_ns, press_used = now, False  # a press while engaged does not count

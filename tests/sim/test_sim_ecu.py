@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import itertools
 import uuid
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 
 import can
 import numpy as np
@@ -19,7 +19,7 @@ from can_dbc.codec import Codec
 from can_dbc.mapping import default_mapping
 from can_dbc.monitor import ReceptionMonitor
 from drive.bus import frame_message
-from drive.sim.dbw import DbwMode
+from drive.sim.dbw import DbwMode, FaultCode
 from drive.sim.ecu import EcuEmulator
 from drive.sim.scenarios import build_scenario
 from drive.sim.vehicle import DriverEvent, DriverScript
@@ -234,7 +234,7 @@ def test_invalid_frames_in_a_row_latch_the_kits_fault(
     _step_past(ecu, t)
     assert ecu.rejected["BRAKE_CMD"] == limit
     status = ecu.world.vehicle.dbw_output.status
-    assert status.dbw_fault_code == 1  # INVALID_COMMAND_FRAMES
+    assert status.dbw_fault_code == 5  # COMMAND_INTEGRITY
     assert ecu.world.vehicle.mode is DbwMode.STOPPING
 
 
@@ -421,7 +421,7 @@ def test_a_scheduled_fault_shows_in_dbw_status_and_stops_the_car(
     codec = Codec.default()
     mapping = default_mapping().bind(codec)
     ecu = EcuEmulator(ecu_bus, _world())
-    ecu.schedule_fault(1.0, FaultCode.BRAKE_ACTUATOR)
+    ecu.schedule_fault(1.0, FaultCode.BRAKE)
     commander = Commander(daemon_bus, codec)
     commander.throttle_pct = ecu.world.vehicle.plant.steady_state_throttle_pct(15.0)
     codes: list[tuple[int, int]] = []
@@ -437,7 +437,7 @@ def test_a_scheduled_fault_shows_in_dbw_status_and_stops_the_car(
             assert ecu.world.vehicle.mode is DbwMode.ENABLED
     assert ecu.world.vehicle.mode is DbwMode.STOPPING
     assert all(code == 0 for k, code in codes if k < 1000)
-    assert [code for k, code in codes if k > 1000] == [4] * len([k for k, _ in codes if k > 1000])
+    assert [code for k, code in codes if k > 1000] == [1] * len([k for k, _ in codes if k > 1000])
     assert ecu.world.vehicle.dbw_output.command.brake_pct > 0.0
 
 
@@ -475,3 +475,107 @@ def test_a_foreign_flood_does_not_delay_the_commands(
     assert ecu.monitor.errors.good == sent  # nothing foreign reached the parser
     assert ecu.world.vehicle.mode is DbwMode.ENABLED
     assert ecu.world.vehicle.dbw_output.command.throttle_pct == pytest.approx(12.5)
+
+
+def _run(
+    ecu: EcuEmulator, t_ms: int, ms: int, each_ms: Callable[[int], None], daemon_bus: can.BusABC
+) -> list[tuple[DbwMode, float]]:
+    """Step ``ms`` ms from ``t_ms``, calling ``each_ms(k)`` first; the kit's mode and brake
+    command at every ms."""
+    seen = []
+    for k in range(t_ms + 1, t_ms + ms + 1):
+        each_ms(k)
+        ecu.step(k * MS)
+        _drain(daemon_bus)
+        vehicle = ecu.world.vehicle
+        seen.append((vehicle.mode, vehicle.dbw_output.command.brake_pct))
+    return seen
+
+
+def test_a_second_sender_of_the_command_frames_latches_command_integrity_and_never_drives(
+    buses: tuple[can.BusABC, can.BusABC], channel: str
+) -> None:
+    ecu_bus, daemon_bus = buses
+    codec = Codec.default()
+    ecu = EcuEmulator(ecu_bus, _world())
+    amdrive = Commander(daemon_bus, codec)
+    t = _engage(ecu, amdrive, daemon_bus, 300)
+    assert ecu.world.vehicle.mode is DbwMode.ENABLED
+    other_bus = can.Bus(interface="virtual", channel=channel)
+    try:
+        other = Commander(other_bus, Codec.default())  # valid frames, its own counters
+        other.brake_pct = 80.0
+
+        def both(k: int) -> None:
+            if k % 20 == 0:
+                amdrive.send()
+            elif k % 20 == 10:
+                other.send()
+
+        seen = _run(ecu, t, 200, both, daemon_bus)
+    finally:
+        other_bus.shutdown()
+    kit = ecu.world.vehicle.dbw
+    assert kit.fault is FaultCode.COMMAND_INTEGRITY
+    assert "second sender" in kit.fault_detail
+    assert ecu.world.vehicle.mode is DbwMode.STOPPING
+    # the other sender's 80 % brake never reached the actuator while the kit was enabled
+    assert max(b for mode, b in seen if mode is DbwMode.ENABLED) == pytest.approx(0.0)
+    # it stopped within a few of the other sender's frames (one every 20 ms)
+    first_stop = next(i for i, (mode, _) in enumerate(seen) if mode is DbwMode.STOPPING)
+    assert first_stop < 100
+
+
+def test_one_lost_command_frame_is_not_a_second_sender(
+    buses: tuple[can.BusABC, can.BusABC],
+) -> None:
+    ecu_bus, daemon_bus = buses
+    codec = Codec.default()
+    ecu = EcuEmulator(ecu_bus, _world())
+    amdrive = Commander(daemon_bus, codec)
+    t = _engage(ecu, amdrive, daemon_bus, 300)
+
+    def one_lost(k: int) -> None:
+        if k % 20 == 0:
+            if k == t + 40:
+                amdrive.mapping.encode(amdrive.quantities())  # sent, then lost on the bus
+                amdrive.brake_pct = 30.0  # a new command from the next frame on
+                return
+            amdrive.send()
+
+    seen = _run(ecu, t, 300, one_lost, daemon_bus)
+    kit = ecu.world.vehicle.dbw
+    assert kit.fault is FaultCode.NONE and ecu.world.vehicle.mode is DbwMode.ENABLED
+    # the frame after the loss breaks the sequence: it and the next counter_resync_frames
+    # frames are held (the last good 0 %), the one after them is taken
+    held, taken = 20 + 5, 20 * (kit.params.counter_resync_frames + 2) + 5
+    assert seen[40 + held][1] == pytest.approx(0.0)
+    assert seen[40 + taken][1] == pytest.approx(30.0)
+
+
+def test_a_log_replayed_beside_the_live_sender_is_refused(
+    buses: tuple[can.BusABC, can.BusABC], channel: str
+) -> None:
+    ecu_bus, daemon_bus = buses
+    codec = Codec.default()
+    ecu = EcuEmulator(ecu_bus, _world())
+    amdrive = Commander(daemon_bus, codec)
+    recorded: list[can.Message] = []
+    recorder = can.Bus(interface="virtual", channel=channel)
+    try:
+        t = _engage(ecu, amdrive, daemon_bus, 300)
+        recorded = [m for m in _drain(recorder) if m.arbitration_id == 0x101]  # BRAKE_CMD
+        assert len(recorded) >= 10
+        replay = iter(recorded)
+
+        def live_and_replay(k: int) -> None:
+            if k % 20 == 0:
+                amdrive.send()
+            elif k % 20 == 10:
+                recorder.send(next(replay))  # old counters, old (valid) checksums
+
+        _run(ecu, t, 200, live_and_replay, daemon_bus)
+    finally:
+        recorder.shutdown()
+    kit = ecu.world.vehicle.dbw
+    assert kit.fault is FaultCode.COMMAND_INTEGRITY and "second sender" in kit.fault_detail

@@ -338,8 +338,8 @@ def test_the_example_config_validates() -> None:
 
 
 def test_faults_in_the_config(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    cfg = load_sim_config(_write(tmp_path, '[[faults]]\nt_s = 2.0\ncode = "STEER_ACTUATOR"\n'))
-    assert cfg.faults[0].code == "STEER_ACTUATOR"
+    cfg = load_sim_config(_write(tmp_path, '[[faults]]\nt_s = 2.0\ncode = "STEER"\n'))
+    assert cfg.faults[0].code == "STEER"
     bad = _write(tmp_path, '[[faults]]\nt_s = 2.0\ncode = "FLAT_TYRE"\n')
     assert main(["sim", "--config", str(bad)]) == 2
     assert "faults.0.code:" in capsys.readouterr().err

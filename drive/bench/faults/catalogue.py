@@ -178,7 +178,7 @@ def _dbw_fault(ctx: FaultContext) -> Injection:
 
     def each_step(daemon: Any, now_ns: int) -> None:
         if not done["n"]:
-            ctx.world.vehicle.dbw.inject_fault(FaultCode.VEHICLE_SENSOR)
+            ctx.world.vehicle.dbw.inject_fault(FaultCode.SENSOR)
             done["n"] = 1
 
     return Injection(each_step=each_step, evidence=lambda: {"dbw_faults_injected": done["n"]})
