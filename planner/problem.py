@@ -127,8 +127,8 @@ class Limits(_Frozen):
     accel_min_mps2: float = Field(-6.0, lt=0.0, allow_inf_nan=False)
     accel_max_mps2: float = Field(4.0, gt=0.0, allow_inf_nan=False)
     curvature_max_1pm: float = Field(0.2, gt=0.0, allow_inf_nan=False)
-    # |θ_i - θ_road,i| at every step, the road's direction being its nearest edge's (None: no
-    # bound, the paper's problem; with no road edges in the scene there is none either)
+    # |θ_i - θ_road,i| at every step, the road's direction being its nearest edge's (None or
+    # pi/2: no bound, the paper's problem; with no road edges in the scene there is none)
     heading_deviation_max_rad: float | None = Field(None, gt=0.0, le=math.pi / 2)
 
 

@@ -332,16 +332,16 @@ class ReferenceSolver:
         ubx = ubx.copy()
         lbx[2 * n : 3 * n] = -rate_max
         ubx[2 * n : 3 * n] = rate_max
-        heading = heading_bounds(scene, traj)
-        if heading is not None:  # about the road's direction at the guess, as the SCPs' QPs
-            lbx[3 * n : 4 * n] = heading[0]
-            ubx[3 * n : 4 * n] = heading[1]
         duals = None
         if shift_steps is not None and self._duals is not None:
             duals = _shift_duals(self._duals, shift_steps, n, per_step)
         status, message, iterations = "error", "", 0
         rows = self._rows(scene, traj)
         for _ in range(self.max_rounds):
+            heading = heading_bounds(scene, traj)
+            if heading is not None:  # about the road's direction at this round's iterate
+                lbx[3 * n : 4 * n] = heading[0]
+                ubx[3 * n : 4 * n] = heading[1]
             ox, oy, orad, ex, ey, ec = rows
             params = np.concatenate(
                 (

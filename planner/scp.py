@@ -839,16 +839,23 @@ def bound_violation(scene: Scene, traj: Trajectory) -> float:
     return float(max(0.0, *(float(np.max(p)) for p in parts)))
 
 
+#: an edge segment further than this off the heading is not the road's direction there (a side
+#: street's edge, a stray short segment): a step with no other edge in reach is unbounded
+ROAD_ALIGN_RAD = math.pi / 4
+
+
 def heading_bounds(scene: Scene, traj: Trajectory) -> tuple[FloatArray, FloatArray] | None:
     """``(lower, upper)`` of the heading at steps ``1..N`` (``limits.heading_deviation_max_rad``
     about the road's direction), ``None`` where there is no such bound.
 
-    The road's direction at a step is that of the edge segment nearest to the ego circle
-    closest to the reference point at ``traj``'s pose there (on its right, else its left),
-    the way along it nearest to ``traj``'s heading. A car already turned further than the
-    bound (or turning: its yaw rate carries it ``θ̇_0²/(2 θ̈_max)`` further before ``θ̈_max``
-    stops it) has the bound widened to what it can keep, at every step alike. Steps with no
-    edge in reach are unbounded.
+    The road's direction at a step is that of the nearest edge segment on the right or the
+    left of the ego circle closest to the reference point at ``traj``'s pose there, whichever
+    runs closer to ``traj``'s heading (the way along it nearest to the heading), if within
+    :data:`ROAD_ALIGN_RAD` of it; steps with no such edge in reach are unbounded. A car
+    turned further than the bound now (its yaw rate carrying it ``θ̇_0|θ̇_0|/(2 θ̈_max)`` on)
+    has the bound widened on that side only, to where it is: a plan may not turn it further
+    out, and each tick's widening is what the car has not yet turned back (a ratchet: how
+    fast it can turn back depends on the speeds of a plan not made yet).
     """
     lim = scene.config.limits
     dev = lim.heading_deviation_max_rad
@@ -856,21 +863,28 @@ def heading_bounds(scene: Scene, traj: Trajectory) -> tuple[FloatArray, FloatArr
         return None
     clear, seg = edge_clearance(scene, traj)
     ref = int(np.argmin(np.abs(scene.ego_offsets_m)))
-    right, left = clear[:, ref, 0], clear[:, ref, 1]
-    use = np.where(np.isfinite(right), seg[:, ref, 0], seg[:, ref, 1])
-    known = np.isfinite(right) | np.isfinite(left)
-    d = scene.edge_dir[use]
-    raw = np.arctan2(d[:, 1], d[:, 0])
     th = traj.theta_rad[1:]
-    # the segment's direction either way: the one within π/2 of the heading
-    off = np.mod(th - raw + 0.5 * np.pi, np.pi) - 0.5 * np.pi
-    road = th - off
+    offs = []
+    for side in (0, 1):
+        d = scene.edge_dir[seg[:, ref, side]]
+        raw = np.arctan2(d[:, 1], d[:, 0])
+        # the segment's direction either way: the one within π/2 of the heading
+        off = np.mod(th - raw + 0.5 * np.pi, np.pi) - 0.5 * np.pi
+        offs.append(np.where(np.isfinite(clear[:, ref, side]), off, np.inf))
+    off = np.where(np.abs(offs[0]) <= np.abs(offs[1]), offs[0], offs[1])
+    known = np.abs(off) <= ROAD_ALIGN_RAD
+    if not known.any():
+        return None
+    road = th - np.where(known, off, 0.0)
+    k0 = int(np.argmax(known))
     theta0, rate0 = float(scene.state[2]), float(scene.state[3])
-    first = float(np.mod(theta0 - road[0] + 0.5 * np.pi, np.pi) - 0.5 * np.pi)
-    carry = rate0 * abs(rate0) / (2.0 * lim.yaw_accel_max_radps2)
-    width = max(dev, abs(first + carry) + 1e-6, abs(first) + 1e-6)
-    lower = np.where(known, road - width, -np.inf)
-    upper = np.where(known, road + width, np.inf)
+    first = float(np.mod(theta0 - road[k0] + 0.5 * np.pi, np.pi) - 0.5 * np.pi)
+    reach = first + rate0 * abs(rate0) / (2.0 * lim.yaw_accel_max_radps2)
+    excess = max(max(abs(reach), abs(first)) - dev, 0.0) + 1e-6
+    above = excess if reach > 0.0 else 1e-6
+    below = excess if reach < 0.0 else 1e-6
+    lower = np.where(known, road - dev - below, -np.inf)
+    upper = np.where(known, road + dev + above, np.inf)
     return lower, upper
 
 

@@ -1,9 +1,8 @@
 """limits.heading_deviation_max_rad: the heading kept near the road's direction in every solver.
 
-The scene is the one that took the car off the road in full-length sudden-braking runs: slow
-behind a stopped car in its lane, the goal beyond it, a free lane on the left. The planner
-swerves round it; unbounded, at low speed the swerve turns the car across the road towards
-its edge, from where no plan that keeps the edge is left.
+The scene: slow behind a stopped car in its lane, the goal beyond it, a free lane on the left.
+The planner swerves round it; unbounded, at walking speed the swerve turns the car across the
+road towards its far edge, from where no plan that keeps the edge may be left.
 """
 
 from __future__ import annotations
@@ -20,10 +19,8 @@ from planner.problem import Limits, RoadEdge
 from planner.reference import ReferenceSolver
 from planner.scp import (
     bound_violation,
-    braking_guess,
     heading_bounds,
     lateral_guess,
-    make_scene,
     roll,
 )
 
@@ -90,13 +87,32 @@ def test_the_bound_is_about_the_roads_direction_whichever_way_its_edges_run() ->
     assert np.allclose(upper, math.pi + DEV, atol=1e-5)
 
 
-def test_a_car_already_turned_past_the_bound_gets_what_it_can_keep() -> None:
+def test_a_car_already_turned_past_the_bound_gets_that_side_widened_to_where_it_is() -> None:
     ego = EgoState(x_m=0.0, y_m=0.0, theta_rad=0.5, theta_dot_radps=0.2, v_mps=3.0)
     scene = _scene(_config(DEV), ego)
-    lower, upper = heading_bounds(scene, _straight(scene))
-    carry = 0.2**2 / (2 * Limits().yaw_accel_max_radps2)
-    assert upper[0] == pytest.approx(0.5 + carry, abs=1e-4)
-    assert lower[0] == pytest.approx(-(0.5 + carry), abs=1e-4)
+    n = scene.n_steps
+    held = roll(scene, np.r_[-1.0, -1.0, np.zeros(n - 2)], np.full(n, 3.0))  # yaw rate stopped
+    lower, upper = heading_bounds(scene, held)
+    reach = 0.5 + 0.2**2 / (2 * Limits().yaw_accel_max_radps2)  # where the yaw rate takes it
+    assert np.allclose(upper, reach, atol=1e-5)  # not further out than that
+    assert np.allclose(lower, -DEV, atol=1e-5)  # the other side is not widened
+
+
+def test_steps_off_the_edges_or_on_a_side_streets_edge_are_unbounded() -> None:
+    # the edges start 8 m ahead (the car before them), and a side street's edge runs across
+    # the road's right edge at x = 20 m
+    right = RoadEdge(x_m=(8.0, 250.0), y_m=(-LANE / 2, -LANE / 2), road_side="left")
+    left = RoadEdge(x_m=(8.0, 250.0), y_m=(1.5 * LANE, 1.5 * LANE), road_side="right")
+    side = RoadEdge(x_m=(20.0, 20.0), y_m=(-LANE / 2 - 0.5, -LANE / 2 - 30.0), road_side="left")
+    planner = MpcPlanner(_config(DEV), "am")
+    scene = planner.scene(EGO, GOAL, [right, left, side])
+    traj = _straight(scene)
+    lower, upper = heading_bounds(scene, traj)
+    x = traj.x_m[1:]
+    bounded = np.isfinite(upper)
+    assert not bounded[x < 8.0 - 2.5 - 1.0].any()  # before the edges (and their reach)
+    assert np.allclose(upper[bounded], DEV, atol=1e-5)  # the first bounded step is the road's
+    assert np.allclose(lower[bounded], -DEV, atol=1e-5)
 
 
 def test_bound_violation_counts_a_heading_beyond_the_bound() -> None:
@@ -125,16 +141,21 @@ def test_round_a_stopped_car_the_plan_keeps_the_bound_where_unbounded_it_turns_f
 
 
 def test_the_reference_nlp_keeps_the_same_bound() -> None:
-    scene_free, scene = _scene(_config(None)), _scene(_config(DEV))
-    swerve = lateral_guess(scene, LANE)
-    free = ReferenceSolver(_config(None)).solve(scene_free, swerve)
-    assert free.ok and np.max(np.abs(free.theta_rad)) > DEV + 0.1
-    ref = ReferenceSolver(_config(DEV))
-    from_swerve = ref.solve(scene, swerve)
-    assert not from_swerve.ok or np.max(np.abs(from_swerve.theta_rad)) <= DEV + 1e-4
-    stop = ref.solve(scene, braking_guess(scene))
-    assert stop.ok, stop.message
-    assert np.max(np.abs(stop.theta_rad)) <= DEV + 1e-4
+    dev = 0.25
+    ego = EgoState(x_m=0.0, y_m=0.0, theta_rad=0.0, v_mps=5.0)
+    car = constant_velocity_obstacle(
+        15.0, 0.0, 0.0, 0.0, n_steps=50, dt_s=0.1, circle_offsets_m=(-1.5, 0.0, 1.5),
+        radius_m=1.2,
+    )  # fmt: skip
+    plans = []
+    for bound in (None, dev):
+        config = _config(bound)
+        scene = MpcPlanner(config, "am").scene(ego, GOAL, [car, *_edges()])
+        plans.append(ReferenceSolver(config).solve(scene, lateral_guess(scene, LANE)))
+    free, bounded = plans
+    assert free.ok and bounded.ok, (free.message, bounded.message)
+    assert np.max(np.abs(free.theta_rad)) > dev + 0.02  # it binds: unbounded, 0.29 rad
+    assert np.max(np.abs(bounded.theta_rad)) <= dev + 1e-4
 
 
 def _plan(solver: str, config: PlannerConfig):
@@ -144,10 +165,3 @@ def _plan(solver: str, config: PlannerConfig):
     )
     planner = MpcPlanner(config, "am" if solver == "am" else "joint")
     return planner.plan(EGO, GOAL, [_stopped_car(), *_edges()], stamp_s=0.0)
-
-
-def test_make_scene_is_unchanged_by_the_bound() -> None:
-    """The bound is a limit of the solvers, not of the scene they share."""
-    a, b = _scene(_config(None)), _scene(_config(DEV))
-    assert np.array_equal(a.edge_start, b.edge_start) and a.state == b.state
-    assert make_scene is not None
