@@ -136,6 +136,9 @@ class SafetyStateMsg(_Msg):
     ready: bool = False
     #: why a press now would be refused (the refusal's reasons, or the active state); "" if ready
     not_ready: str = ""
+    #: whether a press would engage once the driver lets go of the pedals and the wheel: what a
+    #: safety driver who is driving waits for before handing over
+    ready_once_released: bool = False
     counters: dict[str, int]
     faults_by_name: dict[str, int]
     commands: SafetyCommandsMsg

@@ -191,7 +191,7 @@ class SafetyGate:
         self._aeb_clear_since_ns: int | None = None
         self.last_aeb: AebVerdict | None = None
         self.counters = GateCounters()
-        self._not_ready = "no update yet"
+        self._not_ready = self._not_ready_released = "no update yet"
 
     # ------------------------------------------------------------------ queries
     @property
@@ -214,6 +214,12 @@ class SafetyGate:
         """Whether an ENGAGE press at the last tick would have engaged (the "ready" lamp a
         safety driver waits for)."""
         return not self._not_ready
+
+    @property
+    def ready_once_released(self) -> bool:
+        """Whether a press would engage once the driver lets go of the pedals and the wheel
+        (all else ready): what a safety driver who is driving waits for before handing over."""
+        return not self._not_ready_released
 
     @property
     def not_ready(self) -> str:
@@ -340,17 +346,16 @@ class SafetyGate:
                 self._go(
                     resting, "faults latched" if self._faults else "faults cleared", now_ns, events
                 )
-            # judged at every tick, pressed or not: the ready lamp is the refusal a press gets
-            refusal = self._engage_refusal(
-                inputs,
-                plan_fresh=plan_fresh,
-                brake_override=brake_override,
-                steer_override=steer_override,
-                accel_override=accel_pressed,
-                imminent=aeb if aeb_imminent else None,
-            )
-            self._not_ready = refusal
             if press:
+                refusal = self._engage_refusal(
+                    inputs,
+                    plan_fresh=plan_fresh,
+                    brake_override=brake_override,
+                    steer_override=steer_override,
+                    accel_override=accel_pressed,
+                    cancel=inputs.cancel_button,
+                    imminent=aeb if aeb_imminent else None,
+                )
                 if refusal:
                     self.counters.engage_refused += 1
                     st = self._state.value
@@ -361,8 +366,30 @@ class SafetyGate:
                     self._last = _Last(steer_rad=self._measured_steer(inputs))
                     self._go(SystemState.ENGAGED, "engage_request", now_ns, events)
 
+        # the ready lamp, after this tick's transitions: the refusal a press would get now,
+        # and the one it would get once the driver has let go of the pedals and the wheel
         if self._state in _ACTIVE:
-            self._not_ready = f"already {self._state.value}"
+            self._not_ready = self._not_ready_released = f"already {self._state.value}"
+        else:
+            imminent = aeb if aeb_imminent else None
+            self._not_ready = self._engage_refusal(
+                inputs,
+                plan_fresh=plan_fresh,
+                brake_override=brake_override,
+                steer_override=steer_override,
+                accel_override=accel_pressed,
+                cancel=inputs.cancel_button,
+                imminent=imminent,
+            )
+            self._not_ready_released = self._engage_refusal(
+                inputs,
+                plan_fresh=plan_fresh,
+                brake_override=False,
+                steer_override=False,
+                accel_override=False,
+                cancel=False,
+                imminent=imminent,
+            )
         commands = self._commands(inputs, speed_for_limits, dt_s, accel_override)
         return commands, events
 
@@ -454,6 +481,7 @@ class SafetyGate:
         brake_override: bool,
         steer_override: bool,
         accel_override: bool,
+        cancel: bool,
         imminent: AebVerdict | None,
     ) -> str:
         reasons = [f"fault {name}" for name in sorted(self._faults)]
@@ -463,7 +491,7 @@ class SafetyGate:
             reasons.append("steering torque")
         if accel_override:
             reasons.append("accelerator pressed")
-        if inputs.cancel_button:
+        if cancel:
             reasons.append("cancel pressed")
         if not plan_fresh:
             reasons.append("no fresh plan")

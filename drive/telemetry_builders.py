@@ -64,6 +64,7 @@ def safety_state_msg(gate: SafetyGate, commands: GateCommands, *, wall_ns: int) 
         faults=sorted(gate.faults),
         ready=gate.ready,
         not_ready=gate.not_ready,
+        ready_once_released=gate.ready_once_released,
         counters={
             "ticks": c.ticks,
             "engagements": c.engagements,

@@ -158,15 +158,20 @@ def test_the_ready_lamp_is_lit_exactly_when_a_press_would_engage() -> None:
     assert d.gate.state is SystemState.ENGAGED
     assert not d.gate.ready and d.gate.not_ready == "already ENGAGED"
     d.tick(brake_pressed=True)  # the driver takes over: disengaged, and a press is refused
-    d.tick(brake_pressed=True)
     assert d.gate.state is SystemState.DISENGAGED
-    assert not d.gate.ready and "brake pressed" in d.gate.not_ready
+    assert not d.gate.ready and "brake pressed" in d.gate.not_ready  # on that very tick
+    assert d.gate.ready_once_released  # the foot is the only reason
     d.tick(brake_pressed=False)
     assert d.gate.ready
+    d.tick(accel_pedal_pct=20.0)  # a driver who drives: ready once the pedal is released
+    assert not d.gate.ready and d.gate.ready_once_released
+    d.tick(accel_pedal_pct=20.0, plan_stamp_ns=None)  # not for the driver's foot alone
+    assert not d.gate.ready and not d.gate.ready_once_released
     stale = dict.fromkeys(INPUTS, T0)
     d.run(5, input_stamps_ns=stale)
     assert d.gate.state is SystemState.FAULT
     assert not d.gate.ready and "fault input_stale" in d.gate.not_ready
+    assert not d.gate.ready_once_released
 
 
 def test_engage_refused_while_an_input_is_stale_until_the_fault_clears() -> None:
