@@ -393,14 +393,10 @@ PRODUCT_SOLVER_DEFAULTS: dict[str, Any] = {
     "extra_guesses_every": 5,
 }
 #: ``planner.limits`` keys the car sets unless the config does: the body acceleration bound,
-#: and the heading within 0.35 rad (20°) of the road's direction (its nearest edge's). Slowed
-#: behind a car that braked to a stop, with the goal beyond it and the next lane free, the
-#: planner swerves round it; unbounded, at 2-4 m/s the swerve turned the car 0.55-0.63 rad
-#: across the road, towards the far edge, from where no plan kept the edge: 9 of 30
-#: full-length sudden-braking runs left the road (the planner alone, fixed latency 0.1 s),
-#: 0 of 30 with the bound. Unbounded, the lane change turns the car at most 0.07 rad and the
-#: occluded overtake's swerve 0.11-0.28 rad (5 seeds each); at walking speed 20° still passes
-#: a stopped car, more gently.
+#: and the heading within 0.35 rad (20°) of the road's direction (its nearest edge's), so
+#: that a swerve round a stopped car at walking speed does not turn the car across the road
+#: towards its far edge (README: the measured effect). A lane change turns the car less than
+#: 0.1 rad, the occluded overtake's swerve less than 0.3 rad; pi/2 sets no bound.
 PRODUCT_LIMITS_DEFAULTS: dict[str, Any] = {
     "accel_bound": PRODUCT_ACCEL_BOUND,
     "heading_deviation_max_rad": 0.35,

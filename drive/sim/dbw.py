@@ -37,7 +37,8 @@ enabled and the car is at standstill. The kit itself latches ``COMMAND_INTEGRITY
 ``invalid_frames_to_fault`` consecutive bad frames of one kind, for a NaN or out-of-range value
 in a frame with a good checksum (that frame is then ignored), and for a second sender: two
 nodes sending one message interleave two counter sequences, so the sequence breaks at nearly
-every frame, where one sender's lost frame breaks it once. ``counter_breaks_to_fault`` breaks
+every frame, where one sender's lost frame breaks it once (two lost frames close together,
+twice). ``counter_breaks_to_fault`` breaks
 within the last ``counter_window_frames`` frames of a message latch the fault, and after any
 break the values of that message are not taken until ``counter_resync_frames`` frames came in
 sequence (a frame of the other sender that happens to continue the sequence is not applied).
@@ -53,7 +54,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from enum import IntEnum, StrEnum
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from drive.sim.errors import SimConfigError, SimError
 from drive.sim.plant import PlantCommand
@@ -108,8 +109,18 @@ class DbwParams(BaseModel):
     steer_override_time_s: float = Field(0.05, ge=0.0)
     invalid_frames_to_fault: int = Field(5, ge=1)
     counter_window_frames: int = Field(8, ge=2)
-    counter_breaks_to_fault: int = Field(2, ge=2)
+    counter_breaks_to_fault: int = Field(3, ge=2)
     counter_resync_frames: int = Field(2, ge=1)
+
+    @model_validator(mode="after")
+    def _breaks_fit_the_window(self) -> DbwParams:
+        if self.counter_breaks_to_fault > self.counter_window_frames:
+            raise ValueError(
+                f"counter_breaks_to_fault ({self.counter_breaks_to_fault}) cannot happen within "
+                f"counter_window_frames ({self.counter_window_frames})"
+            )
+        return self
+
     stop_brake_pct: float = Field(40.0, gt=0.0, le=100.0)
     stop_brake_ramp_pctps: float = Field(100.0, gt=0.0)
     standstill_speed_mps: float = Field(0.05, ge=0.0)

@@ -197,7 +197,9 @@ class EngagePress:
     lamp), and, for a driver who drives (:class:`DriverModel`), only in calm traffic and a
     moment after lifting off the pedals (:meth:`DriverModel.lift_off`); a press that did not
     take is repeated after ``retry_ns`` (or once the driver has the pedals back). No press is
-    made while the driver took the pedals back because the traffic stopped being calm.
+    made while the driver took the pedals back because the traffic stopped being calm, and a
+    driver who drives hands over once: after the kit was first enabled it presses no more
+    (:attr:`DriverModel.calm`); without one, a press follows whenever amdrive is ready again.
 
     ``world_ns(t_s)`` turns the world's time in seconds into the clock of :meth:`due`.
     """

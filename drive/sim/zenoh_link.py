@@ -14,12 +14,13 @@ Every change is recorded with its ``CLOCK_MONOTONIC`` stamp (``outages``: ``down
 
 With ``watch_safety_state`` the session also subscribes to the daemon's ``safety/state``
 (the latest message kept): :meth:`ZenohLink.gate_ready` tells whether the daemon says an
-ENGAGE press would engage now, which a safety driver waits for before pressing.
+ENGAGE press would engage once the driver lets go, which a safety driver waits for.
 """
 
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
 from collections.abc import Callable
@@ -35,6 +36,8 @@ log = logging.getLogger(__name__)
 
 #: How often a failed re-open is retried (the listen port may still be held for a moment).
 REOPEN_RETRY_S = 0.5
+#: A ``safety/state`` older than this says nothing (the daemon publishes one per command tick).
+SAFETY_STATE_MAX_AGE_S = 0.5
 
 
 class ZenohLink:
@@ -69,6 +72,7 @@ class ZenohLink:
         self._publisher: ZenohInputPublisher | None = None
         self._state_sub: Any = None
         self._ready = False
+        self._ready_at = -math.inf
         self.bad_safety_states = 0  # safety/state payloads that did not validate
         self.published = 0  # over every session
         self.errors = 0
@@ -104,8 +108,11 @@ class ZenohLink:
                 self.errors += 1
 
     def gate_ready(self) -> bool:
-        """Whether the newest ``safety/state`` received says ``ready`` (``False`` before any,
-        while the session is down, and without ``watch_safety_state``)."""
+        """Whether the newest ``safety/state``, received within :data:`SAFETY_STATE_MAX_AGE_S`,
+        says a press would engage once the driver lets go of the pedals and the wheel
+        (``ready_once_released``). ``False`` before any, once the daemon has gone quiet, while
+        the session is down, and without ``watch_safety_state``."""
+        now = time.monotonic()
         with self._lock:
             sub = self._state_sub
             if sub is None:
@@ -114,11 +121,13 @@ class ZenohLink:
             if sample is not None:
                 try:
                     msg = SafetyStateMsg.model_validate_json(sample.payload.to_bytes())
-                    self._ready = msg.ready
-                except ValidationError:
+                    self._ready, self._ready_at = msg.ready_once_released, now
+                except ValidationError as e:
                     self.bad_safety_states += 1
                     self._ready = False
-            return self._ready
+                    if self.bad_safety_states == 1:
+                        log.warning("zenoh: a safety/state that does not validate: %s", e)
+            return self._ready and now - self._ready_at <= SAFETY_STATE_MAX_AGE_S
 
     def toggle(self) -> None:
         """Take the session down, or bring it back (async-signal safe: sets a flag)."""

@@ -163,6 +163,7 @@ def test_the_run_config_is_the_simulated_cars_calibration() -> None:
     close(deploy["planner"], bench["planner"], "planner")
 
 
+@pytest.mark.slow
 def test_the_pair_engages_stops_behind_the_braking_lead_and_exits_on_sigterm(
     pair: tuple[_Proc, _Proc], tmp_path: Path
 ) -> None:

@@ -416,3 +416,31 @@ def test_enabled_only_when_handshake_fresh_and_no_override(
         else:  # disengaged: only the driver's pedals reach the actuators, never amdrive's
             assert out.command.throttle_pct == driver.accel_pedal_pct
             assert out.command.brake_pct == driver.brake_pedal_pct
+
+
+def _brake(kit: DbwKit, now_ns: int, pct: float, *, broke: bool) -> None:
+    signals = {"brake_pct": pct, "brake_enable": True}
+    kit.receive("BRAKE_CMD", {} if broke else signals, valid=not broke, now_ns=now_ns,
+                counter_break=broke)  # fmt: skip
+
+
+def test_two_breaks_of_the_counter_sequence_are_lost_frames_three_a_second_sender() -> None:
+    kit, _ = engaged_kit()
+    window = kit.params.counter_window_frames
+    # two frames lost close together: the sequence breaks twice, no fault
+    for k, broke in enumerate([True, False, True] + [False] * window):
+        _brake(kit, (k + 1) * 20 * MS, 10.0, broke=broke)
+    assert kit.fault is FaultCode.NONE
+    assert kit._frames["BRAKE_CMD"].signals["brake_pct"] == pytest.approx(10.0)  # taken again
+    # an interleaved second sender breaks it at every other frame at least
+    for k, broke in enumerate([True, False, True, False, True]):
+        _brake(kit, (window + 5 + k) * 20 * MS, 80.0, broke=broke)
+    assert kit.fault is FaultCode.COMMAND_INTEGRITY
+    assert "second sender" in kit.fault_detail
+    # the other sender's in-sequence frames among the breaks were held, never taken
+    assert kit._frames["BRAKE_CMD"].signals["brake_pct"] == pytest.approx(10.0)
+
+
+def test_a_fault_threshold_beyond_its_window_is_refused() -> None:
+    with pytest.raises(ValueError, match="counter_breaks_to_fault"):
+        DbwParams(counter_window_frames=4, counter_breaks_to_fault=5)
