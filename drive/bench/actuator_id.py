@@ -198,6 +198,9 @@ def step_test_log(out_dir: Path, *, progress: Callable[[float, float], None] | N
         latency_s=0.0,
         planner_factory="drive.bench.actuator_id:make_step_planner",
         on_step=None if progress is None else _every_second(progress, duration),
+        # sysid's input, stamped from the test's start: float seconds near 0 keep every
+        # microsecond the log holds (near 1.8e9 s they are 0.24 us apart)
+        log_epoch_ns=0,
     )
     return run.log_path
 

@@ -29,6 +29,7 @@ The planner's actuator model for a run is the ``[planner.actuator]`` section bui
 
 from __future__ import annotations
 
+import collections
 import math
 import time
 import uuid
@@ -190,18 +191,52 @@ def run_name(
     return stem + ("" if aeb else "-aeb-off") + bound
 
 
-class _FrameTap:
-    """Every frame on the channel into the frame log, stamped with the simulated time."""
+#: a bench frame log's stamps: the simulated wall clock (:data:`WALL_EPOCH_NS` at the run's
+#: start), seconds since 1970 as can-utils and python-can take them, the same in every run
+LOG_EPOCH_S = WALL_EPOCH_NS / 1e9
 
-    def __init__(self, channel: str, path: Path) -> None:
+
+def log_time_s(stamp_s: float) -> float:
+    """A bench frame log's stamp as seconds since the run's start (to the microsecond the
+    candump format keeps)."""
+    return round((stamp_s - LOG_EPOCH_S) * 1e6) / 1e6
+
+
+class _FrameTap:
+    """Every frame on the channel into the frame log, stamped with the simulated wall clock,
+    as the daemon's side sees the bus: the frames it sent are marked sent (``T``), every other
+    frame received (``R``)."""
+
+    def __init__(self, channel: str, path: Path, *, epoch_ns: int = WALL_EPOCH_NS) -> None:
         self.bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
         self.log = FrameLog(FrameLogConfig(path=path, max_bytes=0))
+        self._sent: collections.deque[tuple[int, bytes]] = collections.deque()
+        self._epoch_ns = epoch_ns
+
+    def watch(self, bus: can.BusABC) -> None:
+        """Mark what ``bus`` (the daemon's) sends as sent: each frame it sends is matched, in
+        order, with the next one of the same ID and data the tap takes from the channel."""
+        send = bus.send
+
+        def sending(msg: can.Message, timeout: float | None = None) -> None:
+            self._sent.append((msg.arbitration_id, bytes(msg.data)))
+            try:
+                send(msg, timeout)
+            except BaseException:
+                self._sent.pop()  # never on the channel
+                raise
+
+        bus.send = sending  # type: ignore[method-assign]
 
     def drain(self, now_ns: int) -> None:
-        t_s = (now_ns - START_NS) / 1e9
+        stamp = (self._epoch_ns + now_ns - START_NS) / 1e9
         while (msg := self.bus.recv(0.0)) is not None:
-            msg.timestamp = t_s
+            msg.timestamp = stamp
             msg.channel = "can0"
+            key = (msg.arbitration_id, bytes(msg.data))
+            msg.is_rx = not (self._sent and self._sent[0] == key)
+            if not msg.is_rx:
+                self._sent.popleft()
             self.log.on_message_received(msg)
 
     def close(self) -> None:
@@ -239,6 +274,7 @@ def run_lockstep(
     on_step: Callable[[Any, Any, int], None] | None = None,
     aeb: bool = True,
     accel_bound: str = PRODUCT_ACCEL_BOUND,
+    log_epoch_ns: int = WALL_EPOCH_NS,
 ) -> LockstepRun:
     """Daemon and simulated car in lock-step on one ``virtual`` channel (module docstring).
 
@@ -248,7 +284,8 @@ def run_lockstep(
     driver's inputs (pedals, buttons; seconds after the start) beside the ENGAGE presses;
     ``stop(daemon, now_ns)`` ends the run early when it returns true (checked every step);
     ``aeb`` switches the gate's autonomous emergency braking, ``accel_bound`` is the planner's
-    acceleration bound (both :func:`bench_config`).
+    acceleration bound (both :func:`bench_config`); ``log_epoch_ns`` stamps the frame log's
+    start (the simulated wall clock; 0: seconds since the run's start).
     Fault injection (:mod:`drive.bench.faults`): ``setup(daemon, ecu, world)`` runs once the
     daemon has started, before the first step (it may replace ``ecu.bus`` by a filter on the
     car's transmit path); ``on_step(daemon, ecu, now_ns)`` runs every step once the daemon is
@@ -280,9 +317,10 @@ def run_lockstep(
     safety = planner_config(cfg.planner, source="bench scenarios").safety
     route = RouteInputs(scenario, _horizon_s(cfg), GapChoice(safety=safety))
     clock = _SimClock(START_NS)
-    tap = _FrameTap(channel, log_path)
+    tap = _FrameTap(channel, log_path, epoch_ns=log_epoch_ns)
     ecu_bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
     daemon_bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
+    tap.watch(daemon_bus)
     ecu = EcuEmulator(ecu_bus, world, stamp_offset_ns=WALL_EPOCH_NS - START_NS)
     extra = {} if planner_factory is None else {"planner_factory": planner_factory}
     daemon = LockstepDaemon(

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
+import subprocess
 from pathlib import Path
 from typing import Any
 
@@ -21,9 +23,11 @@ from drive.bench.actuator_id import fixed_identification
 from drive.bench.scenario_inputs import RouteInputs
 from drive.bench.scenarios import (
     ACTUATOR_NAMES,
+    LOG_EPOCH_S,
     START_NS,
     actuator_section,
     bench_config,
+    log_time_s,
     run_lockstep,
     run_name,
     run_scenario,
@@ -159,15 +163,20 @@ def test_frame_log_holds_every_frame_and_decodes_with_the_dbc(tmp_path: Path) ->
     codec = Codec.default()
     counts: dict[str, int] = {}
     stamps: list[float] = []
+    sent = {s.frame_id for s in codec.specs if "AMDRIVE" in s.message.senders}
     with can.LogReader(run.log_path) as reader:
         for msg in reader:
             # raises on a bad checksum, length or unknown ID
             decoded = codec.decode(msg.arbitration_id, msg.data, msg.is_extended_id)
             counts[decoded.message] = counts.get(decoded.message, 0) + 1
             stamps.append(msg.timestamp)
+            # the daemon's side of the bus: what it sent is marked sent, the car's received
+            assert msg.is_rx == (msg.arbitration_id not in sent), decoded.message
     assert sum(counts.values()) == run.frames_logged
     assert stamps == sorted(stamps)
-    assert stamps[-1] == pytest.approx(2.0, abs=0.01)  # simulated time, not wall time
+    # the simulated wall clock, seconds since 1970 (the same in every run)
+    assert stamps[0] == pytest.approx(LOG_EPOCH_S, abs=0.01)
+    assert log_time_s(stamps[-1]) == pytest.approx(2.0, abs=0.01)
     # both sides: every vehicle frame and every command frame, at its DBC cycle time
     for spec in codec.specs:
         cycle_s = spec.message.cycle_time / 1000.0
@@ -362,3 +371,21 @@ def test_a_terminal_gets_a_progress_bar_over_the_runs_with_the_collisions_so_far
     shown = terminal.getvalue()
     assert "step test" in shown and "84/84" in shown
     assert shown.index("84/84") < shown.index("3/3")
+
+
+@pytest.mark.skipif(shutil.which("log2asc") is None, reason="can-utils' log2asc not installed")
+def test_can_utils_take_a_bench_frame_log_with_one_header(tmp_path: Path) -> None:
+    sc = build_scenario("sudden-braking", overrides={"duration_s": 0.5})
+    run = run_lockstep(
+        sc, actuator_section("linear", IDENT), out_dir=tmp_path, stem="frames", latency_s=0.1
+    )
+    asc = tmp_path / "frames.asc"
+    subprocess.run(
+        ["log2asc", "-I", str(run.log_path), "-O", str(asc), "can0"], check=True, timeout=30
+    )
+    text = asc.read_text()
+    assert text.count("\ndate ") + text.startswith("date ") == 1  # one header, not one a frame
+    assert "2027" in text.splitlines()[0]  # dated by the simulated wall clock, not 1970
+    lines = [line for line in text.splitlines() if " d 8 " in line]
+    assert len(lines) == run.frames_logged
+    assert any(" Tx " in line for line in lines) and any(" Rx " in line for line in lines)

@@ -224,14 +224,15 @@ def amdrive_frame_ids(codec: Codec) -> frozenset[int]:
 
 
 def _read_log(path: Path, codec: Codec, limits: Any) -> _LogView:
+    from drive.bench.scenarios import log_time_s
+
     view = _LogView()
-    own = amdrive_frame_ids(codec)
     with can.LogReader(path) as reader:
         for msg in reader:
-            if msg.arbitration_id in own:
-                view.tx += 1
-            else:
+            if msg.is_rx:
                 view.rx += 1
+            else:
+                view.tx += 1
             spec = codec.spec_for(msg.arbitration_id, msg.is_extended_id)
             if spec is None or spec.name not in _READ:
                 continue
@@ -239,7 +240,7 @@ def _read_log(path: Path, codec: Codec, limits: Any) -> _LogView:
                 signals = codec.decode_spec(spec, msg.data).signals
             except CanDbcError:
                 continue  # an injected bad frame
-            t = float(msg.timestamp)
+            t = log_time_s(float(msg.timestamp))
             name = spec.name
             view.order.append((t, name, signals))
             if name == "DRIVER_INPUT":
@@ -357,10 +358,9 @@ def _judge(  # noqa: PLR0917 (one private call site)
     collision = bool(gaps.size) and float(np.min(gaps)) <= 0.0
 
     view = _read_log(run.log_path, codec, safety)
-    # the log tells frames apart by ID: another sender's command frames are among the "tx"
-    foreign = daemon.counters.foreign_command_frames
-    frames_lost = abs(view.rx + foreign - daemon.counters.rx_frames) + abs(
-        view.tx - foreign - daemon.counters.tx_frames
+    # the log marks what the daemon sent: another sender's frames (its IDs) are received ones
+    frames_lost = abs(view.rx - daemon.counters.rx_frames) + abs(
+        view.tx - daemon.counters.tx_frames
     )
 
     seen_states = [s for ns, s in states if ns >= inject_ns]
