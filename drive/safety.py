@@ -110,6 +110,16 @@ PERCEPTION_INPUT = "obstacles"
 _ACTIVE = frozenset({SystemState.ENGAGED, SystemState.FALLBACK, SystemState.STOPPING})
 
 
+@dataclass(frozen=True)
+class _DriverHold:
+    """The driver's own inputs that refuse an engagement (none by default: let go)."""
+
+    brake: bool = False
+    steer: bool = False
+    accel: bool = False
+    cancel: bool = False
+
+
 @dataclass(slots=True)
 class _Last:
     throttle_pct: float = 0.0
@@ -305,6 +315,10 @@ class SafetyGate:
             and speed >= self._cfg.aeb.min_speed_mps
         )
 
+        # what of the driver's a press is refused for, and a collision it would brake for
+        held = _DriverHold(brake_override, steer_override, accel_pressed, inputs.cancel_button)
+        imminent = aeb if aeb_imminent else None
+
         # state machine
         if self._state in _ACTIVE:
             if brake_override or steer_override or inputs.cancel_button or kit_throttle_override:
@@ -347,15 +361,7 @@ class SafetyGate:
                     resting, "faults latched" if self._faults else "faults cleared", now_ns, events
                 )
             if press:
-                refusal = self._engage_refusal(
-                    inputs,
-                    plan_fresh=plan_fresh,
-                    brake_override=brake_override,
-                    steer_override=steer_override,
-                    accel_override=accel_pressed,
-                    cancel=inputs.cancel_button,
-                    imminent=aeb if aeb_imminent else None,
-                )
+                refusal = self._engage_refusal(inputs, plan_fresh, held, imminent)
                 if refusal:
                     self.counters.engage_refused += 1
                     st = self._state.value
@@ -371,24 +377,9 @@ class SafetyGate:
         if self._state in _ACTIVE:
             self._not_ready = self._not_ready_released = f"already {self._state.value}"
         else:
-            imminent = aeb if aeb_imminent else None
-            self._not_ready = self._engage_refusal(
-                inputs,
-                plan_fresh=plan_fresh,
-                brake_override=brake_override,
-                steer_override=steer_override,
-                accel_override=accel_pressed,
-                cancel=inputs.cancel_button,
-                imminent=imminent,
-            )
+            self._not_ready = self._engage_refusal(inputs, plan_fresh, held, imminent)
             self._not_ready_released = self._engage_refusal(
-                inputs,
-                plan_fresh=plan_fresh,
-                brake_override=False,
-                steer_override=False,
-                accel_override=False,
-                cancel=False,
-                imminent=imminent,
+                inputs, plan_fresh, _DriverHold(), imminent
             )
         commands = self._commands(inputs, speed_for_limits, dt_s, accel_override)
         return commands, events
@@ -476,22 +467,18 @@ class SafetyGate:
     def _engage_refusal(
         self,
         inputs: GateInputs,
-        *,
         plan_fresh: bool,
-        brake_override: bool,
-        steer_override: bool,
-        accel_override: bool,
-        cancel: bool,
+        held: _DriverHold,
         imminent: AebVerdict | None,
     ) -> str:
         reasons = [f"fault {name}" for name in sorted(self._faults)]
-        if brake_override:
+        if held.brake:
             reasons.append("brake pressed")
-        if steer_override:
+        if held.steer:
             reasons.append("steering torque")
-        if accel_override:
+        if held.accel:
             reasons.append("accelerator pressed")
-        if cancel:
+        if held.cancel:
             reasons.append("cancel pressed")
         if not plan_fresh:
             reasons.append("no fresh plan")

@@ -477,6 +477,19 @@ def test_a_foreign_flood_does_not_delay_the_commands(
     assert ecu.world.vehicle.dbw_output.command.throttle_pct == pytest.approx(12.5)
 
 
+def _engaged(
+    buses: tuple[can.BusABC, can.BusABC],
+) -> tuple[EcuEmulator, Commander, can.BusABC, int]:
+    """The emulator with its kit enabled by a commander (amdrive) on the daemon's bus: the
+    emulator, the commander, that bus and the last ms stepped."""
+    ecu_bus, daemon_bus = buses
+    ecu = EcuEmulator(ecu_bus, _world())
+    amdrive = Commander(daemon_bus, Codec.default())
+    t = _engage(ecu, amdrive, daemon_bus, 300)
+    assert ecu.world.vehicle.mode is DbwMode.ENABLED
+    return ecu, amdrive, daemon_bus, t
+
+
 def _run(
     ecu: EcuEmulator, t_ms: int, ms: int, each_ms: Callable[[int], None], daemon_bus: can.BusABC
 ) -> list[tuple[DbwMode, float]]:
@@ -495,12 +508,7 @@ def _run(
 def test_a_second_sender_of_the_command_frames_latches_command_integrity_and_never_drives(
     buses: tuple[can.BusABC, can.BusABC], channel: str
 ) -> None:
-    ecu_bus, daemon_bus = buses
-    codec = Codec.default()
-    ecu = EcuEmulator(ecu_bus, _world())
-    amdrive = Commander(daemon_bus, codec)
-    t = _engage(ecu, amdrive, daemon_bus, 300)
-    assert ecu.world.vehicle.mode is DbwMode.ENABLED
+    ecu, amdrive, daemon_bus, t = _engaged(buses)
     other_bus = can.Bus(interface="virtual", channel=channel)
     try:
         other = Commander(other_bus, Codec.default())  # valid frames, its own counters
@@ -529,11 +537,7 @@ def test_a_second_sender_of_the_command_frames_latches_command_integrity_and_nev
 def test_one_lost_command_frame_is_not_a_second_sender(
     buses: tuple[can.BusABC, can.BusABC],
 ) -> None:
-    ecu_bus, daemon_bus = buses
-    codec = Codec.default()
-    ecu = EcuEmulator(ecu_bus, _world())
-    amdrive = Commander(daemon_bus, codec)
-    t = _engage(ecu, amdrive, daemon_bus, 300)
+    ecu, amdrive, daemon_bus, t = _engaged(buses)
 
     def one_lost(k: int) -> None:
         if k % 20 == 0:
@@ -556,14 +560,9 @@ def test_one_lost_command_frame_is_not_a_second_sender(
 def test_a_log_replayed_beside_the_live_sender_is_refused(
     buses: tuple[can.BusABC, can.BusABC], channel: str
 ) -> None:
-    ecu_bus, daemon_bus = buses
-    codec = Codec.default()
-    ecu = EcuEmulator(ecu_bus, _world())
-    amdrive = Commander(daemon_bus, codec)
-    recorded: list[can.Message] = []
     recorder = can.Bus(interface="virtual", channel=channel)
     try:
-        t = _engage(ecu, amdrive, daemon_bus, 300)
+        ecu, amdrive, daemon_bus, t = _engaged(buses)
         recorded = [m for m in _drain(recorder) if m.arbitration_id == 0x101]  # BRAKE_CMD
         assert len(recorded) >= 10
         replay = iter(recorded)
