@@ -857,10 +857,20 @@ def heading_bounds(scene: Scene, traj: Trajectory) -> tuple[FloatArray, FloatArr
     out, and each tick's widening is what the car has not yet turned back (a ratchet: how
     fast it can turn back depends on the speeds of a plan not made yet).
     """
-    lim = scene.config.limits
-    dev = lim.heading_deviation_max_rad
+    dev = scene.config.limits.heading_deviation_max_rad
     if dev is None or not len(scene.edge_start):
         return None
+    bounds: tuple[FloatArray, FloatArray] | None = _cached(
+        scene, "heading", traj, lambda: _heading_bounds(scene, traj, dev)
+    )
+    return bounds
+
+
+def _heading_bounds(
+    scene: Scene, traj: Trajectory, dev: float
+) -> tuple[FloatArray, FloatArray] | None:
+    """:func:`heading_bounds` about the road's direction ``dev`` wide (once per trajectory)."""
+    lim = scene.config.limits
     clear, seg = edge_clearance(scene, traj)
     ref = int(np.argmin(np.abs(scene.ego_offsets_m)))
     th = traj.theta_rad[1:]
