@@ -27,8 +27,10 @@ it grows back after a step whose ratio reaches ``solver.trust_region_expand_rati
 velocity step is exact for a fixed ``τ``; for ``tau-v`` (whose ``m_i`` is frozen at the
 guess's speeds) it is checked on the merit too and halved until it passes. A layer is
 stationary when its step changed the true cost by at most ``ε = max(solver.cost_tolerance·|J|,
-solver.cost_tolerance_abs)``, or its QP predicts no more than that. The loop stops when both
-layers are stationary with no violation, at ``solver.max_iterations`` or at the deadline
+solver.cost_tolerance_abs)``, or its QP predicts no more than that. The loop stops when a layer
+is stationary right after the other was (a full cycle without change: the angular layer's
+stop needs no velocity QP after it) with no violation, at ``solver.max_iterations`` or at
+the deadline
 (``solver.deadline_s``), where the best iterate that keeps every true constraint is returned
 (status ``deadline``).
 """
@@ -675,6 +677,7 @@ class AmSolver:
         slack = 0.0
         stats = SolveStats()
         schedule = SlackSchedule(s, violation_prev_m=max_violation_m(scene, traj))
+        velocity_done = False  # the last velocity layer's
         longest = 0.0  # the longest iteration so far: the next is not started past the deadline
         for _ in range(s.max_iterations):
             t_iter = time.perf_counter()
@@ -708,6 +711,15 @@ class AmSolver:
                 message = f"angular layer: QP {res.status}"
                 rho *= s.trust_region_shrink
             angular_done |= rho < rho_min
+            if (
+                angular_done
+                and velocity_done
+                and max_violation_m(scene, traj) <= s.violation_tolerance_m
+            ):
+                # the velocity layer was stationary on this θ already (the angular layer
+                # left it within ε): a full cycle without change, converged
+                status = "solved"
+                break
             t_build = time.perf_counter()
             layer = self.velocity.build(scene, traj, schedule.weight)
             build_s = time.perf_counter() - t_build
@@ -727,8 +739,8 @@ class AmSolver:
                         scene, traj.theta_ddot_radps2, traj.v_cmd_mps + fraction * res.x[:n]
                     )
                     step = take_step(scene, traj, candidate, schedule.weight, fraction * predicted)
-                    if step.accepted:
-                        break
+                    if step.accepted or step.stationary:
+                        break  # a stationary step is kept only if no worse: no smaller one
                 traj, velocity_done = step.traj, step.stationary or not step.accepted
                 if step.accepted:
                     best.offer(traj)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 from numpy.testing import assert_allclose
@@ -271,3 +273,44 @@ def test_the_margin_inside_the_road_edge_is_kept_against_a_goal_beyond_it() -> N
     )
     eaten = AmSolver(shared).solve(_scene(shared, goal, [edge]))
     assert eaten.ok and eaten.y_m.min() < inner - 0.05
+
+
+def test_am_stops_after_a_full_cycle_of_stationary_layers(monkeypatch: pytest.MonkeyPatch) -> None:
+    # block-coordinate convergence: once the velocity layer was stationary and the angular
+    # layer after it is too, no layer has anything left to change and no further QP is
+    # solved. On a curved road heading and speed trade along the curve, the layers converge
+    # one after the other, and the stop falls after an angular layer in some ticks.
+    from drive.bench.planner_suite import closed_loop, scenarios
+    from planner import am
+
+    scenario = next(s for s in scenarios() if s.name == "curved_edges")
+    config = scenario.config(PlannerConfig())
+    solves: list[list[object]] = []  # per layer QP: [layer, stationary]
+    for layer_cls in (am.AngularLayer, am.VelocityLayer):
+        build = layer_cls.build
+
+        def recording_build(self, *args, _build=build, _name=layer_cls.__name__):  # type: ignore[no-untyped-def]
+            solves.append([_name, False])
+            return _build(self, *args)
+
+        monkeypatch.setattr(layer_cls, "build", recording_build)
+    take_step = am.take_step
+
+    def recording_step(*args):  # type: ignore[no-untyped-def]
+        step = take_step(*args)
+        solves[-1][1] = step.stationary or not step.accepted  # the layer's last trial step
+        return step
+
+    monkeypatch.setattr(am, "take_step", recording_step)
+    planner = MpcPlanner(config, "am")
+    ended_on_angular = 0
+    for inst in closed_loop(scenario, config, 8):
+        solves.clear()
+        plan = planner.plan(inst.ego, inst.goal, inst.obstacles, stamp_s=inst.stamp_s)
+        assert plan.status == "solved", plan.message
+        assert plan.max_violation_m == 0.0
+        cycles = [bool(a[1] and b[1]) for a, b in itertools.pairwise(solves)]
+        assert cycles and cycles[-1], solves  # it ends on a stationary cycle
+        assert not any(cycles[:-1]), solves  # and on the first
+        ended_on_angular += solves[-1][0] == "AngularLayer"
+    assert ended_on_angular > 0
