@@ -402,8 +402,12 @@ PRODUCT_LIMITS_DEFAULTS: dict[str, Any] = {
     "heading_deviation_max_rad": 0.35,
 }
 #: ``planner.safety`` keys the car sets unless the config does: the following distance in
-#: every plan (the paper's problem, the library's default, has none)
-PRODUCT_SAFETY_DEFAULTS: dict[str, Any] = {"following": True}
+#: every plan (the paper's problem, the library's default, has none), and the gap it keeps
+#: at a standstill behind a car: the AEB's ``longitudinal_margin_m`` (2 m) and 0.5 m more for
+#: the along-track error at the stop (at most 0.19 m 0.2 s after a plan, see the back-offs
+#: above). Inside the AEB's margin, a plan that follows a car to a stop, or creeps on behind
+#: a stopped one, has the AEB brake for it (the bench's full-length sudden braking, README).
+PRODUCT_SAFETY_DEFAULTS: dict[str, Any] = {"following": True, "distance_margin_m": 2.5}
 #: ``planner.weights`` keys the car sets unless the config does: the terminal position's
 #: weights along and across the goal's heading, so that a config with unequal weights means
 #: the same on a road that runs north as on one that runs east (the paper's are the map's x
@@ -454,6 +458,21 @@ class DriveConfig(_Section):
         if isinstance(weights, Mapping):
             section = {**section, "weights": {**PRODUCT_WEIGHTS_DEFAULTS, **weights}}
         return section  # anything else is planner.PlannerConfig's to reject
+
+    @model_validator(mode="after")
+    def _check_stop_gap(self) -> DriveConfig:
+        # a plan that stops inside the margin the AEB keeps is an emergency brake at every
+        # stop behind a car: the AEB is the last resort, not the way the car stops
+        aeb, safety = self.safety.aeb, self.planner.get("safety", {})
+        if aeb.enabled and isinstance(safety, Mapping) and safety.get("following"):
+            margin = safety.get("distance_margin_m")
+            if isinstance(margin, int | float) and margin < aeb.longitudinal_margin_m:
+                raise ValueError(
+                    f"planner.safety.distance_margin_m ({margin:g} m) is inside "
+                    f"safety.aeb.longitudinal_margin_m ({aeb.longitudinal_margin_m:g} m): "
+                    "every plan that follows a car to a stop would end in an emergency brake"
+                )
+        return self
 
     @model_validator(mode="after")
     def _check_aeb_brake(self) -> DriveConfig:

@@ -193,6 +193,39 @@ def test_the_car_keeps_its_heading_near_the_roads_unless_the_config_says_otherwi
     assert planner_config({}).limits.heading_deviation_max_rad is None  # the paper's: none
 
 
+@pytest.mark.parametrize(
+    ("toml", "expected"),
+    [
+        ("", 2.5),  # the car's: beyond the AEB's 2 m
+        ("[planner.safety]\ndistance_margin_m = 3.0\n", 3.0),  # the config's own
+        # the AEB off: nothing to keep out of
+        ("[planner.safety]\ndistance_margin_m = 1.0\n[safety.aeb]\nenabled = false\n", 1.0),
+    ],
+)
+def test_the_car_stops_behind_a_car_outside_the_aeb_margin(
+    tmp_path: Path, toml: str, expected: float
+) -> None:
+    from drive.planner_adapter import planner_config
+
+    _, planner = _car_planner(tmp_path, toml)
+    assert planner.safety.distance_margin_m == expected
+    assert planner_config({}).safety.distance_margin_m == 1.0  # the library's
+
+
+@pytest.mark.parametrize(
+    "toml",
+    [
+        "[planner.safety]\ndistance_margin_m = 1.5\n",
+        "[safety.aeb]\nlongitudinal_margin_m = 3.0\n",  # the default margin is inside it now
+    ],
+)
+def test_a_stop_gap_inside_the_aeb_margin_is_refused(tmp_path: Path, toml: str) -> None:
+    path = tmp_path / "car.toml"
+    path.write_text(toml)
+    with pytest.raises(ConfigError, match=r"distance_margin_m .* inside safety\.aeb\.longitudinal"):
+        load_config(path, env={})
+
+
 def test_configs_built_in_code_get_the_products_bound_too() -> None:
     from drive.planner_adapter import planner_config
 
