@@ -1,10 +1,15 @@
-"""``amdrive telemetry echo|record|schemas``: watch, record and describe the Zenoh telemetry.
+"""``amdrive telemetry echo|record|serve|schemas``: watch, record, serve, describe the telemetry.
 
-``echo`` and ``record`` join as a Zenoh *client* of the daemon: they connect to the daemon's
-``listen`` endpoints from the config (loopback by default) or to ``--connect`` endpoints (the
-car from a laptop), and never listen themselves. ``record`` writes MCAP with JSON messages and
-their JSON schemas (``jsonschema`` encoding), which Foxglove and PlotJuggler open; a message's
-``log_time`` is when the recorder got it, its ``publish_time`` the message's own ``stamp_ns``.
+``echo``, ``record`` and ``serve`` join as a Zenoh *client* of the daemon: they connect to the
+daemon's ``listen`` endpoints from the config (loopback by default) or to ``--connect``
+endpoints (the car from a laptop), and never listen on Zenoh themselves. ``record`` writes
+MCAP with JSON messages and their JSON schemas (``jsonschema`` encoding), which Foxglove and
+PlotJuggler open, and beside them the scene of the car in Foxglove's well-known schemas
+(:mod:`drive.foxglove_scene`: the pose as a frame transform, the footprint, the plan, the
+obstacles with their predicted paths, the road edges and the goal, for the 3D panel); a
+message's ``log_time`` is when the recorder got it, its ``publish_time`` the message's own
+``stamp_ns``. ``serve`` logs the same channels to a Foxglove WebSocket server (the
+``foxglove-sdk`` package's) for live viewing.
 
 Both stop at ``--count``, ``--duration`` or a signal: SIGINT (Ctrl-C), SIGTERM (systemd, docker
 stop, ``timeout``) and SIGHUP (a closed terminal) end the recording with a complete MCAP file
@@ -25,14 +30,22 @@ import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any, BinaryIO
+from typing import TYPE_CHECKING, Any, BinaryIO
+
+if TYPE_CHECKING:
+    from drive.foxglove_scene import SceneBuilder, SceneMessage
 
 _POLL_S = 0.005
 
 
 def add_subparser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     common = argparse.ArgumentParser(add_help=False)
-    common.add_argument("--config", type=Path, help="daemon config TOML (its [zenoh] section)")
+    common.add_argument(
+        "--config",
+        type=Path,
+        help="daemon config TOML (its [zenoh] section; for the scene, the footprint of "
+        "[planner.ego])",
+    )
     common.add_argument(
         "--connect",
         action="append",
@@ -64,7 +77,30 @@ def add_subparser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser
         help="close a chunk and write it out every S seconds (default 1.0): what a SIGKILL "
         "of the recorder can lose",
     )
+    record.add_argument(
+        "--no-scene",
+        action="store_true",
+        help="record the JSON messages only, without their Foxglove scene channels",
+    )
     record.set_defaults(func=_record)
+
+    serve = subparsers.add_parser(
+        "serve",
+        parents=[common],
+        help="serve the telemetry to Foxglove on a WebSocket (JSON channels + the 3D scene)",
+        description="Bridge the daemon's Zenoh telemetry to a Foxglove WebSocket server: every "
+        "key on a JSON channel with its schema, and the scene of the car (the /V/tf, "
+        "/V/scene/... channels of Foxglove's well-known schemas). Open Foxglove, 'Open "
+        "connection', Foxglove WebSocket, ws://HOST:PORT. Stops on SIGINT, SIGTERM or SIGHUP.",
+    )
+    serve.add_argument(
+        "--keyexpr", default="amdrive/**", help="key expression (default: amdrive/**)"
+    )
+    serve.add_argument(
+        "--host", default="127.0.0.1", help="address to listen on (default: 127.0.0.1)"
+    )
+    serve.add_argument("--port", type=int, default=8765, help="TCP port (default: 8765)")
+    serve.set_defaults(func=_serve)
 
     schemas = subparsers.add_parser("schemas", help="write the JSON schemas of every message")
     schemas.add_argument("--out", type=Path, default=Path("deploy/schemas"), help="folder")
@@ -185,34 +221,56 @@ def _stamp_ns(payload: bytes, default_ns: int) -> int:
     return default_ns
 
 
-class McapJsonWriter:
-    """MCAP with one channel per key, JSON messages, the topic's JSON schema when known."""
+class McapWriter:
+    """MCAP with one channel per key, JSON messages, the topic's JSON schema when known; with
+    a ``scene`` builder also the Foxglove scene of each message (:mod:`drive.foxglove_scene`:
+    protobuf channels of Foxglove's well-known schemas)."""
 
-    def __init__(self, stream: BinaryIO) -> None:
+    def __init__(self, stream: BinaryIO, scene: SceneBuilder | None = None) -> None:
         from mcap.writer import Writer
 
         self._writer = Writer(stream)
         self._writer.start(profile="", library="amdrive")
+        self._scene = scene
         self._channels: dict[str, int] = {}
         self._schemas: dict[str, int] = {}
         self.messages = 0
 
     def write(self, key_expr: str, payload: bytes, log_time_ns: int) -> None:
-        """Add one message on the channel of its key."""
+        """Add one message on the channel of its key, and its scene messages."""
         channel = self._channels.get(key_expr)
         if channel is None:
             channel = self._writer.register_channel(
                 topic=key_expr, message_encoding="json", schema_id=self._schema_for(key_expr)
             )
             self._channels[key_expr] = channel
+        self._add(channel, payload, log_time_ns, _stamp_ns(payload, log_time_ns))
+        if self._scene is not None:
+            for item in self._scene.convert(key_expr, payload):
+                self._add(self._scene_channel(item), item.message.encode(), log_time_ns,
+                          item.stamp_ns)  # fmt: skip
+
+    def _add(self, channel: int, data: bytes, log_time_ns: int, publish_ns: int) -> None:
         self._writer.add_message(
-            channel,
-            log_time=log_time_ns,
-            data=payload,
-            publish_time=_stamp_ns(payload, log_time_ns),
+            channel, log_time=log_time_ns, data=data, publish_time=publish_ns,
             sequence=self.messages,
-        )
+        )  # fmt: skip
         self.messages += 1
+
+    def _scene_channel(self, item: SceneMessage) -> int:
+        channel = self._channels.get(item.topic)
+        if channel is None:
+            schema = item.message.get_schema()
+            if schema.name not in self._schemas:
+                self._schemas[schema.name] = self._writer.register_schema(
+                    name=schema.name, encoding=schema.encoding, data=schema.data
+                )
+            channel = self._writer.register_channel(
+                topic=item.topic, message_encoding="protobuf",
+                schema_id=self._schemas[schema.name],
+            )  # fmt: skip
+            self._channels[item.topic] = channel
+        return channel
 
     def flush(self) -> None:
         """Close the chunk in progress and hand everything to the OS (mcap's ``flush``)."""
@@ -237,12 +295,24 @@ class McapJsonWriter:
         return self._schemas[topic]
 
 
+def _scene_builder(args: argparse.Namespace) -> SceneBuilder:
+    """The scene of the config's car (its footprint: ``[planner.ego]``)."""
+    from drive.config import load_config
+    from drive.foxglove_scene import SceneBuilder
+    from drive.planner_adapter import planner_config
+
+    cfg = load_config(args.config)
+    ego = planner_config(cfg.planner, source=str(args.config or "defaults")).ego
+    return SceneBuilder(ego.circle_offsets_m, ego.circle_radius_m)
+
+
 def _record(args: argparse.Namespace) -> int:
     _check_args(args)  # before the file is opened: a usage error leaves an old recording be
+    scene = None if args.no_scene else _scene_builder(args)
     args.file.parent.mkdir(parents=True, exist_ok=True)
     # the signals are caught from before the file is opened until after it is complete
     with _stop_on_signals() as stop, args.file.open("wb") as stream:
-        writer = McapJsonWriter(stream)
+        writer = McapWriter(stream, scene)
         try:
             _drain(
                 args,
@@ -254,6 +324,89 @@ def _record(args: argparse.Namespace) -> int:
         finally:
             writer.finish()  # a complete file even after a signal or an error
     print(f"{writer.messages} messages -> {args.file}", file=sys.stderr)
+    return 0
+
+
+class FoxgloveBridge:
+    """The Foxglove WebSocket side of ``serve``: a JSON channel per key (with its schema when
+    known) and the scene channels, created as their first message comes."""
+
+    def __init__(self, server_context: Any, scene: SceneBuilder) -> None:
+        self._context = server_context
+        self._scene = scene
+        self._channels: dict[str, Any] = {}
+        self.messages = 0
+
+    def log(self, key_expr: str, payload: bytes, log_time_ns: int) -> None:
+        """Log one amdrive message and its scene messages to the connected clients."""
+        channel = self._channels.get(key_expr)
+        if channel is None:
+            channel = self._channels[key_expr] = self._json_channel(key_expr)
+        channel.log(payload, log_time=_stamp_ns(payload, log_time_ns))
+        for item in self._scene.convert(key_expr, payload):
+            scene_channel = self._channels.get(item.topic)
+            if scene_channel is None:
+                scene_channel = self._channels[item.topic] = self._typed_channel(item)
+            scene_channel.log(item.message, log_time=item.stamp_ns)
+        self.messages += 1
+
+    def _json_channel(self, key_expr: str) -> Any:
+        import foxglove
+
+        from drive.messages import json_schema, schema_name, topic_of
+
+        topic = topic_of(key_expr)
+        schema = (
+            None
+            if topic is None
+            else foxglove.Schema(
+                name=schema_name(topic),
+                encoding="jsonschema",
+                data=json.dumps(json_schema(topic)).encode(),
+            )
+        )
+        # a key that is not one of ours may carry anything: served as bytes as they came
+        encoding = "json" if schema is not None else "application/octet-stream"
+        return foxglove.Channel(
+            key_expr, message_encoding=encoding, schema=schema, context=self._context
+        )
+
+    def _typed_channel(self, item: SceneMessage) -> Any:
+        from foxglove import channels
+
+        kind = getattr(channels, f"{type(item.message).__name__}Channel")
+        return kind(item.topic, context=self._context)
+
+
+def _serve(args: argparse.Namespace) -> int:
+    import foxglove
+
+    from drive.errors import TelemetryError
+
+    _check_args(args)
+    if not 0 < args.port < 65536:
+        raise ValueError(f"--port must be 1..65535, got {args.port}")
+    scene = _scene_builder(args)
+    context = foxglove.Context()
+    try:
+        server = foxglove.start_server(
+            name="amdrive", host=args.host, port=args.port, context=context
+        )
+    except Exception as e:  # the SDK's own error type: the port taken, a bad address
+        raise TelemetryError(f"cannot serve on {args.host}:{args.port}: {e}") from e
+    bridge = FoxgloveBridge(context, scene)
+    print(f"serving Foxglove on ws://{args.host}:{server.port}", file=sys.stderr, flush=True)
+    try:
+        with _stop_on_signals() as stop:
+            _drain(
+                args,
+                args.keyexpr,
+                lambda s: bridge.log(str(s.key_expr), s.payload.to_bytes(), time.time_ns()),
+                stop=stop,
+            )
+    finally:
+        server.stop()
+    print(f"{bridge.messages} messages served", file=sys.stderr)
     return 0
 
 
