@@ -56,7 +56,19 @@ def _add_fit(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
             "actuator.toml (the planner's [planner.actuator] section) and PNG figures\n"
             "into --out. A CAN log is read with the amdrive DBC by default: command\n"
             "AMD_CONTROL_STATUS.SPEED_SETPOINT, response the mean wheel speed (what\n"
-            "`amdrive steptest` logs)."
+            "`amdrive steptest` logs).\n"
+            "\n"
+            "What each model's tau is:\n"
+            "  first-order    y = y0 + K du (1 - exp(-t/tau)): the time to 63 % of the step,\n"
+            "                 any delay included (tau1; the planner's tau_s, which has no\n"
+            "                 dead time)\n"
+            "  FOPDT          the same after the dead time: the lag alone\n"
+            "  second-order   2 zeta / wn, its mean time constant (the sum of the two time\n"
+            "                 constants when overdamped): the first-order tau with the same\n"
+            "                 first moment, after the dead time\n"
+            "Every parameter is given +- its standard error (and a 95 % interval in\n"
+            "fit.json); the pooled tau is the median of the steps with its distribution-free\n"
+            "95 % interval, and a step far from the others is flagged as an outlier."
         ),
         epilog=(
             "examples:\n"
@@ -246,9 +258,8 @@ def _run_fit(args: argparse.Namespace) -> int:
             bar.close()
     warnings = list(ident.warnings)
     files: dict[str, bytes] = {}
-    toml, model = actuator_toml(
-        ident.summary, ident.tau_v, args.actuator_model, sources=ident.sources
-    )
+    used = tuple(dict.fromkeys(f.window.source for f in ident.fits))  # inputs with a fitted step
+    toml, model = actuator_toml(ident.summary, ident.tau_v, args.actuator_model, sources=used)
     if len(ident.fits) > args.max_plots:
         warnings.append(
             f"figures written for {args.max_plots} of {len(ident.fits)} steps (--max-plots)"
@@ -274,23 +285,48 @@ def _run_fit(args: argparse.Namespace) -> int:
 
 
 def _print_table(ident: Identification, model: str, out: Path) -> None:
+    """Every fitted step with the chosen model's parameters +- their standard errors, and the
+    pooled result with its interval and the steps flagged as outliers."""
+    s = ident.summary
+    planner = s["planner"]
+    flagged = {o["step"]: o for o in planner.get("outlier_steps", [])}
     print(
         f"{'step':>4} {'source':<20} {'t [s]':>8} {'from':>6} {'to':>6} {'dir':<5} "
-        f"{'tau1 [s]':>8} {'tau [s]':>8} {'dead [s]':>8} {'fit %':>6} chosen"
+        f"{'gain':>13} {'tau1 [s]':>15} {'tau [s]':>15} {'dead [s]':>15} {'fit %':>6} chosen"
     )
     for k, f in enumerate(ident.fits):
         w, c = f.window, f.models[f.chosen or "fopdt"]
+        fo = f.models["first_order"]
+        mark = "  outlier" if k in flagged else ""
         print(
             f"{k:>4} {Path(w.source).name[:20]:<20} {w.t_step_s:>8.2f} {w.command_from:>6.2f} "
-            f"{w.command_to:>6.2f} {w.direction:<5} {f.models['first_order'].tau_s:>8.3f} "
-            f"{c.tau_s:>8.3f} {c.dead_time_s:>8.3f} {c.fit_pct:>6.1f} {f.chosen}"
+            f"{w.command_to:>6.2f} {w.direction:<5} {_pm(c.gain, c.se['gain'], 13)} "
+            f"{_pm(fo.tau_s, fo.se['tau_s'], 15)} {_pm(c.tau_s, c.se['tau_s'], 15)} "
+            f"{_pm(c.dead_time_s, c.se['dead_time_s'], 15) if 'dead_time_s' in c.se else '-':>15} "
+            f"{c.fit_pct:>6.1f} "
+            f"{f.chosen}{mark}"
         )
-    s = ident.summary
+    low, high = planner.get("tau_ci95_s") or (math.nan, math.nan)
     print(
         f"model {s['model']}: tau {s['tau_s']:.3f} s (accel {_fmt(s['tau_accel_s'])}, decel "
         f"{_fmt(s['tau_decel_s'])}), dead time {_fmt(s['dead_time_s'])} s; planner "
-        f"{model} tau {s['planner']['tau_s']:.3f} s -> {out / 'actuator.toml'}"
+        f"{model} tau {planner['tau_s']:.3f} s, the median of "
+        f"{s['by_model']['first_order']['tau_all']['n']} steps "
+        f"({low:.3f} .. {high:.3f} s, {100 * planner['tau_ci_coverage']:.1f} % interval) "
+        f"-> {out / 'actuator.toml'}"
     )
+    for k, o in flagged.items():
+        print(
+            f"outlier: step {k} ({Path(o['source']).name} at {o['t_step_s']:.2f} s): first-order "
+            f"tau {o['tau_s']:.3f} s, {o['sigmas_from_median']:.0f} sigma from the median "
+            "(kept in the median; left out of by_model's weighted_mean)"
+        )
+
+
+def _pm(value: float, se: float, width: int) -> str:
+    """``value +- se`` right-aligned in ``width``."""
+    text = f"{value:.3f} +- {se:.3f}" if math.isfinite(se) else f"{value:.3f}"
+    return f"{text:>{width}}"
 
 
 def _fmt(value: float | None) -> str:

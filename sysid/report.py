@@ -80,6 +80,10 @@ def _toml_list(values: Sequence[float]) -> str:
     return "[" + ", ".join(f"{v:.6g}" for v in values) + "]"
 
 
+#: inputs named in the header of actuator.toml (fit.json lists every step's)
+_HEADER_SOURCES = 20
+
+
 def actuator_toml(
     summary: Mapping[str, Any],
     tau_v: TauVFit,
@@ -87,7 +91,8 @@ def actuator_toml(
     *,
     sources: Sequence[str] = (),
 ) -> tuple[bytes, str]:
-    """The planner's ``[planner.actuator]`` section and the model written.
+    """The planner's ``[planner.actuator]`` section and the model written; ``sources`` are the
+    inputs whose steps were fitted, named in its header.
 
     ``auto`` writes ``tau-v`` only when the cross-validated RBF curve predicts held-out steps
     at least 10 % better than a constant tau, else ``first-order``.
@@ -110,11 +115,17 @@ def actuator_toml(
         "# Written by amdrive-sysid fit at "
         + datetime.now(UTC).isoformat(timespec="seconds")
         + f" from {summary.get('n_steps', 0)} step(s)",
-        *(f"#   {s}" for s in sources[:10]),
+        *(f"#   {s}" for s in sources[:_HEADER_SOURCES]),
+        *(
+            [f"#   ... and {len(sources) - _HEADER_SOURCES} more (fit.json: steps)"]
+            if len(sources) > _HEADER_SOURCES
+            else []
+        ),
         f"# The data supports the {summary.get('model')} model "
         f"(tau {summary.get('tau_s') or float('nan'):.4g} s, dead time "
         f"{summary.get('dead_time_s') or 0.0:.3g} s); the planner's first-order model has no "
         "dead time, so tau_s is the first-order fit, whose tau absorbs the delay.",
+        *_interval_comment(planner),
         "[planner.actuator]",
         f'model = "{model}"',
         f"tau_s = {tau_s:.6g}",
@@ -131,6 +142,21 @@ def actuator_toml(
     return ("\n".join(lines) + "\n").encode(), model
 
 
+def _interval_comment(planner: Mapping[str, Any]) -> list[str]:
+    """The header's line on how tau_s was pooled and how well it is known."""
+    ci, coverage = planner.get("tau_ci95_s"), planner.get("tau_ci_coverage")
+    if not ci or coverage is None or not all(math.isfinite(v) for v in (*ci, coverage)):
+        return []
+    flagged = planner.get("outlier_steps", [])
+    outliers = (
+        f"; outlier steps (kept): {', '.join(str(o['step']) for o in flagged)}" if flagged else ""
+    )
+    return [
+        f"# tau_s is the {planner.get('pooling', 'median')} of the steps' first-order tau, "
+        f"{ci[0]:.4g} .. {ci[1]:.4g} s with {100 * coverage:.1f} % coverage{outliers}"
+    ]
+
+
 def _png(fig: Any) -> bytes:
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=80)
@@ -138,6 +164,14 @@ def _png(fig: Any) -> bytes:
 
     plt.close(fig)
     return buf.getvalue()
+
+
+#: each model's legend: what its tau is (``amdrive-sysid fit --help``)
+_MEANING = {
+    "first_order": "first-order (tau: 63 % rise, delay included)",
+    "fopdt": "FOPDT (tau after the dead time)",
+    "second_order": "second-order (tau = 2 zeta/wn)",
+}
 
 
 def step_png(fit: StepFit) -> bytes:
@@ -175,8 +209,9 @@ def step_png(fit: StepFit) -> bytes:
             m.predict(dense, w.step),
             color=_COLOURS[name],
             lw=1.5,
-            label=f"{name}: tau {m.tau_s:.3g} s, dead {m.dead_time_s:.3g} s, "
-            f"fit {m.fit_pct:.1f} %{mark}",
+            label=f"{_MEANING[name]}: tau {m.tau_s:.3f} s"
+            + (f", dead {m.dead_time_s:.3f} s" if name != "first_order" else "")
+            + f", K {m.gain:.3f}, fit {m.fit_pct:.1f} %{mark}",
         )
         axr.plot(t, y - m.predict(t, w.step), ".", ms=1.5, color=_COLOURS[name])
     axr.axhline(0.0, color="k", lw=0.5)
@@ -190,7 +225,7 @@ def step_png(fit: StepFit) -> bytes:
     )
     ax.legend(fontsize=7, loc="lower right" if w.step > 0 else "upper right")
     # fixed margins: tight_layout's text measuring costs more than drawing the figure
-    fig.subplots_adjust(left=0.11, right=0.98, top=0.94, bottom=0.1, hspace=0.08)
+    fig.subplots_adjust(left=0.13, right=0.98, top=0.94, bottom=0.1, hspace=0.08)
     return _png(fig)
 
 
