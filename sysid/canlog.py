@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import io
 import os
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -253,24 +253,8 @@ def read_can_log(
     ------
     LogReadError, SignalError, TimestampError
     """
-    import cantools
-    from cantools.database.can import Database
-
-    from can_dbc.codec import Codec, IntegrityConfig
-    from can_dbc.errors import ChecksumError, DatabaseError, FrameError
-
     path = Path(path)
-    dbc_path = Path(dbc) if dbc is not None else default_dbc_path()
-    if not dbc_path.is_file():
-        raise LogReadError(
-            f"DBC {dbc_path} not found" + ("" if dbc is not None else " (the default); use --dbc")
-        )
-    try:
-        db = cantools.database.load_file(str(dbc_path), strict=False)
-    except Exception as e:  # cantools raises parser-specific errors
-        raise LogReadError(f"{dbc_path}: cannot load DBC: {e}") from e
-    if not path.is_file():
-        raise LogReadError(f"{path}: no such file")
+    dbc_path, db = _load_dbc(path, dbc)
 
     cmd_ref = SignalRef.parse(command)
     resp_refs = [SignalRef.parse(r) for r in response]
@@ -290,21 +274,6 @@ def read_can_log(
     warnings = [w for w in (cmd_warn, resp_warn) if w]
 
     messages = list({m.name: m for m in (cmd_msg, *resp_msgs.values())}.values())
-    # Only the messages read are checked: a foreign DBC's other messages do not matter.
-    integrity = (
-        IntegrityConfig()
-        if check_integrity
-        else IntegrityConfig(counter_signal=None, checksum_signal=None)
-    )
-    try:
-        codec = Codec(Database(messages=messages), integrity)
-    except DatabaseError as e:
-        raise SignalError(
-            f"{dbc_path}: cannot check counters/checksums: {e}; --no-integrity-check reads "
-            "the log without the check"
-        ) from e
-    specs = {(m.frame_id, bool(m.is_extended_frame)): codec.spec(m.name) for m in messages}
-    stats = {m.name: _MessageStats() for m in messages}
     cycles = [
         m.cycle_time / 1000.0 if m.cycle_time else DEFAULT_CYCLE_S for m in resp_msgs.values()
     ]
@@ -314,12 +283,104 @@ def read_can_log(
     )
     cmd_t: list[float] = []
     cmd_v: list[float] = []
-    msg_t: dict[str, list[float]] = {m.name: [] for m in messages}
     cmd_unavailable = 0
+
+    def take(name: str, t_s: float, decoded: Any) -> None:
+        nonlocal cmd_unavailable
+        if name == cmd_msg.name:
+            if cmd_ref.signal in decoded.unavailable:
+                cmd_unavailable += 1
+            else:
+                cmd_t.append(t_s)
+                cmd_v.append(float(decoded.signals[cmd_ref.signal]))
+        if name in resp_msgs:
+            resp.take(name, t_s, decoded.signals)
+
+    warnings += _scan(
+        path,
+        dbc_path,
+        messages,
+        take,
+        skip_bad_lines=skip_bad_lines,
+        check_integrity=check_integrity,
+        progress=progress,
+    )
+    if cmd_unavailable:
+        warnings.append(
+            f"{path}: {cmd_unavailable} {cmd_ref} value(s) 'not available' (SNA) skipped"
+        )
+    if resp.skipped_unavailable:
+        warnings.append(
+            f"{path}: {resp.skipped_unavailable} response sample(s) skipped while a response "
+            "signal was 'not available' (SNA)"
+        )
+    if resp.skipped_skew:
+        warnings.append(
+            f"{path}: {resp.skipped_skew} response sample(s) skipped: the latest frames of "
+            f"{', '.join(resp_msgs)} were more than {resp.max_skew_s:.3f} s apart"
+        )
+    command_sig = Signal(
+        str(cmd_ref), np.asarray(cmd_t, float), np.asarray(cmd_v, float) * cmd_factor, "m/s"
+    )
+    response_name = (
+        str(resp_refs[0]) if len(resp_refs) == 1 else f"mean({', '.join(map(str, resp_refs))})"
+    )
+    response_sig = Signal(
+        response_name, np.asarray(resp.t, float), np.asarray(resp.v, float) * resp_factor, "m/s"
+    )
+    for sig in (command_sig, response_sig):
+        if not sig.t_s.size:
+            raise SignalError(f"{path}: no usable sample of {sig.name} (see the warnings)")
+        check_increasing(sig.t_s, sig.name, str(path))
+        check_speeds(sig, str(path))
+    return StepLog(str(path), command_sig, response_sig, tuple(warnings))
+
+
+def _scan(
+    path: Path,
+    dbc_path: Path,
+    messages: Sequence[Any],
+    take: Callable[[str, float, Any], None],
+    *,
+    skip_bad_lines: bool,
+    check_integrity: bool,
+    progress: bool,
+) -> list[str]:
+    """One pass over a log: every good frame of ``messages`` decoded and handed to
+    ``take(message name, t_s, decoded)``; returns the warnings (see the module: bad lines,
+    undecodable and error frames, checksums, counter jumps).
+
+    Raises
+    ------
+    LogReadError, SignalError
+        The log cannot be read, has no frames, a message has none or fails most checksums.
+    """
+    from cantools.database.can import Database
+
+    from can_dbc.codec import Codec, IntegrityConfig
+    from can_dbc.errors import ChecksumError, DatabaseError, FrameError
+
+    # Only the messages read are checked: a foreign DBC's other messages do not matter.
+    integrity = (
+        IntegrityConfig()
+        if check_integrity
+        else IntegrityConfig(counter_signal=None, checksum_signal=None)
+    )
+    try:
+        codec = Codec(Database(messages=list(messages)), integrity)
+    except DatabaseError as e:
+        raise SignalError(
+            f"{dbc_path}: cannot check counters/checksums: {e}; --no-integrity-check reads "
+            "the log without the check"
+        ) from e
+    specs = {(m.frame_id, bool(m.is_extended_frame)): codec.spec(m.name) for m in messages}
+    stats = {m.name: _MessageStats() for m in messages}
+    msg_t: dict[str, list[float]] = {m.name: [] for m in messages}
     bad = BadLines()
     undecodable = 0
     error_frames = 0
     frames = 0
+    warnings: list[str] = []
 
     bar = None
     if progress and path.stat().st_size >= PROGRESS_MIN_BYTES:
@@ -355,14 +416,7 @@ def read_can_log(
                 st.last_counter = decoded.counter
             t_s = float(frame.timestamp)
             msg_t[spec.name].append(t_s)
-            if spec.name == cmd_msg.name:
-                if cmd_ref.signal in decoded.unavailable:
-                    cmd_unavailable += 1
-                else:
-                    cmd_t.append(t_s)
-                    cmd_v.append(float(decoded.signals[cmd_ref.signal]))
-            if spec.name in resp_msgs:
-                resp.take(spec.name, t_s, decoded.signals)
+            take(spec.name, t_s, decoded)
     finally:
         if bar is not None:
             bar.close()
@@ -382,20 +436,6 @@ def read_can_log(
     if error_frames:
         warnings.append(f"{path}: {error_frames} CAN error frame(s) ignored")
     warnings += _integrity_warnings(path, stats)
-    if cmd_unavailable:
-        warnings.append(
-            f"{path}: {cmd_unavailable} {cmd_ref} value(s) 'not available' (SNA) skipped"
-        )
-    if resp.skipped_unavailable:
-        warnings.append(
-            f"{path}: {resp.skipped_unavailable} response sample(s) skipped while a response "
-            "signal was 'not available' (SNA)"
-        )
-    if resp.skipped_skew:
-        warnings.append(
-            f"{path}: {resp.skipped_skew} response sample(s) skipped: the latest frames of "
-            f"{', '.join(resp_msgs)} were more than {resp.max_skew_s:.3f} s apart"
-        )
     for m in messages:
         st = stats[m.name]
         if st.bad_checksum > st.good:
@@ -413,21 +453,84 @@ def read_can_log(
             )
     for m in messages:
         check_increasing(np.asarray(msg_t[m.name], float), m.name, str(path))
-    command_sig = Signal(
-        str(cmd_ref), np.asarray(cmd_t, float), np.asarray(cmd_v, float) * cmd_factor, "m/s"
+    return warnings
+
+
+def read_signals(
+    path: str | os.PathLike[str],
+    signals: Sequence[str],
+    *,
+    dbc: str | os.PathLike[str] | None = None,
+    skip_bad_lines: bool = False,
+    check_integrity: bool = True,
+    progress: bool = True,
+) -> tuple[dict[str, Signal], list[str]]:
+    """Every ``MESSAGE.SIGNAL`` of ``signals`` as its own series (each frame's value, in the
+    DBC's unit, the frames of its message checked as :func:`read_can_log` checks them; a
+    value that is "not available" is left out and counted), and the warnings.
+
+    Raises
+    ------
+    LogReadError, SignalError
+        As :func:`read_can_log`; a signal the DBC does not have names the DBC's signals.
+    """
+    path = Path(path)
+    dbc_path, db = _load_dbc(path, dbc)
+    refs = [SignalRef.parse(r) for r in signals]
+    by_message: dict[str, Any] = {}
+    for ref in refs:
+        by_message.setdefault(ref.message, _message(db, ref, dbc_path))
+    series: dict[SignalRef, tuple[list[float], list[float]]] = {r: ([], []) for r in refs}
+    wanted: dict[str, list[SignalRef]] = {}
+    for ref in refs:
+        wanted.setdefault(ref.message, []).append(ref)
+    unavailable: dict[SignalRef, int] = dict.fromkeys(refs, 0)
+
+    def take(name: str, t_s: float, decoded: Any) -> None:
+        for ref in wanted[name]:
+            if ref.signal in decoded.unavailable:
+                unavailable[ref] += 1
+                continue
+            t, v = series[ref]
+            t.append(t_s)
+            v.append(float(decoded.signals[ref.signal]))
+
+    warnings = _scan(
+        path,
+        dbc_path,
+        list(by_message.values()),
+        take,
+        skip_bad_lines=skip_bad_lines,
+        check_integrity=check_integrity,
+        progress=progress,
     )
-    response_name = (
-        str(resp_refs[0]) if len(resp_refs) == 1 else f"mean({', '.join(map(str, resp_refs))})"
-    )
-    response_sig = Signal(
-        response_name, np.asarray(resp.t, float), np.asarray(resp.v, float) * resp_factor, "m/s"
-    )
-    for sig in (command_sig, response_sig):
-        if not sig.t_s.size:
-            raise SignalError(f"{path}: no usable sample of {sig.name} (see the warnings)")
-        check_increasing(sig.t_s, sig.name, str(path))
-        check_speeds(sig, str(path))
-    return StepLog(str(path), command_sig, response_sig, tuple(warnings))
+    for ref, n in unavailable.items():
+        if n:
+            warnings.append(f"{path}: {n} {ref} value(s) 'not available' (SNA) skipped")
+    out = {}
+    for ref in refs:
+        t, v = series[ref]
+        unit = by_message[ref.message].get_signal_by_name(ref.signal).unit or ""
+        out[str(ref)] = Signal(str(ref), np.asarray(t, float), np.asarray(v, float), unit)
+    return out, warnings
+
+
+def _load_dbc(path: Path, dbc: str | os.PathLike[str] | None) -> tuple[Path, Any]:
+    """The DBC's path and database (default: the vehicle DBC of :mod:`can_dbc`)."""
+    import cantools
+
+    dbc_path = Path(dbc) if dbc is not None else default_dbc_path()
+    if not dbc_path.is_file():
+        raise LogReadError(
+            f"DBC {dbc_path} not found" + ("" if dbc is not None else " (the default); use --dbc")
+        )
+    try:
+        db = cantools.database.load_file(str(dbc_path), strict=False)
+    except Exception as e:  # cantools raises parser-specific errors
+        raise LogReadError(f"{dbc_path}: cannot load DBC: {e}") from e
+    if not path.is_file():
+        raise LogReadError(f"{path}: no such file")
+    return dbc_path, db
 
 
 def _integrity_warnings(path: Path, stats: dict[str, _MessageStats]) -> list[str]:

@@ -1,4 +1,5 @@
-"""The ``amdrive-sysid`` command line: ``fit`` logs into tau, ``bench`` the identification.
+"""The ``amdrive-sysid`` command line: ``fit`` logs into tau, ``maps`` into the pedal maps
+(:mod:`sysid.maps_cli`), ``bench`` the identification.
 
 Any error becomes ``error: <message>`` on stderr and a non-zero exit status (2 for bad input,
 a :class:`ValueError` such as :class:`~sysid.errors.SysidInputError`, or a missing file; 1
@@ -361,12 +362,16 @@ def build_parser() -> argparse.ArgumentParser:
     """The ``amdrive-sysid`` argument parser."""
     parser = argparse.ArgumentParser(
         prog="amdrive-sysid",
-        description="Step-response identification of the actuator time constant tau.",
+        description="Step-response identification of the actuator time constant tau, and the "
+        "pedal maps from logged drives.",
     )
     parser.add_argument("--debug", action="store_true", help="print tracebacks on errors")
     sub = parser.add_subparsers(dest="command_name", metavar="COMMAND")
     sub.required = True
     _add_fit(sub)
+    from sysid import maps_cli
+
+    maps_cli.add_subparser(sub)
     _add_bench(sub)
     return parser
 
