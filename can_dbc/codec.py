@@ -8,8 +8,10 @@ the payload to cantools; counter continuity and timing are the job of
 
 Which signals hold the counter and the checksum is a :class:`IntegrityConfig`; a message without
 them is encoded and decoded without these checks (a real car's DBC has many such messages). The
-checksum must be one byte-aligned 8-bit signal; it is CRC-8 SAE J1850 over the 11-bit ID (two
-bytes little-endian) and every other data byte, see :mod:`can_dbc.checksum`.
+checksum must be one byte-aligned 8-bit signal, computed by the scheme
+``IntegrityConfig.checksum_algorithm`` names (CRC-8 SAE J1850 over the 11-bit ID, two bytes
+little-endian, and every other data byte by default; Toyota's byte sum; see
+:mod:`can_dbc.checksum`).
 
 **Signal not available.** A signal whose value table names a raw value with one of
 :attr:`IntegrityConfig.not_available_labels` (``SNA`` by default, as in the amdrive DBC's wheel
@@ -28,14 +30,14 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
-from typing import Literal, NamedTuple, Protocol
+from typing import NamedTuple, Protocol
 
 import cantools
 import cantools.database
 from cantools.database.can import Database, Message
-from pydantic import BaseModel, ConfigDict
+from pydantic import BaseModel, ConfigDict, field_validator
 
-from can_dbc.checksum import frame_checksum
+from can_dbc.checksum import CHECKSUMS, ELEVEN_BIT_ONLY, ChecksumFunction
 from can_dbc.errors import (
     ChecksumError,
     DatabaseError,
@@ -104,9 +106,17 @@ class IntegrityConfig(BaseModel):
 
     counter_signal: str | None = "COUNTER"
     checksum_signal: str | None = "CHECKSUM"
-    checksum_algorithm: Literal["crc8_j1850"] = "crc8_j1850"
+    #: a scheme of :data:`can_dbc.checksum.CHECKSUMS`
+    checksum_algorithm: str = "crc8_j1850"
     #: Value-table labels that mean "signal not available" (decoded as NaN, see the module).
     not_available_labels: tuple[str, ...] = ("SNA",)
+
+    @field_validator("checksum_algorithm")
+    @classmethod
+    def _known_algorithm(cls, name: str) -> str:
+        if name not in CHECKSUMS:
+            raise ValueError(f"unknown checksum scheme {name!r} (known: {', '.join(CHECKSUMS)})")
+        return name
 
 
 @dataclass(frozen=True, slots=True)
@@ -123,12 +133,14 @@ class MessageSpec:
     counter_modulo: int
     checksum_signal: str | None
     checksum_byte: int | None
+    #: the checksum scheme's function (``None`` with no checksum signal)
+    checksum: ChecksumFunction | None
     payload_signals: tuple[str, ...]
     #: Signal -> its "signal not available" code.
     not_available: dict[str, NotAvailable]
 
 
-def _checksum_byte(message: Message, signal_name: str) -> int:
+def _checksum_byte(message: Message, signal_name: str, algorithm: str) -> int:
     signal = message.get_signal_by_name(signal_name)
     if signal.length != 8 or signal.is_signed or signal.scale != 1 or signal.offset != 0:
         raise DatabaseError(
@@ -138,9 +150,10 @@ def _checksum_byte(message: Message, signal_name: str) -> int:
     aligned = signal.start % 8 == (0 if signal.byte_order == "little_endian" else 7)
     if not aligned:
         raise DatabaseError(f"{message.name}.{signal_name}: a checksum must fill one whole byte")
-    if message.is_extended_frame:
+    if message.is_extended_frame and algorithm in ELEVEN_BIT_ONLY:
         raise DatabaseError(
-            f"{message.name}: the checksum covers an 11-bit ID; 29-bit messages are not supported"
+            f"{message.name}: the {algorithm} checksum covers an 11-bit ID; 29-bit messages are "
+            "not supported"
         )
     return int(signal.start // 8)
 
@@ -183,7 +196,12 @@ def _spec(message: Message, integrity: IntegrityConfig) -> MessageSpec:
         counter_signal=counter,
         counter_modulo=modulo,
         checksum_signal=checksum,
-        checksum_byte=None if checksum is None else _checksum_byte(message, checksum),
+        checksum_byte=(
+            None
+            if checksum is None
+            else _checksum_byte(message, checksum, integrity.checksum_algorithm)
+        ),
+        checksum=None if checksum is None else CHECKSUMS[integrity.checksum_algorithm],
         payload_signals=payload,
         not_available=not_available,
     )
@@ -347,8 +365,8 @@ class Codec:
             data = bytearray(spec.message.encode(signals, scaling=True, strict=True))
         except (cantools.database.EncodeError, KeyError, ValueError, TypeError) as e:
             raise EncodeError(f"{name}: {e}") from e
-        if spec.checksum_byte is not None:
-            data[spec.checksum_byte] = frame_checksum(spec.frame_id, data, spec.checksum_byte)
+        if spec.checksum_byte is not None and spec.checksum is not None:
+            data[spec.checksum_byte] = spec.checksum(spec.frame_id, data, spec.checksum_byte)
         return Frame(spec.frame_id, bytes(data), spec.message.is_extended_frame)
 
     def decode(
@@ -388,8 +406,8 @@ class Codec:
         if len(data) != spec.length:
             raise DlcError(f"{spec.name}: length {len(data)}, expected {spec.length}")
         index = spec.checksum_byte
-        if index is not None:
-            expected = frame_checksum(spec.frame_id, data, index)
+        if index is not None and spec.checksum is not None:
+            expected = spec.checksum(spec.frame_id, data, index)
             if data[index] != expected:
                 raise ChecksumError(
                     f"{spec.name}: checksum 0x{data[index]:02X}, expected 0x{expected:02X}"

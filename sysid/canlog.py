@@ -227,6 +227,7 @@ def read_can_log(
     response: Sequence[str] = DEFAULT_RESPONSE,
     skip_bad_lines: bool = False,
     check_integrity: bool = True,
+    checksum: str = "crc8_j1850",
     progress: bool = True,
 ) -> StepLog:
     """Read a CAN log and decode the command and response signals with a DBC.
@@ -246,6 +247,8 @@ def read_can_log(
         Count unreadable lines as a warning instead of failing.
     check_integrity
         Check the counters and checksums of messages that have them (see the module).
+    checksum
+        The checksum scheme (:data:`can_dbc.checksum.CHECKSUMS`: ``crc8_j1850``, ``toyota``).
     progress
         Show a progress bar for long logs (only when stderr is a terminal).
 
@@ -303,6 +306,7 @@ def read_can_log(
         take,
         skip_bad_lines=skip_bad_lines,
         check_integrity=check_integrity,
+        checksum=checksum,
         progress=progress,
     )
     if cmd_unavailable:
@@ -344,6 +348,7 @@ def _scan(
     *,
     skip_bad_lines: bool,
     check_integrity: bool,
+    checksum: str,
     progress: bool,
 ) -> list[str]:
     """One pass over a log: every good frame of ``messages`` decoded and handed to
@@ -361,11 +366,14 @@ def _scan(
     from can_dbc.errors import ChecksumError, DatabaseError, FrameError
 
     # Only the messages read are checked: a foreign DBC's other messages do not matter.
-    integrity = (
-        IntegrityConfig()
-        if check_integrity
-        else IntegrityConfig(counter_signal=None, checksum_signal=None)
-    )
+    try:
+        integrity = (
+            IntegrityConfig(checksum_algorithm=checksum)
+            if check_integrity
+            else IntegrityConfig(counter_signal=None, checksum_signal=None)
+        )
+    except ValueError as e:  # an unknown scheme: said in the validator's words
+        raise SignalError(str(e).splitlines()[-1].strip()) from e
     try:
         codec = Codec(Database(messages=list(messages)), integrity)
     except DatabaseError as e:
@@ -442,9 +450,9 @@ def _scan(
             # A few corrupt frames are a bad bus; most of them are another checksum scheme.
             raise SignalError(
                 f"{path}: {st.bad_checksum} of {st.bad_checksum + st.good} frame(s) of {m.name} "
-                f"(0x{m.frame_id:03X}) failed the CRC-8 SAE J1850 checksum check; if this DBC's "
-                "checksums follow another scheme, --no-integrity-check reads the log without "
-                "the check"
+                f"(0x{m.frame_id:03X}) failed the {checksum} checksum check; if this DBC's "
+                "checksums follow another scheme, --checksum names it (toyota) and "
+                "--no-integrity-check reads the log without the check"
             )
         if st.good == 0:
             raise SignalError(
@@ -463,6 +471,7 @@ def read_signals(
     dbc: str | os.PathLike[str] | None = None,
     skip_bad_lines: bool = False,
     check_integrity: bool = True,
+    checksum: str = "crc8_j1850",
     progress: bool = True,
 ) -> tuple[dict[str, Signal], list[str]]:
     """Every ``MESSAGE.SIGNAL`` of ``signals`` as its own series (each frame's value, in the
@@ -502,6 +511,7 @@ def read_signals(
         take,
         skip_bad_lines=skip_bad_lines,
         check_integrity=check_integrity,
+        checksum=checksum,
         progress=progress,
     )
     for ref, n in unavailable.items():

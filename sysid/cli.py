@@ -21,6 +21,9 @@ from typing import TYPE_CHECKING
 if TYPE_CHECKING:
     from sysid.identify import Identification
 
+#: the checksum schemes of can_dbc.checksum.CHECKSUMS (listed here: the parser stays cheap)
+CHECKSUM_SCHEMES = ("crc8_j1850", "toyota")
+
 EXIT_OK = 0
 EXIT_FAILURE = 1
 EXIT_BAD_INPUT = 2
@@ -119,6 +122,13 @@ def _add_fit(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         help="do not check COUNTER/CHECKSUM signals (for a DBC whose counters or checksums "
         "are not the amdrive contract's CRC-8 SAE J1850 scheme); by default frames with a bad "
         "checksum are dropped and counted, counter jumps counted",
+    )
+    can.add_argument(
+        "--checksum",
+        choices=CHECKSUM_SCHEMES,
+        default="crc8_j1850",
+        help="the CHECKSUM signals' scheme: the amdrive contract's CRC-8 SAE J1850 (default) or "
+        "Toyota's byte sum",
     )
     tab = p.add_argument_group("CSV/TSV tables (columns by name or 0-based index)")
     tab.add_argument("--time-col", default="0", help="time column (default 0)")
@@ -222,6 +232,7 @@ def _run_fit(args: argparse.Namespace) -> int:
         command=args.command or DEFAULT_COMMAND,
         response=_split(args.response) or DEFAULT_RESPONSE,
         check_integrity=args.check_integrity,
+        checksum=args.checksum,
     )
     logs = read_inputs(
         args.logs,

@@ -27,6 +27,8 @@ class CanSpec:
     command: str = DEFAULT_COMMAND
     response: tuple[str, ...] = DEFAULT_RESPONSE
     check_integrity: bool = True
+    #: the checksum scheme (can_dbc.checksum.CHECKSUMS)
+    checksum: str = "crc8_j1850"
 
 
 def read_inputs(
@@ -53,6 +55,7 @@ def read_inputs(
                     response=can_spec.response,
                     skip_bad_lines=skip_bad_lines,
                     check_integrity=can_spec.check_integrity,
+                    checksum=can_spec.checksum,
                     progress=progress,
                 )
             )

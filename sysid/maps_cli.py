@@ -18,6 +18,7 @@ from sysid.errors import SignalError, SysidInputError
 
 
 def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    from sysid.cli import CHECKSUM_SCHEMES
     from sysid.maps import (
         DEFAULT_ACCEL,
         DEFAULT_BRAKE,
@@ -81,6 +82,8 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
     p.add_argument("--accel", default=DEFAULT_ACCEL, metavar="MSG.SIGNAL")
     p.add_argument("--no-integrity-check", dest="check_integrity", action="store_false",
                    help="do not check counters and checksums")  # fmt: skip
+    p.add_argument("--checksum", choices=CHECKSUM_SCHEMES, default="crc8_j1850",
+                   help="the CHECKSUM signals' scheme (default crc8_j1850; toyota)")  # fmt: skip
     p.set_defaults(func=run)
 
 
@@ -144,7 +147,7 @@ def run(args: argparse.Namespace) -> int:
     for log in args.logs:
         signals, w = read_signals(
             log, names.names(args.accel_from), dbc=args.dbc,
-            check_integrity=args.check_integrity, progress=False,
+            check_integrity=args.check_integrity, checksum=args.checksum, progress=False,
         )  # fmt: skip
         warnings += w
         parts.append(steady_samples(signals, names, config))
