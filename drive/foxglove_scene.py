@@ -7,8 +7,8 @@ JSON messages (:mod:`drive.messages`) :class:`SceneBuilder` makes, per vehicle i
 =======================  ===================  ============================================
 topic                    from                 what
 =======================  ===================  ============================================
-``/V/tf``                ``state``            ``map`` -> ``base_link``: the car's pose
-``/V/scene/ego``         ``state``            the footprint's circles, in ``base_link``
+``/V/tf``                ``state``            ``map`` -> ``V/base_link``: the car's pose
+``/V/scene/ego``         ``state``            the footprint's circles, in ``V/base_link``
 ``/V/scene/plan``        ``plan``             the planned path (green; red if not solved)
 ``/V/scene/obstacles``   ``input/obstacles``  each obstacle's circles now and its
                                               predicted path; a road edge as a grey line
@@ -16,7 +16,10 @@ topic                    from                 what
 =======================  ===================  ============================================
 
 Each scene message replaces the topic's entities (a ``SceneEntityDeletion`` of all of them,
-then the new ones). Every message is stamped with the JSON message's own ``stamp_ns``. A
+then the new ones). Every message is stamped with the JSON message's own ``stamp_ns``. The
+plan and the obstacles have a lifetime of :data:`LIFETIME_S` (the gate's perception timeout):
+when their input stops, they leave the scene rather than stand in it. Every car has a frame of
+its own under the shared ``map``, so the cars of one recording do not clash. A
 message that does not validate against its model makes no scene message (its JSON is still
 recorded and served as it came).
 
@@ -43,9 +46,13 @@ from drive.messages import (
     topic_of,
 )
 
-#: the map frame every position is in, and the car's own (its reference point)
+#: the map frame every position is in; each car's own is ``<vehicle id>/base_link`` (its
+#: reference point)
 MAP_FRAME = "map"
 EGO_FRAME = "base_link"
+#: how long a plan or an obstacle stays in the scene without a newer message
+#: (``safety.perception_timeout_s``' default)
+LIFETIME_S = 1.0
 
 _EGO_COLOR = fm.Color(r=0.2, g=0.5, b=1.0, a=0.5)
 _PLAN_COLOR = fm.Color(r=0.1, g=0.9, b=0.3, a=1.0)
@@ -58,8 +65,10 @@ _GOAL_COLOR = fm.Color(r=1.0, g=1.0, b=0.2, a=1.0)
 #: the drawn height of a footprint circle (a flat disc on the road)
 _DISC_HEIGHT_M = 0.1
 _LINE_M = 0.1
-#: plan statuses whose plan is followed (planner.Plan.ok)
+#: plan statuses whose plan is followed (planner.plan.USABLE_STATUSES; not imported: the
+#: recorder and the bridge start without the planner's compiled kernels)
 _USABLE = ("solved", "solved_inaccurate", "deadline")
+_LIFETIME = fm.Duration(sec=int(LIFETIME_S), nsec=round((LIFETIME_S % 1.0) * 1e9))
 
 
 @dataclass(frozen=True)
@@ -142,11 +151,11 @@ class SceneBuilder:
         if make is None:
             return []
         try:
-            return make(f"/{vehicle}", payload)
+            return make(vehicle, payload)
         except ValidationError:
             return []
 
-    def _state(self, root: str, payload: bytes) -> list[SceneMessage]:
+    def _state(self, vehicle: str, payload: bytes) -> list[SceneMessage]:
         msg = StateMsg.model_validate_json(payload)
         x, y, theta = msg.x_m, msg.y_m, msg.theta_rad
         if x is None or y is None or theta is None or not _finite(x, y, theta):
@@ -155,13 +164,13 @@ class SceneBuilder:
         transform = fm.FrameTransform(
             timestamp=stamp,
             parent_frame_id=MAP_FRAME,
-            child_frame_id=EGO_FRAME,
+            child_frame_id=f"{vehicle}/{EGO_FRAME}",
             translation=fm.Vector3(x=x, y=y, z=0.0),
             rotation=_yaw(theta),
         )
         ego = fm.SceneEntity(
             timestamp=stamp,
-            frame_id=EGO_FRAME,
+            frame_id=f"{vehicle}/{EGO_FRAME}",
             id="ego",
             frame_locked=True,
             cylinders=[
@@ -169,11 +178,11 @@ class SceneBuilder:
             ],
         )
         return [
-            SceneMessage(f"{root}/tf", transform, msg.stamp_ns),
-            SceneMessage(f"{root}/scene/ego", _replace(msg.stamp_ns, [ego]), msg.stamp_ns),
+            SceneMessage(f"/{vehicle}/tf", transform, msg.stamp_ns),
+            SceneMessage(f"/{vehicle}/scene/ego", _replace(msg.stamp_ns, [ego]), msg.stamp_ns),
         ]
 
-    def _plan(self, root: str, payload: bytes) -> list[SceneMessage]:
+    def _plan(self, vehicle: str, payload: bytes) -> list[SceneMessage]:
         msg = PlanMsg.model_validate_json(payload)
         points = [(x, y) for x, y in zip(msg.x_m, msg.y_m, strict=False) if _finite(x, y)]
         color = _PLAN_COLOR if msg.status in _USABLE else _FAILED_PLAN_COLOR
@@ -181,15 +190,17 @@ class SceneBuilder:
             timestamp=_timestamp(msg.stamp_ns),
             frame_id=MAP_FRAME,
             id="plan",
+            lifetime=_LIFETIME,
             lines=[_line(points, color)] if len(points) >= 2 else [],
         )
-        return [SceneMessage(f"{root}/scene/plan", _replace(msg.stamp_ns, [plan]), msg.stamp_ns)]
+        update = _replace(msg.stamp_ns, [plan])
+        return [SceneMessage(f"/{vehicle}/scene/plan", update, msg.stamp_ns)]
 
-    def _obstacles(self, root: str, payload: bytes) -> list[SceneMessage]:
+    def _obstacles(self, vehicle: str, payload: bytes) -> list[SceneMessage]:
         msg = ObstaclesMsg.model_validate_json(payload)
         entities = [self._obstacle(msg.stamp_ns, obs) for obs in msg.obstacles]
         update = _replace(msg.stamp_ns, entities)
-        return [SceneMessage(f"{root}/scene/obstacles", update, msg.stamp_ns)]
+        return [SceneMessage(f"/{vehicle}/scene/obstacles", update, msg.stamp_ns)]
 
     @staticmethod
     def _obstacle(stamp_ns: int, obs: Obstacle) -> fm.SceneEntity:
@@ -203,6 +214,7 @@ class SceneBuilder:
                 timestamp=_timestamp(stamp_ns),
                 frame_id=MAP_FRAME,
                 id=obs.id,
+                lifetime=_LIFETIME,
                 lines=[_line(centres, _EDGE_COLOR)] if len(centres) >= 2 else [],
                 cylinders=[_disc(x, y, obs.radius_m, _EDGE_CIRCLE_COLOR) for x, y in centres],
             )
@@ -211,11 +223,12 @@ class SceneBuilder:
             timestamp=_timestamp(stamp_ns),
             frame_id=MAP_FRAME,
             id=obs.id,
+            lifetime=_LIFETIME,
             cylinders=[_disc(x, y, obs.radius_m, _OBSTACLE_COLOR) for x, y in centres],
             lines=[_line(path, _PATH_COLOR)] if len(path) >= 2 else [],
         )
 
-    def _goal(self, root: str, payload: bytes) -> list[SceneMessage]:
+    def _goal(self, vehicle: str, payload: bytes) -> list[SceneMessage]:
         msg = GoalMsg.model_validate_json(payload)
         goal = fm.SceneEntity(
             timestamp=_timestamp(msg.stamp_ns),
@@ -232,4 +245,5 @@ class SceneBuilder:
                 )
             ],
         )
-        return [SceneMessage(f"{root}/scene/goal", _replace(msg.stamp_ns, [goal]), msg.stamp_ns)]
+        update = _replace(msg.stamp_ns, [goal])
+        return [SceneMessage(f"/{vehicle}/scene/goal", update, msg.stamp_ns)]

@@ -46,7 +46,7 @@ from numpy.typing import NDArray
 from planner import kernels
 from planner.errors import SolverError
 from planner.models import FirstOrderActuator, LinearActuator, Trajectory
-from planner.plan import Plan
+from planner.plan import USABLE_STATUSES, Plan
 from planner.problem import PlannerConfig
 from planner.qp import DenseQP, QpResult, solve_qp
 from planner.scp import (
@@ -677,7 +677,8 @@ class AmSolver:
         slack = 0.0
         stats = SolveStats()
         schedule = SlackSchedule(s, violation_prev_m=max_violation_m(scene, traj))
-        velocity_done = False  # the last velocity layer's
+        velocity_done = False  # the last velocity layer's, and its slack
+        velocity_slack = 0.0
         longest = 0.0  # the longest iteration so far: the next is not started past the deadline
         for _ in range(s.max_iterations):
             t_iter = time.perf_counter()
@@ -719,6 +720,7 @@ class AmSolver:
                 # the velocity layer was stationary on this θ already (the angular layer
                 # left it within ε): a full cycle without change, converged
                 status = "solved"
+                slack = max(slack, velocity_slack)
                 break
             t_build = time.perf_counter()
             layer = self.velocity.build(scene, traj, schedule.weight)
@@ -732,7 +734,8 @@ class AmSolver:
                 break
             velocity_done = False
             if res.ok:
-                slack = max(slack, float(res.x[n]))
+                velocity_slack = float(res.x[n])
+                slack = max(slack, velocity_slack)
                 predicted = layer.objective_at_guess - res.objective
                 for fraction in VELOCITY_STEP_FRACTIONS:
                     candidate = roll(
@@ -823,7 +826,7 @@ def make_plan(
     n = scene.n_steps
     violation = max_violation_m(scene, traj)
     bounds = bound_violation(scene, traj)
-    usable = status in ("solved", "solved_inaccurate", "deadline")
+    usable = status in USABLE_STATUSES
     if usable and violation > scene.config.solver.violation_tolerance_m:
         status, message = "infeasible", f"collision constraint violated by {violation:.3f} m"
     elif usable and bounds > BOUND_TOLERANCE:

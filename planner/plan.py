@@ -14,6 +14,10 @@ FloatArray = NDArray[np.float64]
 STATUSES = ("solved", "solved_inaccurate", "deadline", "max_iterations", "infeasible", "error")
 
 
+#: the statuses of a plan that may be executed (:attr:`Plan.ok`)
+USABLE_STATUSES = ("solved", "solved_inaccurate", "deadline")
+
+
 @dataclass(frozen=True)
 class Plan:
     """A planned trajectory with how it was obtained.
@@ -80,8 +84,8 @@ class Plan:
 
     @property
     def ok(self) -> bool:
-        """Whether the plan may be executed (``solved``, ``solved_inaccurate``, ``deadline``)."""
-        return self.status in ("solved", "solved_inaccurate", "deadline")
+        """Whether the plan may be executed (a status of :data:`USABLE_STATUSES`)."""
+        return self.status in USABLE_STATUSES
 
     @property
     def iterations(self) -> int:

@@ -11,7 +11,7 @@ message's ``log_time`` is when the recorder got it, its ``publish_time`` the mes
 ``stamp_ns``. ``serve`` logs the same channels to a Foxglove WebSocket server (the
 ``foxglove-sdk`` package's) for live viewing.
 
-Both stop at ``--count``, ``--duration`` or a signal: SIGINT (Ctrl-C), SIGTERM (systemd, docker
+All three stop at ``--count``, ``--duration`` or a signal: SIGINT (Ctrl-C), SIGTERM (systemd, docker
 stop, ``timeout``) and SIGHUP (a closed terminal) end the recording with a complete MCAP file
 (summary and footer written) and exit status 0. ``record`` closes a chunk and hands it to the
 OS every ``--flush-interval`` seconds, so a SIGKILL of the recorder loses at most that
@@ -123,7 +123,7 @@ def _client_config(args: argparse.Namespace) -> Any:
     return zenoh_config(client)
 
 
-#: the signals that end ``echo`` and ``record`` cleanly
+#: the signals that end ``echo``, ``record`` and ``serve`` cleanly
 _STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 
 
@@ -235,6 +235,7 @@ class McapWriter:
         self._channels: dict[str, int] = {}
         self._schemas: dict[str, int] = {}
         self.messages = 0
+        self.scene_messages = 0
 
     def write(self, key_expr: str, payload: bytes, log_time_ns: int) -> None:
         """Add one message on the channel of its key, and its scene messages."""
@@ -249,6 +250,7 @@ class McapWriter:
             for item in self._scene.convert(key_expr, payload):
                 self._add(self._scene_channel(item), item.message.encode(), log_time_ns,
                           item.stamp_ns)  # fmt: skip
+                self.scene_messages += 1
 
     def _add(self, channel: int, data: bytes, log_time_ns: int, publish_ns: int) -> None:
         self._writer.add_message(
@@ -303,6 +305,11 @@ def _scene_builder(args: argparse.Namespace) -> SceneBuilder:
 
     cfg = load_config(args.config)
     ego = planner_config(cfg.planner, source=str(args.config or "defaults")).ego
+    if args.config is None:
+        print(
+            "note: the scene draws the default footprint ([planner.ego]); --config gives the car's",
+            file=sys.stderr,
+        )
     return SceneBuilder(ego.circle_offsets_m, ego.circle_radius_m)
 
 
@@ -323,7 +330,8 @@ def _record(args: argparse.Namespace) -> int:
             )
         finally:
             writer.finish()  # a complete file even after a signal or an error
-    print(f"{writer.messages} messages -> {args.file}", file=sys.stderr)
+    scene_note = f" ({writer.scene_messages} of them the scene's)" if writer.scene_messages else ""
+    print(f"{writer.messages} messages -> {args.file}{scene_note}", file=sys.stderr)
     return 0
 
 
@@ -388,24 +396,25 @@ def _serve(args: argparse.Namespace) -> int:
         raise ValueError(f"--port must be 1..65535, got {args.port}")
     scene = _scene_builder(args)
     context = foxglove.Context()
-    try:
-        server = foxglove.start_server(
-            name="amdrive", host=args.host, port=args.port, context=context
-        )
-    except Exception as e:  # the SDK's own error type: the port taken, a bad address
-        raise TelemetryError(f"cannot serve on {args.host}:{args.port}: {e}") from e
-    bridge = FoxgloveBridge(context, scene)
-    print(f"serving Foxglove on ws://{args.host}:{server.port}", file=sys.stderr, flush=True)
-    try:
-        with _stop_on_signals() as stop:
+    # the signals are caught from before the server starts until after it has stopped
+    with _stop_on_signals() as stop:
+        try:
+            server = foxglove.start_server(
+                name="amdrive", host=args.host, port=args.port, context=context
+            )
+        except Exception as e:  # the SDK's own error type: the port taken, a bad address
+            raise TelemetryError(f"cannot serve on {args.host}:{args.port}: {e}") from e
+        bridge = FoxgloveBridge(context, scene)
+        print(f"serving Foxglove on ws://{args.host}:{server.port}", file=sys.stderr, flush=True)
+        try:
             _drain(
                 args,
                 args.keyexpr,
                 lambda s: bridge.log(str(s.key_expr), s.payload.to_bytes(), time.time_ns()),
                 stop=stop,
             )
-    finally:
-        server.stop()
+        finally:
+            server.stop()
     print(f"{bridge.messages} messages served", file=sys.stderr)
     return 0
 

@@ -13,6 +13,7 @@ import struct
 import subprocess
 import sys
 import threading
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -95,14 +96,14 @@ def test_the_state_places_the_car_and_its_footprint() -> None:
     )
     assert [m.topic for m in out] == ["/t1/tf", "/t1/scene/ego"]
     tf = decode(out[0].message)
-    assert (tf.parent_frame_id, tf.child_frame_id) == ("map", "base_link")
+    assert (tf.parent_frame_id, tf.child_frame_id) == ("map", "t1/base_link")
     assert (tf.translation.x, tf.translation.y) == (10.0, 2.0)
     assert 2.0 * math.atan2(tf.rotation.z, tf.rotation.w) == pytest.approx(0.5)
     assert (tf.timestamp.seconds, tf.timestamp.nanos) == (1, 500_000_001)
     ego = decode(out[1].message)
     assert [d.type for d in ego.deletions] == [1]  # ALL: the update replaces the topic's
     (entity,) = ego.entities
-    assert entity.frame_id == "base_link" and entity.frame_locked
+    assert entity.frame_id == "t1/base_link" and entity.frame_locked
     assert [c.pose.position.x for c in entity.cylinders] == [-1.0, 1.0, 3.0]
     assert {c.size.x for c in entity.cylinders} == {2.2}
     assert all(m.stamp_ns == 1_500_000_001 for m in out)
@@ -112,6 +113,7 @@ def test_the_plan_is_a_line_coloured_by_its_status() -> None:
     builder = SceneBuilder(*FOOTPRINT)
     good = decode(builder.convert(key("t1", "plan"), plan(7).model_dump_json().encode())[0].message)
     (line,) = good.entities[0].lines
+    assert good.entities[0].lifetime.seconds == 1  # gone a second after the plans stop
     assert [(p.x, p.y) for p in line.points] == [(x, 0.5 * x) for x in range(5)]
     assert line.color.g > line.color.r
     failed = builder.convert(key("t1", "plan"), plan(7, "infeasible").model_dump_json().encode())
@@ -131,6 +133,13 @@ def test_obstacles_have_their_circles_and_predicted_paths_and_road_edges_a_line(
     assert lead.cylinders[0].size.x == pytest.approx(2.4)
     assert [(p.x, p.y) for p in lead.lines[0].points] == [(30.0, 0.0), (30.0, 10.0)]
     assert [(p.x, p.y) for p in edge.lines[0].points] == [(0.0, -2.0), (2.0, -2.0), (4.0, -2.0)]
+
+
+def test_the_scene_calls_a_plan_usable_as_the_planner_does() -> None:
+    from drive import foxglove_scene
+    from planner.plan import USABLE_STATUSES
+
+    assert foxglove_scene._USABLE == USABLE_STATUSES
 
 
 def test_the_goal_is_an_arrow() -> None:
@@ -298,15 +307,24 @@ def test_serve_bridges_the_telemetry_to_a_foxglove_websocket(publishing: str) ->
     )  # fmt: skip
     try:
         assert proc.stderr is not None
-        line = proc.stderr.readline()  # the server is up once it says where
-        assert f"ws://127.0.0.1:{port}" in line, line
+        lines: list[str] = []
+        reader = threading.Thread(target=lambda: lines.extend(proc.stderr), daemon=True)
+        reader.start()
+        # the server is up once it says where (a bound on waiting, not a timing assertion)
+        for _ in range(600):
+            if any(f"ws://127.0.0.1:{port}" in line for line in lines) or proc.poll() is not None:
+                break
+            time.sleep(0.05)
+        assert any(f"ws://127.0.0.1:{port}" in line for line in lines), lines
         got = asyncio.run(
             _watch(f"ws://127.0.0.1:{port}", {"/t1/scene/plan", "amdrive/t1/state"}, 30.0)
         )
     finally:
         proc.send_signal(signal.SIGTERM)
-        _, err = proc.communicate(timeout=30)
-    assert proc.returncode == 0, err
+        proc.wait(timeout=30)
+        reader.join(timeout=10)
+    assert proc.returncode == 0, lines
+    assert any("messages served" in line for line in lines)
     ch, log_time, payload = got["/t1/scene/plan"]
     assert (ch["encoding"], ch["schemaName"], ch["schemaEncoding"]) == (
         "protobuf", "foxglove.SceneUpdate", "protobuf",
@@ -332,5 +350,6 @@ def test_serve_on_a_port_in_use_is_an_error(capsys: pytest.CaptureFixture[str]) 
         port = s.getsockname()[1]
         status = cli.main(["telemetry", "serve", "--port", str(port), "--duration", "1"])
     assert status == 1
-    err = capsys.readouterr().err
-    assert err.startswith("error: cannot serve on 127.0.0.1:") and "Traceback" not in err
+    err = capsys.readouterr().err.splitlines()
+    assert err[-1].startswith("error: cannot serve on 127.0.0.1:"), err
+    assert not any("Traceback" in line for line in err)

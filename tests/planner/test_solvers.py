@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import itertools
+import math
 
 import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 from planner_cases import EGO, GOAL_BEHIND_OBSTACLE, GOAL_CONFIG, REACHABLE_GOAL, static_obstacle
 
-from planner import EgoState, Goal, MpcPlanner, Plan, PlannerConfig
+from planner import EgoState, Goal, MpcPlanner, Plan, PlannerConfig, RoadEdge
 from planner.am import AmSolver
 from planner.joint import JointSolver
 from planner.models import TauOfSpeedActuator
@@ -275,22 +276,31 @@ def test_the_margin_inside_the_road_edge_is_kept_against_a_goal_beyond_it() -> N
     assert eaten.ok and eaten.y_m.min() < inner - 0.05
 
 
+def _curved_road(radius_m: float = 80.0) -> tuple[RoadEdge, RoadEdge]:
+    """A two-lane road bending left round (0, radius_m), the ego's lane centred on the arc."""
+    phi = np.linspace(-0.25, 3.2, 200)
+    edges = []
+    for offset, side in ((-1.75, "left"), (5.25, "right")):
+        r = radius_m - offset
+        edges.append(RoadEdge(x_m=r * np.sin(phi), y_m=radius_m - r * np.cos(phi), road_side=side))
+    return edges[0], edges[1]
+
+
 def test_am_stops_after_a_full_cycle_of_stationary_layers(monkeypatch: pytest.MonkeyPatch) -> None:
     # block-coordinate convergence: once the velocity layer was stationary and the angular
     # layer after it is too, no layer has anything left to change and no further QP is
-    # solved. On a curved road heading and speed trade along the curve, the layers converge
-    # one after the other, and the stop falls after an angular layer in some ticks.
-    from drive.bench.planner_suite import closed_loop, scenarios
+    # solved. Round a bend heading and speed trade along the road, the layers converge one
+    # after the other, and the stop falls after an angular layer on some ticks.
     from planner import am
+    from planner.models import rollout
 
-    scenario = next(s for s in scenarios() if s.name == "curved_edges")
-    config = scenario.config(PlannerConfig())
-    solves: list[list[object]] = []  # per layer QP: [layer, stationary]
+    config = PlannerConfig(solver={"cold_guess": "goal_arc"})
+    solves: list[list[object]] = []  # per layer QP: [layer, done as the solver judges it]
     for layer_cls in (am.AngularLayer, am.VelocityLayer):
         build = layer_cls.build
 
         def recording_build(self, *args, _build=build, _name=layer_cls.__name__):  # type: ignore[no-untyped-def]
-            solves.append([_name, False])
+            solves.append([_name, False, 0])
             return _build(self, *args)
 
         monkeypatch.setattr(layer_cls, "build", recording_build)
@@ -298,19 +308,35 @@ def test_am_stops_after_a_full_cycle_of_stationary_layers(monkeypatch: pytest.Mo
 
     def recording_step(*args):  # type: ignore[no-untyped-def]
         step = take_step(*args)
-        solves[-1][1] = step.stationary or not step.accepted  # the layer's last trial step
+        if solves[-1][0] == "AngularLayer":  # the angular layer: a kept stationary step
+            solves[-1][1] = step.stationary
+            solves[-1][2] = int(not step.accepted)
+        else:  # the velocity layer: its last trial step stationary, or none kept
+            solves[-1][1] = step.stationary or not step.accepted
         return step
 
     monkeypatch.setattr(am, "take_step", recording_step)
     planner = MpcPlanner(config, "am")
+    edges = _curved_road()
+    ego = EgoState(x_m=0.0, y_m=0.0, theta_rad=0.0, v_mps=10.0)
     ended_on_angular = 0
-    for inst in closed_loop(scenario, config, 8):
+    ticks = 10
+    for tick in range(ticks):
+        phi = math.atan2(ego.x_m, 80.0 - ego.y_m) + 12.0 * 5.0 / 80.0
+        goal = Goal(x_m=80.0 * math.sin(phi), y_m=80.0 - 80.0 * math.cos(phi), theta_rad=phi)
         solves.clear()
-        plan = planner.plan(inst.ego, inst.goal, inst.obstacles, stamp_s=inst.stamp_s)
+        plan = planner.plan(ego, goal, list(edges), stamp_s=0.1 * tick)
         assert plan.status == "solved", plan.message
-        assert plan.max_violation_m == 0.0
+        # no trust region collapse (it takes 6 rejections) stands in for a stationary layer
+        assert sum(int(r[2]) for r in solves) < 6
         cycles = [bool(a[1] and b[1]) for a, b in itertools.pairwise(solves)]
         assert cycles and cycles[-1], solves  # it ends on a stationary cycle
         assert not any(cycles[:-1]), solves  # and on the first
         ended_on_angular += solves[-1][0] == "AngularLayer"
-    assert ended_on_angular > 0
+        traj = rollout(ego.as_tuple(), plan.theta_ddot_radps2[:1], plan.v_cmd_mps[:1],
+                       planner.actuator, config.dt_s)  # fmt: skip
+        ego = EgoState(
+            x_m=float(traj.x_m[1]), y_m=float(traj.y_m[1]), theta_rad=float(traj.theta_rad[1]),
+            theta_dot_radps=float(traj.theta_dot_radps[1]), v_mps=float(traj.v_mps[1]),
+        )  # fmt: skip
+    assert ended_on_angular >= ticks // 2, ended_on_angular
