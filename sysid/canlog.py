@@ -486,6 +486,8 @@ def read_signals(
     path = Path(path)
     dbc_path, db = _load_dbc(path, dbc)
     refs = [SignalRef.parse(r) for r in signals]
+    if len(set(refs)) != len(refs):
+        raise SignalError("a signal is named twice: " + ", ".join(map(str, refs)))
     by_message: dict[str, Any] = {}
     for ref in refs:
         by_message.setdefault(ref.message, _message(db, ref, dbc_path))

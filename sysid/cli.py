@@ -318,7 +318,7 @@ def _print_table(ident: Identification, model: str, out: Path) -> None:
             f"{c.fit_pct:>6.1f} "
             f"{f.chosen}{mark}"
         )
-    low, high = planner.get("tau_ci95_s") or (math.nan, math.nan)
+    low, high = planner.get("tau_ci_s") or (math.nan, math.nan)
     print(
         f"model {s['model']}: tau {s['tau_s']:.3f} s (accel {_fmt(s['tau_accel_s'])}, decel "
         f"{_fmt(s['tau_decel_s'])}), dead time {_fmt(s['dead_time_s'])} s; planner "

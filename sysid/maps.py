@@ -9,8 +9,9 @@ least-squares surface through them.
 
 Samples (:func:`steady_samples`)
     Every signal is held at its latest value on a 10 Hz grid. A sample counts when one pedal
-    has been held (within ``pedal_tol_pct``) for ``hold_s``, with its enable flag on, the other
-    pedal released, and the car moving (``min_speed_mps``): the pedal's dead time and lag have
+    has been held (within ``pedal_tol_pct``) for ``hold_s`` with its enable flag on and the kit
+    enabled without a driver override (``DBW_ENABLED``, ``OVERRIDE_*``) all that while, the
+    other pedal released, and the car moving (``min_speed_mps``): the pedal's dead time and lag have
     passed, so the acceleration is the pedal's (``hold_s`` 1.0 s is the simulated car's
     throttle dead time 0.1 s plus three lags of 0.3 s; a car's own from a pedal step). The
     speed is the mean of the wheel speeds; the acceleration the IMU's longitudinal one, or the
@@ -27,8 +28,10 @@ Fit (:func:`fit_map`)
     within 0..100 %. Rows of ``smoothing`` weight ask for no change of slope along both axes
     (the grids' spacing counted): they decide the nodes without data (a linear continuation of
     their neighbours, monotone by construction) and barely move the others. Each node's
-    coverage is the number of samples within half a cell of it (bilinear weight >= 0.25) and
-    their RMS pedal residual; a node with fewer than ``min_samples`` is marked filled.
+    coverage is the number of samples that weigh on it by at least 0.25 (bilinearly) and
+    their RMS pedal residual; a node with fewer than ``min_samples`` is marked filled. Samples
+    beyond the grid (light throttle while the car slows, a speed above its last row) are left
+    out and counted: moved onto the edge nodes they would pull them off.
 """
 
 from __future__ import annotations
@@ -59,6 +62,10 @@ DEFAULT_THROTTLE_ENABLE = "THROTTLE_CMD.THROTTLE_ENABLE"
 DEFAULT_BRAKE = "BRAKE_CMD.BRAKE_PEDAL_CMD"
 DEFAULT_BRAKE_ENABLE = "BRAKE_CMD.BRAKE_ENABLE"
 DEFAULT_ACCEL = "IMU.ACCEL_LON"
+DEFAULT_KIT_ENABLED = "DBW_STATUS.DBW_ENABLED"
+DEFAULT_OVERRIDES = ("DBW_STATUS.OVERRIDE_THROTTLE", "DBW_STATUS.OVERRIDE_BRAKE")
+#: units of an acceleration signal taken as m/s^2 (a DBC's spelling varies)
+_ACCEL_UNITS = ("m/s^2", "m/s2", "m/s²", "m/s/s")
 
 #: the sample grid: correlated 100 Hz frames thinned to what the pedal's lag can change
 SAMPLE_PERIOD_S = 0.1
@@ -98,10 +105,15 @@ class MapSignals:
     brake_enable: str | None = DEFAULT_BRAKE_ENABLE
     speed: tuple[str, ...] = DEFAULT_RESPONSE
     accel: str = DEFAULT_ACCEL
+    #: the kit's own state: enabled (``None``: no such signal), and its driver overrides
+    kit_enabled: str | None = DEFAULT_KIT_ENABLED
+    overrides: tuple[str, ...] = DEFAULT_OVERRIDES
 
     def names(self, accel_from: str) -> list[str]:
-        out = [self.throttle, self.brake, *self.speed]
-        out += [s for s in (self.throttle_enable, self.brake_enable) if s is not None]
+        out = [self.throttle, self.brake, *self.speed, *self.overrides]
+        out += [
+            s for s in (self.throttle_enable, self.brake_enable, self.kit_enabled) if s is not None
+        ]
         if accel_from == "imu":
             out.append(self.accel)
         return list(dict.fromkeys(out))
@@ -117,7 +129,8 @@ class FittedMap:
     samples: FloatArray  # per node: samples within half a cell
     residual_pct: FloatArray  # per node: their RMS pedal residual (nan without samples)
     covered: BoolArray  # per node: at least min_samples
-    n_samples: int
+    n_samples: int  # the samples fitted
+    outside: int  # samples beyond the grid (left out)
 
     def predict(self, speed_mps: FloatArray, accel_mps2: FloatArray) -> FloatArray:
         """The pedal the map gives (bilinear, clamped to the grid: as the daemon reads it)."""
@@ -133,6 +146,7 @@ class FittedMap:
             "residual_pct": [[_finite_or_none(v) for v in row] for row in self.residual_pct],
             "covered": self.covered.tolist(),
             "n_samples": self.n_samples,
+            "samples_beyond_grid": self.outside,
         }
 
 
@@ -167,16 +181,38 @@ def steady_samples(
     signals: Mapping[str, Signal],
     names: MapSignals,
     config: SampleConfig = SampleConfig(),
-) -> tuple[Samples, Samples]:
-    """The steady samples of the throttle and of the brake (see the module)."""
+) -> tuple[Samples, Samples, list[str]]:
+    """The steady samples of the throttle and of the brake (see the module), and the
+    warnings about the signals' units.
+
+    Raises
+    ------
+    SignalError
+        A signal's unit is not one the maps can take (a pedal not in %, an acceleration not in
+        m/s^2, speeds in different units).
+    """
+    warnings: list[str] = []
     speeds = [signals[s] for s in names.speed]
-    start = max(float(s.t_s[0]) for s in signals.values() if s.t_s.size)
-    end = min(float(s.t_s[-1]) for s in signals.values() if s.t_s.size)
-    if not end > start:
-        empty = Samples(np.zeros(0), np.zeros(0), np.zeros(0))
-        return empty, empty
+    if len({s.unit for s in speeds}) != 1:
+        raise SignalError(f"speed signals have different units {sorted({s.unit for s in speeds})}")
+    factor, unit_warning = unit_factor(speeds[0].unit, speeds[0].name)
+    warnings += [unit_warning] if unit_warning else []
+    if config.accel_from == "imu":
+        unit = signals[names.accel].unit
+        if unit.replace(" ", "") not in _ACCEL_UNITS:
+            raise SignalError(f"{names.accel}: unit {unit!r} is not an acceleration in m/s^2")
+    for name in (names.throttle, names.brake):
+        if signals[name].unit not in ("%", ""):
+            raise SignalError(f"{name}: unit {signals[name].unit!r}: a pedal in % is needed")
+    empty = Samples(np.zeros(0), np.zeros(0), np.zeros(0))
+    present = [s for s in signals.values() if s.t_s.size]
+    if len(present) < len(signals):
+        return empty, empty, warnings  # a signal never came: no time with all of them
+    start = max(float(s.t_s[0]) for s in present)
+    end = min(float(s.t_s[-1]) for s in present)
+    if not end - start > max(config.hold_s, _DERIVATIVE_WINDOW_S):
+        return empty, empty, warnings  # shorter than a hold: nothing steady
     t = np.arange(start, end, SAMPLE_PERIOD_S)
-    factor, _ = unit_factor(speeds[0].unit, speeds[0].name)
     speed = np.mean([_held(t, s) for s in speeds], axis=0) * factor
     if config.accel_from == "imu":
         accel = _held(t, signals[names.accel])
@@ -188,12 +224,21 @@ def steady_samples(
         accel = np.interp(t, fine, deriv)
     steps = max(round(config.hold_s / SAMPLE_PERIOD_S), 1)
 
+    def held_on(flag: str | None, on: bool = True) -> BoolArray:
+        """Where ``flag`` has been ``on`` (``None``: always) for the whole hold."""
+        if flag is None:
+            return np.ones(t.size, dtype=bool)
+        state = (_held(t, signals[flag]) > 0.5) == on
+        return _held_for(state.astype(float), 0.0, steps) & state
+
+    # the kit passing the commands, with no driver override, for the whole hold
+    kit = held_on(names.kit_enabled)
+    for override in names.overrides:
+        kit &= held_on(override, on=False)
+
     def pedal(name: str, enable: str | None) -> tuple[FloatArray, BoolArray]:
         value = _held(t, signals[name])
-        on = np.ones(t.size, dtype=bool) if enable is None else _held(t, signals[enable]) > 0.5
-        # the enable held too: a pedal the kit passes only since a moment is not steady
-        on_held = _held_for(on.astype(float), 0.0, steps) & on
-        return value, on_held & _held_for(value, config.pedal_tol_pct, steps)
+        return value, kit & held_on(enable) & _held_for(value, config.pedal_tol_pct, steps)
 
     throttle, throttle_ok = pedal(names.throttle, names.throttle_enable)
     brake, brake_ok = pedal(names.brake, names.brake_enable)
@@ -208,6 +253,7 @@ def steady_samples(
     return (
         Samples(throttle[thr], speed[thr], accel[thr]),
         Samples(brake[brk], speed[brk], -accel[brk]),
+        warnings,
     )
 
 
@@ -269,6 +315,19 @@ def fit_map(
     """
     if not len(samples):
         raise SignalError("no steady samples of this pedal to fit its map from")
+    # a sample beyond the grid says nothing of its edge nodes (clamped, it would pull them)
+    inside = (
+        (samples.speed_mps >= speeds_mps[0])
+        & (samples.speed_mps <= speeds_mps[-1])
+        & (samples.accel_mps2 >= accels_mps2[0])
+        & (samples.accel_mps2 <= accels_mps2[-1])
+    )
+    outside = int((~inside).sum())
+    samples = Samples(
+        samples.pedal_pct[inside], samples.speed_mps[inside], samples.accel_mps2[inside]
+    )
+    if not len(samples):
+        raise SignalError(f"all {outside} steady samples of this pedal lie beyond its map's grid")
     nx, ny = len(speeds_mps), len(accels_mps2)
     w = _bilinear(speeds_mps, accels_mps2, samples.speed_mps, samples.accel_mps2)
     # P = T theta: per speed the first node and the increments along acceleration
@@ -294,6 +353,7 @@ def fit_map(
         np.where(count > 0, rms, np.nan).reshape(nx, ny),
         (count >= min_samples).reshape(nx, ny),
         len(samples),
+        outside,
     )
 
 

@@ -23,6 +23,8 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
         DEFAULT_ACCEL,
         DEFAULT_BRAKE,
         DEFAULT_BRAKE_ENABLE,
+        DEFAULT_KIT_ENABLED,
+        DEFAULT_OVERRIDES,
         DEFAULT_THROTTLE,
         DEFAULT_THROTTLE_ENABLE,
     )
@@ -80,6 +82,10 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
         help="wheel speed signals, averaged (default: the four wheel speeds)",
     )
     p.add_argument("--accel", default=DEFAULT_ACCEL, metavar="MSG.SIGNAL")
+    p.add_argument("--kit-enabled", default=DEFAULT_KIT_ENABLED, metavar="MSG.SIGNAL",
+                   help="the kit's enabled flag ('' when the log has none)")  # fmt: skip
+    p.add_argument("--overrides", default=",".join(DEFAULT_OVERRIDES), metavar="MSG.SIGNAL[,...]",
+                   help="the kit's driver-override flags ('' when the log has none)")  # fmt: skip
     p.add_argument("--no-integrity-check", dest="check_integrity", action="store_false",
                    help="do not check counters and checksums")  # fmt: skip
     p.add_argument("--checksum", choices=CHECKSUM_SCHEMES, default="crc8_j1850",
@@ -130,8 +136,8 @@ def run(args: argparse.Namespace) -> int:
     from sysid.maps import MapSignals, SampleConfig, Samples, fit_map, maps_toml, steady_samples
     from sysid.readers import DEFAULT_RESPONSE
 
-    if not args.hold > 0 or args.min_samples < 1:
-        raise SysidInputError("--hold must be > 0 and --min-samples >= 1")
+    if not 0 < args.hold < 60 or args.min_samples < 1:
+        raise SysidInputError("--hold must be > 0 s and < 60 s, --min-samples >= 1")
     grids = _grids(args.grid)
     names = MapSignals(
         throttle=args.throttle,
@@ -140,17 +146,23 @@ def run(args: argparse.Namespace) -> int:
         brake_enable=args.brake_enable or None,
         speed=tuple(s for s in args.speed.split(",") if s) if args.speed else DEFAULT_RESPONSE,
         accel=args.accel,
+        kit_enabled=args.kit_enabled or None,
+        overrides=tuple(o for o in args.overrides.split(",") if o),
     )
     config = SampleConfig(hold_s=args.hold, accel_from=args.accel_from)
     parts: list[tuple[Samples, Samples]] = []
     warnings: list[str] = []
+    used: list[Path] = []  # the logs that gave samples
     for log in args.logs:
         signals, w = read_signals(
             log, names.names(args.accel_from), dbc=args.dbc,
             check_integrity=args.check_integrity, checksum=args.checksum, progress=False,
         )  # fmt: skip
-        warnings += w
-        parts.append(steady_samples(signals, names, config))
+        throttle_part, brake_part, units = steady_samples(signals, names, config)
+        warnings += w + units
+        parts.append((throttle_part, brake_part))
+        if len(throttle_part) or len(brake_part):
+            used.append(log)
 
     def joined(k: int) -> Samples:
         import numpy as np
@@ -172,7 +184,9 @@ def run(args: argparse.Namespace) -> int:
         )
     header = [
         "Written by amdrive-sysid maps at " + datetime.now(UTC).isoformat(timespec="seconds"),
-        *(f"  {log}" for log in args.logs[:20]),
+        f"from the steady pedal holds of {len(used)} of {len(args.logs)} log(s):",
+        *(f"  {log}" for log in used[:20]),
+        *([f"  ... and {len(used) - 20} more (maps.json: sources)"] if len(used) > 20 else []),
         f"acceleration from the {args.accel_from}; a pedal held {args.hold:g} s counts",
     ]
     args.out.mkdir(parents=True, exist_ok=True)
@@ -181,7 +195,8 @@ def run(args: argparse.Namespace) -> int:
     )
     doc: dict[str, Any] = {
         "tool": "amdrive-sysid maps",
-        "sources": [str(p) for p in args.logs],
+        "sources": [str(p) for p in used],
+        "logs_without_samples": [str(p) for p in args.logs if p not in used],
         "accel_from": args.accel_from,
         "hold_s": args.hold,
         "warnings": warnings,
@@ -194,9 +209,10 @@ def run(args: argparse.Namespace) -> int:
         if f is None:
             print(f"{name}: no steady samples (not written)")
             continue
+        beyond = f", {f.outside} beyond the grid left out" if f.outside else ""
         print(
-            f"{name}: {f.n_samples} samples, {int(f.covered.sum())} of {f.covered.size} nodes "
-            f"covered, pedal residual RMS {_rms(f):.2f} % -> {args.out / 'maps.toml'}"
+            f"{name}: {f.n_samples} samples{beyond}, {int(f.covered.sum())} of {f.covered.size} "
+            f"nodes covered, pedal residual RMS {_rms(f):.2f} % -> {args.out / 'maps.toml'}"
         )
     return 0
 

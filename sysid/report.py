@@ -144,7 +144,7 @@ def actuator_toml(
 
 def _interval_comment(planner: Mapping[str, Any]) -> list[str]:
     """The header's line on how tau_s was pooled and how well it is known."""
-    ci, coverage = planner.get("tau_ci95_s"), planner.get("tau_ci_coverage")
+    ci, coverage = planner.get("tau_ci_s"), planner.get("tau_ci_coverage")
     if not ci or coverage is None or not all(math.isfinite(v) for v in (*ci, coverage)):
         return []
     flagged = planner.get("outlier_steps", [])

@@ -111,7 +111,7 @@ def summarise(fits: Sequence[StepFit]) -> dict[str, Any]:
     ``model`` is the model with the lowest AICc summed over the steps (the AICc of fitting
     every step with that model); ``tau_s``/``tau_accel_s``/``tau_decel_s``/``dead_time_s``
     are its pooled values: the median over the steps (``pooling``), with its distribution-free
-    95 % interval (``tau_ci95_s``, ``tau_ci_coverage``: :func:`median_interval`). The
+    95 % interval (``tau_ci_s``, ``tau_ci_coverage``: :func:`median_interval`). The
     inverse-variance mean (``weighted_mean``) is in ``by_model`` too, over the steps not
     flagged as outliers: on real data one step with small, non-white residuals would take most
     of its weight (f1tenth run 1). ``planner`` holds the first-order tau the planner uses (its
@@ -154,7 +154,7 @@ def summarise(fits: Sequence[StepFit]) -> dict[str, Any]:
         tau = by_model[name]["tau_all"]
         return {
             "pooling": "median",
-            "tau_ci95_s": tau.get("median_ci95"),
+            "tau_ci_s": tau.get("median_ci95"),
             "tau_ci_coverage": tau.get("median_ci_coverage"),
         }
 

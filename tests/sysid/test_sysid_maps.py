@@ -44,15 +44,23 @@ def true_accel(throttle_pct: float, brake_pct: float, speed_mps: float) -> float
     return force / lon.mass_kg
 
 
-def drive_log(path: Path, seconds: float, seed: int = 0) -> None:
+REPO = Path(__file__).resolve().parents[2]
+#: a DBC of wheel speeds and a speed command only (no pedals)
+SPEEDS_ONLY_DBC = REPO / "tests" / "data" / "sysid_vehicle.dbc"
+
+
+def drive_log(
+    path: Path, seconds: float, seed: int = 0, kit_off: tuple[float, float] | None = None
+) -> None:
     """A drive of pedal holds (throttle 2.5-4 s, brake 1.5-2.5 s, random levels, the speed kept
-    within 2..30 m/s) logged as amdrive's frames at 50 Hz (candump)."""
+    within 2..30 m/s) logged as amdrive's frames at 50 Hz (candump); ``kit_off``: the span in
+    which the kit reports itself disabled (the driver has the car; the commands do nothing)."""
     import can
 
     from can_dbc.codec import Codec, load_database
     from drive.sim.plant import PlantCommand
 
-    codec = Codec(load_database(Path("can_dbc/amdrive_vehicle.dbc")))
+    codec = Codec(load_database(REPO / "can_dbc" / "amdrive_vehicle.dbc"))
     rng = np.random.default_rng(seed)
     plant = _plant()
     t = 0.0
@@ -69,7 +77,11 @@ def drive_log(path: Path, seconds: float, seed: int = 0) -> None:
                 else:
                     throttle, brake = 0.0, float(rng.uniform(5.0, 55.0))
                     hold_end = t + float(rng.uniform(1.5, 2.5))
-            state = plant.step(PlantCommand(throttle_pct=throttle, brake_pct=brake), DT_S)  # type: ignore[attr-defined]
+            enabled = kit_off is None or not kit_off[0] <= t < kit_off[1]
+            applied = PlantCommand(  # while the kit is off the driver coasts
+                throttle_pct=throttle if enabled else 0.0, brake_pct=brake if enabled else 0.0
+            )
+            state = plant.step(applied, DT_S)  # type: ignore[attr-defined]
             t += DT_S
             kmh = [w * 3.6 for w in state.wheel_speeds_mps]
             frames = [
@@ -78,7 +90,10 @@ def drive_log(path: Path, seconds: float, seed: int = 0) -> None:
                 ("WHEEL_SPEEDS_FRONT", {"WHEEL_SPEED_FL": kmh[0], "WHEEL_SPEED_FR": kmh[1]}),
                 ("WHEEL_SPEEDS_REAR", {"WHEEL_SPEED_RL": kmh[2], "WHEEL_SPEED_RR": kmh[3]}),
                 ("IMU", {"YAW_RATE": 0.0, "ACCEL_LON": state.accel_lon_mps2, "ACCEL_LAT": 0.0}),
-            ]
+                ("DBW_STATUS", {"DBW_ENABLED": int(enabled), "OVERRIDE_BRAKE": 0,
+                                "OVERRIDE_THROTTLE": 0, "OVERRIDE_STEER": 0, "CMD_TIMEOUT": 0,
+                                "FAULT_CODE": 0}),
+            ]  # fmt: skip
             for name, values in frames:
                 frame = codec.encode(name, values)
                 writer.on_message_received(
@@ -157,11 +172,11 @@ def test_a_node_without_data_continues_its_neighbours_and_stays_monotone() -> No
 def test_a_log_without_pedal_signals_is_refused(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    from tests.sysid.test_sysid_cli import DBC  # the fixture DBC: speeds only
-
     log = tmp_path / "x.log"
     log.write_text("(1.0) vcan0 0B0#0000000000000000\n")
-    status = cli.main(["maps", str(log), "--dbc", str(DBC), "--out", str(tmp_path / "o")])
+    status = cli.main(
+        ["maps", str(log), "--dbc", str(SPEEDS_ONLY_DBC), "--out", str(tmp_path / "o")]
+    )
     assert status == 2
     err = capsys.readouterr().err
     assert err.startswith("error: unknown message 'THROTTLE_CMD'")
@@ -175,6 +190,32 @@ def test_a_drive_without_a_held_pedal_has_no_samples(
     status = cli.main(["maps", str(log), "--out", str(tmp_path / "o")])
     assert status == 2
     assert "no steady pedal sample" in capsys.readouterr().err
+
+
+def test_samples_beyond_the_grid_do_not_pull_its_edge_nodes() -> None:
+    # light throttle while the car slows (accelerations below the grid's 0) and speeds above
+    # its last row: left out, not clamped onto the edge nodes
+    rng = np.random.default_rng(1)
+    v = rng.uniform(0.0, 40.0, 4000)
+    a = rng.uniform(-1.0, 2.0, 4000)
+    fitted = fit_map(Samples(10.0 + 20.0 * a, v, a), THROTTLE_SPEEDS_MPS, THROTTLE_ACCELS_MPS2)
+    assert fitted.pedal_pct[:, 0] == pytest.approx(np.full(5, 10.0), abs=0.5)
+    assert fitted.outside == int(((a < 0) | (v > 30.0)).sum())
+
+
+def test_a_pedal_the_kit_did_not_pass_is_no_sample(tmp_path: Path) -> None:
+    from sysid.canlog import read_signals
+    from sysid.maps import MapSignals, steady_samples
+
+    names = MapSignals()
+    counts = []
+    for kit_off in (None, (0.0, 60.0)):
+        log = tmp_path / f"kit-{kit_off is None}.log"
+        drive_log(log, 60.0, kit_off=kit_off)
+        signals, _ = read_signals(log, names.names("imu"), progress=False)
+        throttle, brake, _ = steady_samples(signals, names)
+        counts.append(len(throttle) + len(brake))
+    assert counts[0] > 100 and counts[1] == 0
 
 
 def test_sample_config_defaults_cover_the_simulated_cars_pedal_lag() -> None:

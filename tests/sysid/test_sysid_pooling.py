@@ -84,7 +84,7 @@ def test_the_report_gives_each_parameter_with_its_error_and_the_pooled_tau_with_
     assert "outlier: step 0 (measurement_1" in stdout
     planner = json.loads((out / "fit.json").read_text())["summary"]["planner"]
     assert planner["pooling"] == "median"
-    low, high = planner["tau_ci95_s"]
+    low, high = planner["tau_ci_s"]
     assert low <= planner["tau_s"] <= high
     assert planner["tau_ci_coverage"] == pytest.approx(0.875)
     assert [o["step"] for o in planner["outlier_steps"]] == [0]
