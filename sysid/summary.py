@@ -94,7 +94,7 @@ def pooled(values: FloatArray, se: FloatArray) -> dict[str, Any]:
     return {
         "n": n,
         "median": float(np.median(values)),
-        "median_ci95": [low, high],
+        "median_ci": [low, high],
         "median_ci_coverage": coverage,
         "outliers": [int(k) for k in flagged],
         "weighted_mean": mean,
@@ -154,7 +154,7 @@ def summarise(fits: Sequence[StepFit]) -> dict[str, Any]:
         tau = by_model[name]["tau_all"]
         return {
             "pooling": "median",
-            "tau_ci_s": tau.get("median_ci95"),
+            "tau_ci_s": tau.get("median_ci"),
             "tau_ci_coverage": tau.get("median_ci_coverage"),
         }
 
