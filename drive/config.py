@@ -405,8 +405,10 @@ PRODUCT_LIMITS_DEFAULTS: dict[str, Any] = {
 #: every plan (the paper's problem, the library's default, has none), and the gap it keeps
 #: at a standstill behind a car: the AEB's ``longitudinal_margin_m`` (2 m) and 0.5 m more for
 #: the along-track error at the stop (at most 0.19 m 0.2 s after a plan, see the back-offs
-#: above). Inside the AEB's margin, a plan that follows a car to a stop, or creeps on behind
-#: a stopped one, has the AEB brake for it (the bench's full-length sudden braking, README).
+#: above). At or inside the AEB's margin, a plan that follows a car to a stop, or creeps on
+#: behind a stopped one, has the AEB brake for it (the bench's full-length sudden braking,
+#: README). The margin is in the distance a car behind keeps when the plan merges in front of
+#: it too, so a merge needs that 1.5 m more room than the library's 1 m margin gives.
 PRODUCT_SAFETY_DEFAULTS: dict[str, Any] = {"following": True, "distance_margin_m": 2.5}
 #: ``planner.weights`` keys the car sets unless the config does: the terminal position's
 #: weights along and across the goal's heading, so that a config with unequal weights means
@@ -466,9 +468,9 @@ class DriveConfig(_Section):
         aeb, safety = self.safety.aeb, self.planner.get("safety", {})
         if aeb.enabled and isinstance(safety, Mapping) and safety.get("following"):
             margin = safety.get("distance_margin_m")
-            if isinstance(margin, int | float) and margin < aeb.longitudinal_margin_m:
+            if isinstance(margin, int | float) and margin <= aeb.longitudinal_margin_m:
                 raise ValueError(
-                    f"planner.safety.distance_margin_m ({margin:g} m) is inside "
+                    f"planner.safety.distance_margin_m ({margin:g} m) is not beyond "
                     f"safety.aeb.longitudinal_margin_m ({aeb.longitudinal_margin_m:g} m): "
                     "every plan that follows a car to a stop would end in an emergency brake"
                 )

@@ -216,13 +216,16 @@ def test_the_car_stops_behind_a_car_outside_the_aeb_margin(
     "toml",
     [
         "[planner.safety]\ndistance_margin_m = 1.5\n",
+        "[planner.safety]\ndistance_margin_m = 2.0\n",  # at the AEB's margin: no room to track
         "[safety.aeb]\nlongitudinal_margin_m = 3.0\n",  # the default margin is inside it now
     ],
 )
 def test_a_stop_gap_inside_the_aeb_margin_is_refused(tmp_path: Path, toml: str) -> None:
     path = tmp_path / "car.toml"
     path.write_text(toml)
-    with pytest.raises(ConfigError, match=r"distance_margin_m .* inside safety\.aeb\.longitudinal"):
+    with pytest.raises(
+        ConfigError, match=r"distance_margin_m .* not beyond safety\.aeb\.longitudinal"
+    ):
         load_config(path, env={})
 
 
