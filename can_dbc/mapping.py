@@ -16,16 +16,20 @@ which ``message.signal`` of the car's DBC carries it, in which unit, with which 
 :meth:`VehicleMapping.bind` checks the mapping against the DBC once (every message and signal
 exists, the units are of the right kind, every command message is fully covered) and returns a
 :class:`BoundMapping` that converts decoded frames to SI quantities and SI commands to frames.
-:func:`default_mapping` is the mapping of the packaged ``amdrive_vehicle.dbc``.
+:func:`default_mapping` is the mapping of the packaged ``amdrive_vehicle.dbc``;
+:func:`load_mapping` reads another car's from its TOML file (which names its DBC), what the
+daemon's ``[vehicle] mapping`` points to.
 """
 
 from __future__ import annotations
 
 import math
+import tomllib
 from collections.abc import Mapping
+from pathlib import Path
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from can_dbc.codec import Codec, Decoded, Frame, IntegrityConfig, MessageSpec
 from can_dbc.errors import DatabaseError, EncodeError, MappingError
@@ -177,6 +181,8 @@ class VehicleMapping(BaseModel):
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
+    #: the car's DBC, relative to the mapping file (:func:`load_mapping`); None: given apart
+    dbc: str | None = None
     integrity: IntegrityConfig = IntegrityConfig()
     inputs: dict[InputName, SignalRef] = Field(default_factory=dict)
     commands: dict[CommandName, SignalRef] = Field(default_factory=dict)
@@ -378,6 +384,32 @@ class BoundMapping:
 
 def _ref(message: str, signal: str, **extra: object) -> SignalRef:
     return SignalRef.model_validate({"message": message, "signal": signal, **extra})
+
+
+def load_mapping(path: str | Path) -> tuple[VehicleMapping, Path | None]:
+    """A mapping TOML file and the path of the DBC it names (``dbc``, relative to the file).
+
+    Raises
+    ------
+    MappingError
+        The file cannot be read, is not TOML, or does not validate (the message names the
+        field).
+    """
+    path = Path(path)
+    try:
+        with path.open("rb") as f:
+            doc = tomllib.load(f)
+    except OSError as e:
+        raise MappingError(f"{path}: cannot read: {e.strerror or e}") from e
+    except tomllib.TOMLDecodeError as e:
+        raise MappingError(f"{path}: not TOML: {e}") from e
+    try:
+        mapping = VehicleMapping.model_validate(doc)
+    except ValidationError as e:
+        first = e.errors()[0]
+        where = ".".join(str(p) for p in first["loc"])
+        raise MappingError(f"{path}: {where}: {first['msg']}") from e
+    return mapping, None if mapping.dbc is None else path.parent / mapping.dbc
 
 
 def default_mapping() -> VehicleMapping:

@@ -80,6 +80,10 @@ class VehicleConfig(_Section):
     understeer_gradient_radpmps2: Annotated[float, Field(ge=-0.1, le=0.1, allow_inf_nan=False)] = (
         0.0
     )
+    # the car's CAN contract: a mapping TOML (can_dbc.mapping.load_mapping) of amdrive's
+    # quantities onto the car's DBC, which it names (bus.dbc, when set, overrides that);
+    # None: amdrive's own contract (can_dbc/amdrive_vehicle.dbc)
+    mapping: str | None = None
 
 
 #: the python-can interfaces the daemon opens (drive/bus.py: reconnects, filters, echo rules)

@@ -8,13 +8,14 @@ import math
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 from pydantic import ValidationError
 
 from can_dbc.codec import Codec
 from can_dbc.errors import CanDbcError
-from can_dbc.mapping import SYSTEM_STATES, BoundMapping, default_mapping
+from can_dbc.mapping import SYSTEM_STATES, BoundMapping, default_mapping, load_mapping
 from drive.bus import BusConfig as LinkConfig
 from drive.config import DriveConfig
 from drive.core import TickOutput
@@ -95,14 +96,69 @@ def link_config(cfg: DriveConfig) -> LinkConfig:
 
 
 def vehicle_contract(cfg: DriveConfig) -> tuple[Codec, BoundMapping]:
-    """The codec of ``bus.dbc`` (amdrive's own DBC when unset) and amdrive's mapping bound to
-    it (:class:`ConfigError` naming ``bus.dbc`` when the file cannot be read or lacks a
-    message or signal the mapping needs)."""
+    """The car's codec and mapping, bound: ``vehicle.mapping``'s (its DBC, or ``bus.dbc``) or
+    amdrive's own (``bus.dbc``, amdrive's DBC when unset). A :class:`ConfigError` names the
+    field whose file cannot be read, or whose DBC lacks a message or signal the mapping needs.
+    """
+    if cfg.vehicle.mapping is None:
+        try:
+            codec = Codec.from_file(cfg.bus.dbc) if cfg.bus.dbc else Codec.default()
+            return codec, default_mapping().bind(codec)
+        except CanDbcError as e:
+            raise ConfigError(f"bus.dbc: {e}") from e
     try:
-        codec = Codec.from_file(cfg.bus.dbc) if cfg.bus.dbc else Codec.default()
-        return codec, default_mapping().bind(codec)
+        mapping, dbc = load_mapping(cfg.vehicle.mapping)
     except CanDbcError as e:
-        raise ConfigError(f"bus.dbc: {e}") from e
+        raise ConfigError(f"vehicle.mapping: {e}") from e
+    if cfg.bus.dbc:
+        dbc = Path(cfg.bus.dbc)
+    if dbc is None:
+        raise ConfigError(
+            f"vehicle.mapping: {cfg.vehicle.mapping} names no dbc; set it there or in bus.dbc"
+        )
+    try:
+        codec = Codec.from_file(dbc, mapping.integrity)
+    except CanDbcError as e:
+        raise ConfigError(f"{'bus.dbc' if cfg.bus.dbc else 'vehicle.mapping'}: {e}") from e
+    try:
+        bound = mapping.bind(codec)
+    except CanDbcError as e:
+        raise ConfigError(f"vehicle.mapping: {cfg.vehicle.mapping} on {dbc}: {e}") from e
+    _check_input_timeouts(cfg, input_cycles_s(bound))
+    return codec, bound
+
+
+#: an input's timeout must span this many of its slowest message's cycles: shorter, it goes
+#: stale between two frames on time
+MIN_TIMEOUT_CYCLES = 2.0
+#: the timeouts the bench derives for another car's contract (the monitor's own default,
+#: and what amdrive's defaults are on its own DBC: 5 cycles of 10 ms and of 20 ms frames)
+DERIVED_TIMEOUT_CYCLES = 5.0
+
+
+def input_cycles_s(bound: BoundMapping) -> dict[str, float]:
+    """Per watchdog group of the gate's inputs (:data:`drive.core.INPUT_GROUPS`) the longest
+    DBC cycle time of the messages its quantities come in (groups none has omitted)."""
+    from drive.core import INPUT_GROUPS
+
+    out: dict[str, float] = {}
+    for quantity, ref in bound.mapping.inputs.items():
+        group = INPUT_GROUPS.get(quantity)
+        cycle_ms = bound.codec.spec(ref.message).cycle_time_ms
+        if group is not None and cycle_ms:
+            out[group] = max(out.get(group, 0.0), cycle_ms / 1000.0)
+    return out
+
+
+def _check_input_timeouts(cfg: DriveConfig, cycles_s: dict[str, float]) -> None:
+    for group, timeout_s in cfg.safety.input_timeouts_s.items():
+        cycle = cycles_s.get(group)
+        if cycle is not None and timeout_s < MIN_TIMEOUT_CYCLES * cycle:
+            raise ConfigError(
+                f"safety.input_timeouts_s.{group}: {timeout_s:g} s is shorter than "
+                f"{MIN_TIMEOUT_CYCLES:g} cycles of its messages on this car ({cycle * 1e3:g} ms): "
+                "the input would go stale between two frames on time"
+            )
 
 
 def load_factory(factory: str) -> Callable[[Any], Any]:

@@ -104,6 +104,7 @@ def bench_config(
     aeb: bool = True,
     accel_bound: str = PRODUCT_ACCEL_BOUND,
     deadline: bool = True,
+    vehicle_mapping: str | None = None,
 ) -> DriveConfig:
     """The daemon's config of a run: the ``virtual`` bus on ``channel``, the car's geometry
     and pedal calibration as the simulator has it (a calibrated car), the ego footprint of the
@@ -115,6 +116,8 @@ def bench_config(
     on ``v_c,i - v_{i-1}``). ``deadline`` keeps the product's planner deadline
     (``planner.solver.deadline_s``); off, a solve runs to its end whatever the machine's
     speed, as a run with a fixed planner latency needs to be deterministic.
+    ``vehicle_mapping`` is ``vehicle.mapping``: the car's CAN contract (the simulated car
+    speaks it too, :func:`run_lockstep`); ``None``: amdrive's own.
 
     The calibration maps are the simulated car's (:func:`drive.bench.loop_vehicle.
     sim_calibration`), not the car defaults of ``[control]``: those are a different car's, and
@@ -123,6 +126,18 @@ def bench_config(
     """
     fp = scenario.ego_footprint
     plant = world.vehicle.plant
+    timeouts: dict[str, float] = {}
+    if vehicle_mapping is not None:
+        # the input watchdogs a careful config of that car sets: 5 cycles of its messages
+        from can_dbc.codec import Codec
+        from can_dbc.mapping import load_mapping
+        from drive.daemon_support import DERIVED_TIMEOUT_CYCLES, input_cycles_s
+
+        mapping, dbc = load_mapping(vehicle_mapping)
+        if dbc is None:
+            raise ValueError(f"{vehicle_mapping}: names no dbc")
+        cycles = input_cycles_s(mapping.bind(Codec.from_file(dbc, mapping.integrity)))
+        timeouts = {group: DERIVED_TIMEOUT_CYCLES * c for group, c in cycles.items()}
     return validate_config(
         {
             "control": {
@@ -133,6 +148,7 @@ def bench_config(
                 "wheelbase_m": plant.lateral.wheelbase_m,
                 "steering_ratio": plant.steering.steering_ratio,
                 "understeer_gradient_radpmps2": plant.understeer_gradient_radpmps2,
+                "mapping": vehicle_mapping,
             },
             "bus": {"interface": "virtual", "channel": channel},
             "planner": {
@@ -145,7 +161,10 @@ def bench_config(
                 },
             },
             "zenoh": {"enabled": False, "external_pose": True},
-            "safety": {"aeb": {"enabled": aeb}},
+            "safety": {
+                "aeb": {"enabled": aeb},
+                **({"input_timeouts_s": timeouts} if timeouts else {}),
+            },
         },
         source="bench scenarios",
     )
@@ -275,6 +294,7 @@ def run_lockstep(
     aeb: bool = True,
     accel_bound: str = PRODUCT_ACCEL_BOUND,
     log_epoch_ns: int = WALL_EPOCH_NS,
+    vehicle_mapping: str | None = None,
 ) -> LockstepRun:
     """Daemon and simulated car in lock-step on one ``virtual`` channel (module docstring).
 
@@ -285,13 +305,16 @@ def run_lockstep(
     ``stop(daemon, now_ns)`` ends the run early when it returns true (checked every step);
     ``aeb`` switches the gate's autonomous emergency braking, ``accel_bound`` is the planner's
     acceleration bound (both :func:`bench_config`); ``log_epoch_ns`` stamps the frame log's
-    start (the simulated wall clock; 0: seconds since the run's start).
+    start (the simulated wall clock; 0: seconds since the run's start). ``vehicle_mapping``:
+    the car's CAN contract (``vehicle.mapping``), which the daemon and the simulated car both
+    speak; ``None``: amdrive's own.
     Fault injection (:mod:`drive.bench.faults`): ``setup(daemon, ecu, world)`` runs once the
     daemon has started, before the first step (it may replace ``ecu.bus`` by a filter on the
     car's transmit path); ``on_step(daemon, ecu, now_ns)`` runs every step once the daemon is
     up, after the car's step and the inputs, before the daemon's step.
     """
     from drive.bench.lockstep import LockstepDaemon
+    from drive.daemon_support import vehicle_contract
     from drive.sim.ecu import EcuEmulator
 
     # the safety driver presses ENGAGE once amdrive is ready (below), not on a script
@@ -307,6 +330,7 @@ def run_lockstep(
         aeb=aeb,
         accel_bound=accel_bound,
         deadline=latency_s is None,
+        vehicle_mapping=vehicle_mapping,
     )
     out_dir.mkdir(parents=True, exist_ok=True)
     log_path = out_dir / f"{stem}.log"
@@ -321,7 +345,14 @@ def run_lockstep(
     ecu_bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
     daemon_bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
     tap.watch(daemon_bus)
-    ecu = EcuEmulator(ecu_bus, world, stamp_offset_ns=WALL_EPOCH_NS - START_NS)
+    codec, bound = vehicle_contract(cfg)  # the car speaks the contract the daemon is given
+    ecu = EcuEmulator(
+        ecu_bus,
+        world,
+        codec=codec,
+        mapping=bound.mapping,
+        stamp_offset_ns=WALL_EPOCH_NS - START_NS,
+    )
     extra = {} if planner_factory is None else {"planner_factory": planner_factory}
     daemon = LockstepDaemon(
         cfg,

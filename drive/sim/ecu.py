@@ -242,15 +242,19 @@ class EcuEmulator:
         counter_break = self.monitor.message_errors(spec.name).bad_counter > breaks
         if decoded is None:
             self.rejected[spec.name] += 1
-        kit_frame = self.commands.kit_frame.get(spec.name)
-        if kit_frame is None:
+        kit_frames = self.commands.kit_frames.get(spec.name)
+        if kit_frames is None:
             return  # a command message the kit does not consume (AMD_CONTROL_STATUS)
         vehicle = self.world.vehicle
         if decoded is None:
-            vehicle.receive(kit_frame, {}, valid=False, now_ns=now_ns, counter_break=counter_break)
+            for kit_frame in kit_frames:
+                vehicle.receive(
+                    kit_frame, {}, valid=False, now_ns=now_ns, counter_break=counter_break
+                )
         else:
             quantities = self.commands.quantities(decoded)
-            vehicle.receive(kit_frame, dict(quantities), valid=True, now_ns=now_ns)
+            for kit_frame in kit_frames:
+                vehicle.receive(kit_frame, dict(quantities), valid=True, now_ns=now_ns)
             if (
                 self._engage_presses_left > 0
                 and quantities.get("enable_request", 0.0) == 1.0

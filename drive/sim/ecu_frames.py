@@ -173,7 +173,8 @@ class CommandDecoder:
         mapping.bind(codec)
         commands = {str(q): r for q, r in mapping.commands.items()}
         self._fields = _fields(commands, COMMANDS, codec)
-        self.kit_frame: dict[str, str] = {}  # DBC message -> kit frame
+        # DBC message -> the kit frames it carries (a car may put throttle and brake in one)
+        self.kit_frames: dict[str, tuple[str, ...]] = {}
         for kit_frame, quantities in COMMAND_FRAMES.items():
             messages = set()
             for quantity in quantities:
@@ -185,11 +186,12 @@ class CommandDecoder:
                 raise SimConfigError(
                     f"the DBW kit's {kit_frame} quantities are spread over {sorted(messages)}"
                 )
-            self.kit_frame[messages.pop()] = kit_frame
+            message = messages.pop()
+            self.kit_frames[message] = (*self.kit_frames.get(message, ()), kit_frame)
 
     @property
     def messages(self) -> tuple[str, ...]:
-        """Every command message of the mapping (the kit consumes :attr:`kit_frame`'s)."""
+        """Every command message of the mapping (the kit consumes :attr:`kit_frames`')."""
         return tuple(self._fields)
 
     def quantities(self, decoded: Decoded) -> dict[str, float]:

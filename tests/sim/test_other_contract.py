@@ -1,0 +1,87 @@
+"""Another car's CAN contract from configuration: ``[vehicle] mapping`` binds the daemon to the
+car's DBC, and the simulated car speaking the same contract is driven by it in closed loop."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from drive.config import validate_config
+from drive.daemon_support import vehicle_contract
+from drive.errors import ConfigError
+
+DATA = Path(__file__).resolve().parents[1] / "data"
+MAPPING = DATA / "other_vehicle_mapping.toml"
+#: the other car's slowest input: DBW_RPT every 100 ms
+SLOW_TIMEOUTS = {"dbw_status": 0.5, "driver_input": 0.25, "wheel_speeds": 0.1}
+
+
+def test_the_daemon_binds_the_configured_mapping_and_its_dbc() -> None:
+    cfg = validate_config(
+        {"vehicle": {"mapping": str(MAPPING)}, "safety": {"input_timeouts_s": SLOW_TIMEOUTS}}
+    )
+    codec, bound = vehicle_contract(cfg)
+    names = {spec.name for spec in codec.specs}
+    assert {"WHL_SPD_FRONT", "DBW_RPT", "LONG_CMD"} <= names
+    assert "THROTTLE_CMD" not in names  # amdrive's own contract is not in it
+    assert bound.mapping.integrity.counter_signal == "ALIVE"
+
+
+@pytest.mark.parametrize(
+    ("vehicle", "safety", "match"),
+    [
+        ({"mapping": "/nonexistent/map.toml"}, {}, r"vehicle\.mapping: .*cannot read"),
+        # amdrive's watchdogs (0.1 s) on a car whose status comes every 100 ms
+        ({"mapping": str(MAPPING)}, {}, r"safety\.input_timeouts_s\.dbw_status: 0\.1 s is shorter"),
+    ],
+)
+def test_a_contract_the_daemon_cannot_use_is_refused_naming_the_field(
+    vehicle: dict, safety: dict, match: str
+) -> None:
+    cfg = validate_config({"vehicle": vehicle, "safety": safety})
+    with pytest.raises(ConfigError, match=match):
+        vehicle_contract(cfg)
+
+
+def test_a_mapping_without_its_dbc_needs_bus_dbc(tmp_path: Path) -> None:
+    mapping = tmp_path / "m.toml"
+    mapping.write_text(
+        "\n".join(line for line in MAPPING.read_text().splitlines() if not line.startswith("dbc"))
+    )
+    cfg = validate_config({"vehicle": {"mapping": str(mapping)}})
+    with pytest.raises(ConfigError, match="names no dbc"):
+        vehicle_contract(cfg)
+    cfg = validate_config(
+        {
+            "vehicle": {"mapping": str(mapping)},
+            "bus": {"dbc": str(DATA / "other_vehicle.dbc")},
+            "safety": {"input_timeouts_s": SLOW_TIMEOUTS},
+        }
+    )
+    assert "DBW_RPT" in {s.name for s in vehicle_contract(cfg)[0].specs}
+
+
+@pytest.mark.slow
+def test_the_car_is_driven_over_another_cars_contract(tmp_path: Path) -> None:
+    from drive.bench.actuator_id import fixed_identification
+    from drive.bench.scenarios import actuator_section, run_lockstep
+    from drive.sim.scenarios import build_scenario
+
+    scenario = build_scenario("sudden-braking", seed=0, overrides={"duration_s": 6.0})
+    run = run_lockstep(
+        scenario,
+        actuator_section("first-order", fixed_identification()),
+        out_dir=tmp_path,
+        stem="other",
+        latency_s=0.1,
+        vehicle_mapping=str(MAPPING),
+    )
+    gate = run.daemon.core.gate.counters
+    assert gate.engagements == 1
+    # the one fault is the start-up's (no kit status received yet), before the press
+    assert gate.by_fault == {"input_stale:dbw_status": 1}
+    assert not run.world.metrics().collision
+    sent = {line.split()[2].split("#")[0] for line in run.log_path.read_text().splitlines()
+            if line.endswith(" T")}  # fmt: skip
+    assert sent == {"200", "201", "210"}  # LONG_CMD, STEER_CMD, AD_STATE: the car's own
