@@ -82,7 +82,8 @@ class VehicleConfig(_Section):
     )
     # the car's CAN contract: a mapping TOML (can_dbc.mapping.load_mapping) of amdrive's
     # quantities onto the car's DBC, which it names (bus.dbc, when set, overrides that);
-    # None: amdrive's own contract (can_dbc/amdrive_vehicle.dbc)
+    # relative to the config file that sets it; None: amdrive's own contract
+    # (can_dbc/amdrive_vehicle.dbc)
     mapping: str | None = None
 
 
@@ -554,8 +555,8 @@ def _load(path: str | os.PathLike[str] | None, env: Mapping[str, str] | None) ->
             if "include" in included:
                 # one level only: no include cycles, and every source is named in the main file
                 raise ConfigError(f"{inc_path}: include: an included file cannot include others")
-            _merge(data, included)
-        _merge(data, main)
+            _merge(data, _relative_to(included, inc_path))
+        _merge(data, _relative_to(main, file_path))
         source = str(file_path)
     env_map = os.environ if env is None else env
     overrides = _env_overrides(env_map)
@@ -563,6 +564,17 @@ def _load(path: str | os.PathLike[str] | None, env: Mapping[str, str] | None) ->
         _merge(data, overrides)
         source += " + AMDRIVE__ environment"
     return validate_config(data, source=source)
+
+
+def _relative_to(table: dict[str, Any], file_path: Path) -> dict[str, Any]:
+    """``table`` with its ``vehicle.mapping`` resolved against ``file_path``'s folder (as an
+    ``include`` is: a car's files sit beside its config, wherever the daemon is started)."""
+    vehicle = table.get("vehicle")
+    if isinstance(vehicle, dict) and isinstance(vehicle.get("mapping"), str):
+        mapping = Path(vehicle["mapping"])
+        if not mapping.is_absolute():
+            table = {**table, "vehicle": {**vehicle, "mapping": str(file_path.parent / mapping)}}
+    return table
 
 
 def validate_config(data: Mapping[str, Any], *, source: str = "config") -> DriveConfig:

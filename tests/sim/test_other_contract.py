@@ -85,3 +85,22 @@ def test_the_car_is_driven_over_another_cars_contract(tmp_path: Path) -> None:
     sent = {line.split()[2].split("#")[0] for line in run.log_path.read_text().splitlines()
             if line.endswith(" T")}  # fmt: skip
     assert sent == {"200", "201", "210"}  # LONG_CMD, STEER_CMD, AD_STATE: the car's own
+
+
+def test_a_relative_mapping_is_found_beside_the_config_that_names_it(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from drive.config import load_config
+
+    car = tmp_path / "cars" / "other"
+    car.mkdir(parents=True)
+    for name in ("other_vehicle_mapping.toml", "other_vehicle.dbc"):
+        (car / name).write_text((DATA / name).read_text())
+    (car / "car.toml").write_text(
+        '[vehicle]\nmapping = "other_vehicle_mapping.toml"\n'
+        "[safety.input_timeouts_s]\ndbw_status = 0.5\ndriver_input = 0.25\nwheel_speeds = 0.1\n"
+    )
+    monkeypatch.chdir(tmp_path)  # started elsewhere, as systemd starts it in /
+    cfg = load_config(car / "car.toml", env={})
+    assert Path(cfg.vehicle.mapping or "") == car / "other_vehicle_mapping.toml"
+    assert "DBW_RPT" in {s.name for s in vehicle_contract(cfg)[0].specs}
