@@ -324,6 +324,19 @@ class BoundMapping:
                 return message
         raise MappingError(f"input {quantity!r} is not mapped")
 
+    def value_labels(self, quantity: str) -> dict[int, str]:
+        """An enum input's values (amdrive's codes) and the DBC's names for them (its value
+        table); empty where the quantity is not mapped or its signal has no table."""
+        for message, resolved_list in self._inputs.items():
+            for r in resolved_list:
+                if r.quantity != quantity:
+                    continue
+                signal = self.codec.spec(message).message.get_signal_by_name(r.signal)
+                back = r.reverse_map or {}
+                choices: Mapping[int, object] = signal.choices or {}
+                return {back.get(int(raw), int(raw)): str(label) for raw, label in choices.items()}
+        return {}
+
     def input_specs(self) -> tuple[MessageSpec, ...]:
         """The input messages' specs (IDs, cycle times) for bus filters and monitors."""
         return tuple(self.codec.spec(name) for name in self._inputs)

@@ -110,9 +110,17 @@ class CoreCounters:
 class DriveCore:
     """Estimator, plan holder, controllers and safety gate, wired on quantity names."""
 
-    def __init__(self, cfg: DriveConfig, *, inputs: InputStore | None = None) -> None:
+    def __init__(
+        self,
+        cfg: DriveConfig,
+        *,
+        inputs: InputStore | None = None,
+        fault_names: Mapping[int, str] | None = None,
+    ) -> None:
         self.cfg = cfg
         self.inputs = inputs
+        # the kit's fault codes by the DBC's names (BoundMapping.value_labels)
+        self.fault_names = dict(fault_names or {})
         self.estimator = StateEstimator(cfg.estimator, use_external_pose=cfg.zenoh.external_pose)
         self.plans = PlanHolder()
         self.controller = CommandController(cfg.vehicle, cfg.control, cfg.safety)
@@ -295,7 +303,8 @@ class DriveCore:
                 override_brake=bool(v.get("override_brake", 0.0)),
                 override_throttle=bool(v.get("override_throttle", 0.0)),
                 override_steer=bool(v.get("override_steer", 0.0)),
-                dbw_fault_code=int(v.get("dbw_fault_code", 0.0)),
+                dbw_fault_code=(code := int(v.get("dbw_fault_code", 0.0))),
+                dbw_fault_name=self.fault_names.get(code, ""),
                 dbw_cmd_timeout=bool(v.get("dbw_cmd_timeout", 0.0)),
                 plan_stamp_ns=self.plans.stamp_ns,
                 planner_ok=self.plans.planner_ok,

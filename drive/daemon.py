@@ -172,7 +172,9 @@ class Daemon:
             wall_clock_ns=wall_clock_ns,
             mono_clock_ns=self._input_clock,
         )
-        self.core = DriveCore(cfg, inputs=self.inputs)
+        self.core = DriveCore(
+            cfg, inputs=self.inputs, fault_names=self.mapping.value_labels("dbw_fault_code")
+        )
         # the CanLink's settings (reconnect back-off, udp_multicast port): may be replaced
         # before start()
         self.link_config: LinkConfig | None = link_config(cfg) if bus is None else None

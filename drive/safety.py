@@ -422,7 +422,8 @@ class SafetyGate:
                 f"speed {inputs.speed_mps}, steer {inputs.steer_wheel_angle_rad}"
             )
         if inputs.dbw_fault_code != 0:
-            found["dbw_fault"] = f"code {inputs.dbw_fault_code}"
+            name = f" ({inputs.dbw_fault_name})" if inputs.dbw_fault_name else ""
+            found["dbw_fault"] = f"code {inputs.dbw_fault_code}{name}"
         if inputs.foreign_sender is not None:
             found["command_id_seen"] = inputs.foreign_sender
         if self._state in _ACTIVE:

@@ -58,6 +58,8 @@ class GateInputs:
     override_throttle: bool = False
     override_steer: bool = False
     dbw_fault_code: int = 0
+    #: the kit's name for the code (the DBC's value table), "" where it has none
+    dbw_fault_name: str = ""
     dbw_cmd_timeout: bool = False
     plan_stamp_ns: int | None = None
     planner_ok: bool = True

@@ -463,6 +463,18 @@ def test_stop_without_speed_ends_at_its_deadline() -> None:
     assert n * PERIOD_NS / 1e9 == pytest.approx(expected_s, abs=0.1)
 
 
+def test_a_kit_fault_is_named_by_the_dbcs_value_table() -> None:
+    from can_dbc.codec import Codec
+    from can_dbc.mapping import default_mapping
+
+    names = default_mapping().bind(Codec.default()).value_labels("dbw_fault_code")
+    assert names[5] == "COMMAND_INTEGRITY" and names[0] == "NONE"
+    d = engaged()
+    d.tick(dbw_fault_code=5, dbw_fault_name=names[5])
+    (fault,) = [e for e in d.events if e.kind == "fault" and e.reason == "dbw_fault"]
+    assert fault.detail == "code 5 (COMMAND_INTEGRITY)"
+
+
 def test_brake_override_during_a_stop_disengages() -> None:
     d = engaged()
     d.tick(dbw_fault_code=1)
