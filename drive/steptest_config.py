@@ -63,11 +63,3 @@ class StepTestConfig(BaseModel):
     def duration_s(self) -> float:
         """From ENGAGE to the end of the last hold."""
         return self.lead_in_s + len(self.speeds_mps) * self.hold_s
-
-    def commanded_mps(self, t_s: float) -> float:
-        """``v_c`` at ``t_s`` after ENGAGE (the first speed before it, 0 after the sequence)."""
-        v = self.speeds_mps[0]
-        for t0, speed in self.schedule:
-            if t_s >= t0:
-                v = speed
-        return v
