@@ -259,6 +259,17 @@ class PoseMsg(_Msg):
     theta_rad: Angle
 
 
+class CanFrameMsg(_Msg):
+    """A CAN frame as ``amdrive telemetry record --can`` records it beside the telemetry (the
+    bus's own stamp, ns since 1970; not a Zenoh topic)."""
+
+    id: int = Field(ge=0, lt=2**29, description="arbitration ID")
+    extended: bool
+    dlc: int = Field(ge=0, le=64)
+    data: str = Field(description="payload bytes, hex")
+    error_frame: bool = False
+
+
 OUTPUT_TOPICS: dict[str, type[BaseModel]] = {
     "state": StateMsg,
     "plan": PlanMsg,

@@ -78,6 +78,12 @@ def add_subparser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser
         "of the recorder can lose",
     )
     record.add_argument(
+        "--can",
+        action="store_true",
+        help="record the frames of the config's [bus] too (channel can/<channel>; the bus "
+        "must be one other processes can read: socketcan, udp_multicast)",
+    )
+    record.add_argument(
         "--no-scene",
         action="store_true",
         help="record the JSON messages only, without their Foxglove scene channels",
@@ -158,10 +164,12 @@ def _drain(
     *,
     stop: threading.Event,
     every: tuple[float, Callable[[], None]] | None = None,
+    poll: Callable[[], int] | None = None,
 ) -> int:
     """Subscribe and call ``handle(sample)`` until --count, --duration or ``stop`` (set by
     the caller's :func:`_stop_on_signals`); ``every = (period_s, call)`` calls ``call`` each
-    period. The caller has checked ``args`` (:func:`_check_args`)."""
+    period; ``poll()`` is called every pass and returns how much it took (a CAN bus drained:
+    not counted by --count). The caller has checked ``args`` (:func:`_check_args`)."""
     import zenoh
 
     from drive.errors import TelemetryError
@@ -181,9 +189,11 @@ def _drain(
                 if every is not None and due is not None and time.monotonic() >= due:
                     every[1]()
                     due = time.monotonic() + every[0]
+                polled = poll() if poll is not None else 0
                 sample = sub.try_recv()
                 if sample is None:
-                    time.sleep(_POLL_S)
+                    if not polled:
+                        time.sleep(_POLL_S)
                     continue
                 handle(sample)
                 n += 1
@@ -236,6 +246,7 @@ class McapWriter:
         self._schemas: dict[str, int] = {}
         self.messages = 0
         self.scene_messages = 0
+        self.can_frames = 0
 
     def write(self, key_expr: str, payload: bytes, log_time_ns: int) -> None:
         """Add one message on the channel of its key, and its scene messages."""
@@ -251,6 +262,33 @@ class McapWriter:
                 self._add(self._scene_channel(item), item.message.encode(), log_time_ns,
                           item.stamp_ns)  # fmt: skip
                 self.scene_messages += 1
+
+    def write_can(self, topic: str, msg: Any, log_time_ns: int) -> None:
+        """Add one CAN frame (a :class:`can.Message`) on ``topic``, stamped by the bus."""
+        from drive.messages import CanFrameMsg
+
+        channel = self._channels.get(topic)
+        if channel is None:
+            schema = self._writer.register_schema(
+                name="amdrive.CanFrameMsg",
+                encoding="jsonschema",
+                data=json.dumps(CanFrameMsg.model_json_schema(mode="serialization")).encode(),
+            )
+            channel = self._writer.register_channel(
+                topic=topic, message_encoding="json", schema_id=schema
+            )
+            self._channels[topic] = channel
+        stamp_ns = max(round(float(msg.timestamp) * 1e9), 0)
+        frame = CanFrameMsg(
+            stamp_ns=stamp_ns,
+            id=msg.arbitration_id,
+            extended=bool(msg.is_extended_id),
+            dlc=msg.dlc,
+            data=bytes(msg.data).hex(),
+            error_frame=bool(msg.is_error_frame),
+        )
+        self._add(channel, frame.model_dump_json().encode(), log_time_ns, stamp_ns)
+        self.can_frames += 1
 
     def _add(self, channel: int, data: bytes, log_time_ns: int, publish_ns: int) -> None:
         self._writer.add_message(
@@ -313,6 +351,16 @@ def _scene_builder(args: argparse.Namespace) -> SceneBuilder:
     return SceneBuilder(ego.circle_offsets_m, ego.circle_radius_m)
 
 
+def _can_bus(args: argparse.Namespace) -> tuple[Any, str]:
+    """The config's ``[bus]`` opened to listen (every frame), and the recording's topic."""
+    from drive.bus import open_bus
+    from drive.config import load_config
+    from drive.daemon_support import link_config
+
+    cfg = load_config(args.config)
+    return open_bus(link_config(cfg)), f"can/{cfg.bus.channel}"
+
+
 def _record(args: argparse.Namespace) -> int:
     _check_args(args)  # before the file is opened: a usage error leaves an old recording be
     scene = None if args.no_scene else _scene_builder(args)
@@ -320,6 +368,15 @@ def _record(args: argparse.Namespace) -> int:
     # the signals are caught from before the file is opened until after it is complete
     with _stop_on_signals() as stop, args.file.open("wb") as stream:
         writer = McapWriter(stream, scene)
+        bus, topic = _can_bus(args) if args.can else (None, "")
+
+        def drain_can() -> int:
+            n = 0
+            while bus is not None and (msg := bus.recv(timeout=0.0)) is not None:
+                writer.write_can(topic, msg, time.time_ns())
+                n += 1
+            return n
+
         try:
             _drain(
                 args,
@@ -327,10 +384,15 @@ def _record(args: argparse.Namespace) -> int:
                 lambda s: writer.write(str(s.key_expr), s.payload.to_bytes(), time.time_ns()),
                 every=(args.flush_interval, writer.flush),
                 stop=stop,
+                poll=drain_can if bus is not None else None,
             )
         finally:
+            if bus is not None:
+                bus.shutdown()
             writer.finish()  # a complete file even after a signal or an error
-    scene_note = f" ({writer.scene_messages} of them the scene's)" if writer.scene_messages else ""
+    parts = [f"{writer.scene_messages} of them the scene's"] if writer.scene_messages else []
+    parts += [f"{writer.can_frames} CAN frames"] if writer.can_frames else []
+    scene_note = f" ({', '.join(parts)})" if parts else ""
     print(f"{writer.messages} messages -> {args.file}{scene_note}", file=sys.stderr)
     return 0
 

@@ -353,3 +353,53 @@ def test_serve_on_a_port_in_use_is_an_error(capsys: pytest.CaptureFixture[str]) 
     err = capsys.readouterr().err.splitlines()
     assert err[-1].startswith("error: cannot serve on 127.0.0.1:"), err
     assert not any("Traceback" in line for line in err)
+
+
+def test_the_recording_carries_the_bus_frames_with_their_own_stamps(
+    publishing: str, tmp_path: Path
+) -> None:
+    import can
+    from mcap.reader import make_reader
+
+    from drive.messages import CanFrameMsg
+
+    port = free_port()
+    config = tmp_path / "car.toml"
+    config.write_text(
+        f'[bus]\ninterface = "udp_multicast"\nchannel = "239.74.0.77"\nudp_port = {port}\n'
+    )
+    sender = can.Bus(interface="udp_multicast", channel="239.74.0.77", port=port)
+    stop = threading.Event()
+
+    def send() -> None:
+        k = 0
+        while not stop.is_set():
+            sender.send(can.Message(arbitration_id=0x123, data=bytes([k % 256, 1, 2])))
+            k += 1
+            stop.wait(0.01)
+
+    thread = threading.Thread(target=send)
+    thread.start()
+    out = tmp_path / "rec.mcap"
+    try:
+        status = cli.main(["telemetry", "record", str(out), "--config", str(config), "--connect",
+                           publishing, "--can", "--count", "40", "--duration", "20"])  # fmt: skip
+    finally:
+        stop.set()
+        thread.join()
+        sender.shutdown()
+    assert status == 0
+    with out.open("rb") as f:
+        reader = make_reader(f)
+        frames = [
+            (msg, CanFrameMsg.model_validate_json(msg.data))
+            for _, channel, msg in reader.iter_messages()
+            if channel.topic == "can/239.74.0.77"
+        ]
+        summary = reader.get_summary()
+    assert summary is not None
+    assert len(frames) >= 10  # 40 telemetry messages take 0.5 s: about 50 frames beside them
+    assert {f.id for _, f in frames} == {0x123} and frames[0][1].data[2:] == "0102"
+    assert all(m.publish_time == f.stamp_ns for m, f in frames)  # the bus's stamp
+    schema = next(s for s in summary.schemas.values() if s.name == "amdrive.CanFrameMsg")
+    assert schema.encoding == "jsonschema"
