@@ -6,13 +6,12 @@ import json
 import signal
 import subprocess
 import sys
-import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from drive_zenoh_helpers import free_port, peer
+from drive_zenoh_helpers import free_port, publishing_peer
 
 from drive import cli
 from drive.messages import SafetyEventMsg, key, schema_files
@@ -20,38 +19,17 @@ from drive.messages import SafetyEventMsg, key, schema_files
 
 @pytest.fixture
 def publishing() -> Iterator[str]:
-    """A peer publishing safety events of vehicle t1 at 50 Hz; yields its endpoint."""
-    port = free_port()
-    stop = threading.Event()
-    with peer(port) as session:
-        pub = session.declare_publisher(key("t1", "safety/event"))
-        other = session.declare_publisher("elsewhere/raw")
+    """A peer publishing safety events of vehicle t1 (and raw bytes elsewhere) at 50 Hz;
+    yields its endpoint."""
 
-        def run() -> None:
-            i = 0
-            while not stop.is_set():
-                msg = SafetyEventMsg(
-                    stamp_ns=i,
-                    kind="transition",
-                    state_from="A",
-                    state_to="B",
-                    reason="test",
-                    detail="",
-                )
-                pub.put(msg.model_dump_json().encode())
-                other.put(b"\x00\x01")
-                i += 1
-                stop.wait(0.02)
+    def payloads(i: int) -> list[bytes]:
+        msg = SafetyEventMsg(
+            stamp_ns=i, kind="transition", state_from="A", state_to="B", reason="test", detail=""
+        )
+        return [msg.model_dump_json().encode(), b"\x00\x01"]
 
-        thread = threading.Thread(target=run)
-        thread.start()
-        try:
-            yield f"tcp/127.0.0.1:{port}"
-        finally:
-            stop.set()
-            thread.join()
-            pub.undeclare()
-            other.undeclare()
+    with publishing_peer([key("t1", "safety/event"), "elsewhere/raw"], payloads, 0.02) as at:
+        yield at
 
 
 def test_echo_prints_json_lines(publishing: str, capsys: pytest.CaptureFixture[str]) -> None:

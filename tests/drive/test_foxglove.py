@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from drive_zenoh_helpers import free_port, peer
+from drive_zenoh_helpers import free_port, publishing_peer
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 
 from drive import cli
@@ -171,35 +171,16 @@ def test_a_state_without_a_pose_places_nothing() -> None:
 @pytest.fixture
 def publishing() -> Iterator[str]:
     """A peer publishing the state, the plan, the obstacles and the goal of vehicle t1 at
-    20 Hz, each stamped with its count; yields its endpoint."""
-    port = free_port()
-    stop = threading.Event()
-    with peer(port) as session:
-        pubs = {
-            topic: session.declare_publisher(key("t1", topic))
-            for topic in ("state", "plan", "input/obstacles", "input/goal")
-        }
+    20 Hz, each stamped with its count from 1; yields its endpoint."""
+    topics = ("state", "plan", "input/obstacles", "input/goal")
 
-        def run() -> None:
-            i = 1
-            while not stop.is_set():
-                pubs["state"].put(state(i).model_dump_json().encode())
-                pubs["plan"].put(plan(i).model_dump_json().encode())
-                pubs["input/obstacles"].put(obstacles(i).model_dump_json().encode())
-                goal = GoalMsg(stamp_ns=i, x_m=50.0, y_m=1.0, theta_rad=0.0)
-                pubs["input/goal"].put(goal.model_dump_json().encode())
-                i += 1
-                stop.wait(0.05)
+    def payloads(i: int) -> list[bytes]:
+        goal = GoalMsg(stamp_ns=i + 1, x_m=50.0, y_m=1.0, theta_rad=0.0)
+        msgs = (state(i + 1), plan(i + 1), obstacles(i + 1), goal)
+        return [m.model_dump_json().encode() for m in msgs]
 
-        thread = threading.Thread(target=run)
-        thread.start()
-        try:
-            yield f"tcp/127.0.0.1:{port}"
-        finally:
-            stop.set()
-            thread.join()
-            for pub in pubs.values():
-                pub.undeclare()
+    with publishing_peer([key("t1", t) for t in topics], payloads, 0.05) as at:
+        yield at
 
 
 def test_the_recording_carries_the_scene_in_foxglove_schemas(
