@@ -19,7 +19,7 @@ Everything of the loop except I/O, coded against the quantity names of the CAN m
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -116,11 +116,17 @@ class DriveCore:
         *,
         inputs: InputStore | None = None,
         fault_names: Mapping[int, str] | None = None,
+        group_messages: Mapping[str, Sequence[str]] | None = None,
     ) -> None:
         self.cfg = cfg
         self.inputs = inputs
         # the kit's fault codes by the DBC's names (BoundMapping.value_labels)
         self.fault_names = dict(fault_names or {})
+        # the messages each watchdog group's quantities come in (the car's mapping): a group
+        # is as fresh as its stalest message, so one message of several that stops (the rear
+        # wheel speeds, say) is stale input, not hidden by the others
+        self._group_messages = {g: tuple(m) for g, m in (group_messages or {}).items()}
+        self._message_stamps: dict[tuple[str, str], int] = {}
         self.estimator = StateEstimator(cfg.estimator, use_external_pose=cfg.zenoh.external_pose)
         self.plans = PlanHolder()
         self.controller = CommandController(cfg.vehicle, cfg.control, cfg.safety)
@@ -152,8 +158,16 @@ class DriveCore:
         self.counters = CoreCounters()
 
     # ------------------------------------------------------------------ sense
-    def on_frame(self, group: str, values: Mapping[str, float], stamp_ns: int) -> None:
-        """A valid decoded input frame: its quantities (SI) and its monotonic reception time."""
+    def on_frame(
+        self,
+        group: str,
+        values: Mapping[str, float],
+        stamp_ns: int,
+        *,
+        message: str | None = None,
+    ) -> None:
+        """A valid decoded input frame: its quantities (SI), its monotonic reception time and
+        the message it came in (the group's watchdog then waits for each of its messages)."""
         self.counters.frames[group] = self.counters.frames.get(group, 0) + 1
         for name, value in values.items():
             if INPUT_GROUPS.get(name) is None:
@@ -161,6 +175,8 @@ class DriveCore:
                 continue
             self._values[name] = float(value)
         self._stamps[group] = stamp_ns
+        if message is not None:
+            self._message_stamps[(group, message)] = stamp_ns
         v = self._values
         if group == "wheel_speeds" and all(w in v for w in _WHEELS):
             self.estimator.on_wheel_speeds([v[w] for w in _WHEELS], stamp_ns)
@@ -286,6 +302,10 @@ class DriveCore:
         if self.gate.state in active or v.get("engage_button", 0.0):
             aeb = self.aeb_check(state, now_ns)
         stamps: dict[str, int | None] = dict(self._stamps)
+        for group, messages in self._group_messages.items():
+            if group in stamps:
+                heard = [self._message_stamps.get((group, m)) for m in messages]
+                stamps[group] = None if None in heard else min(h for h in heard if h is not None)
         if self.inputs is not None and (seen := self.inputs.latest("input/obstacles")) is not None:
             stamps[PERCEPTION_INPUT] = seen.stamp_mono_ns
         commands, events = self.gate.update(

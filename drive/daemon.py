@@ -82,7 +82,7 @@ from drive.zenoh_inputs import InputStore
 log = logging.getLogger(__name__)
 
 PlannerMode = Literal["process", "inline"]
-_Groups = tuple[list[tuple[str, dict[str, float]]], int, float]
+_Groups = tuple[list[tuple[str, dict[str, float], str]], int, float]
 
 #: The AM-MPC on the validated ``[planner]`` section.
 DEFAULT_PLANNER_FACTORY = "drive.planner_adapter:make_planner"
@@ -172,8 +172,15 @@ class Daemon:
             wall_clock_ns=wall_clock_ns,
             mono_clock_ns=self._input_clock,
         )
+        group_messages: dict[str, list[str]] = {}
+        for message, entries in self._groups.items():
+            for group, _ in entries:
+                group_messages.setdefault(group, []).append(message)
         self.core = DriveCore(
-            cfg, inputs=self.inputs, fault_names=self.mapping.value_labels("dbw_fault_code")
+            cfg,
+            inputs=self.inputs,
+            fault_names=self.mapping.value_labels("dbw_fault_code"),
+            group_messages=group_messages,
         )
         # the CanLink's settings (reconnect back-off, udp_multicast port): may be replaced
         # before start()
@@ -417,7 +424,9 @@ class Daemon:
                     return
                 self._feed(*self._rx_queue.popleft())
 
-    def _decode(self, msg: can.Message, stamp_ns: int) -> list[tuple[str, dict[str, float]]] | None:
+    def _decode(
+        self, msg: can.Message, stamp_ns: int
+    ) -> list[tuple[str, dict[str, float], str]] | None:
         """Log a received frame; its quantities by watchdog group if it is good and valid."""
         self.counters.rx_frames += 1
         if self.frame_log is not None:
@@ -435,7 +444,7 @@ class Daemon:
             return None
         quantities = self.mapping.inputs_from(decoded)
         return [
-            (group, {q: float(quantities[q]) for q in names})
+            (group, {q: float(quantities[q]) for q in names}, name)
             for group, names in self._groups.get(name, ())
         ]
 
@@ -453,10 +462,10 @@ class Daemon:
         self.core.on_foreign_command(detail)
 
     def _feed(
-        self, groups: list[tuple[str, dict[str, float]]], stamp_ns: int, bus_ts: float
+        self, groups: list[tuple[str, dict[str, float], str]], stamp_ns: int, bus_ts: float
     ) -> None:
-        for group, values in groups:
-            self.core.on_frame(group, values, stamp_ns)
+        for group, values, message in groups:
+            self.core.on_frame(group, values, stamp_ns, message=message)
             if group in _SENSOR_GROUPS:
                 self._sensor_rx_ns = stamp_ns
                 self._sensor_bus_ts = bus_ts

@@ -77,6 +77,28 @@ def test_sensor_dropout_leads_to_a_controlled_stop() -> None:
     assert tr.gate[-1] == "FAULT"
 
 
+def test_one_message_of_a_watchdog_group_that_stops_is_stale_input() -> None:
+    # the rear wheel speeds stop while the front ones go on: the group is as fresh as its
+    # stalest message, so the stop starts as if both had stopped
+    def drop(b: Bench) -> None:
+        if b.now_ns == 8_000_000_000:
+            b.vehicle.drop.add("WHEEL_SPEEDS_REAR")
+
+    with Bench() as b:
+        tr = b.run(9.0, each_ms=drop)
+        faults = b.daemon.core.gate.faults
+    assert tr.gate[tr.at(7.98)] == "ENGAGED"
+    stop = tr.first("STOPPING", after_s=8.0)
+    assert stop is not None and stop <= 8.0 + 0.05 + 0.02 + 0.02 + 0.001
+    assert "input_stale:wheel_speeds" in faults
+
+
+def test_the_daemon_names_the_kits_faults_by_its_dbc() -> None:
+    with Bench() as b:
+        names = b.daemon.core.fault_names
+    assert names[5] == "COMMAND_INTEGRITY" and names[1] == "BRAKE"
+
+
 def test_bad_checksums_are_rejected_counted_and_never_reach_the_core() -> None:
     seen: dict[str, int] = {}
 
