@@ -410,18 +410,24 @@ def load_mapping(path: str | Path) -> tuple[VehicleMapping, Path | None]:
     """
     path = Path(path)
     try:
-        with path.open("rb") as f:
-            doc = tomllib.load(f)
+        doc = tomllib.loads(path.read_text(encoding="utf-8"))
     except OSError as e:
         raise MappingError(f"{path}: cannot read: {e.strerror or e}") from e
     except tomllib.TOMLDecodeError as e:
         raise MappingError(f"{path}: not TOML: {e}") from e
+    except UnicodeDecodeError as e:
+        raise MappingError(f"{path}: not TOML: not UTF-8 ({e.reason}, byte {e.start})") from e
+    except RecursionError as e:
+        raise MappingError(f"{path}: not TOML: arrays or tables nested too deeply") from e
+    except ValueError as e:  # an integer of more than 4300 digits (sys.int_max_str_digits)
+        raise MappingError(f"{path}: not TOML: {str(e)[:80]}") from e
     try:
         mapping = VehicleMapping.model_validate(doc)
     except ValidationError as e:
         first = e.errors()[0]
         where = ".".join(str(p) for p in first["loc"])
-        raise MappingError(f"{path}: {where}: {first['msg']}") from e
+        message = str(first["msg"]).removeprefix("Value error, ")
+        raise MappingError(f"{path}: {where}: {message}") from e
     return mapping, None if mapping.dbc is None else path.parent / mapping.dbc
 
 

@@ -138,7 +138,9 @@ DERIVED_TIMEOUT_CYCLES = 5.0
 
 def input_cycles_s(bound: BoundMapping) -> dict[str, float]:
     """Per watchdog group of the gate's inputs (:data:`drive.core.INPUT_GROUPS`) the longest
-    DBC cycle time of the messages its quantities come in (groups none has omitted)."""
+    DBC cycle time of the messages its quantities come in. A message without a cycle time in
+    the DBC is not counted (the receive monitor refuses such a message unless its timeout is
+    configured); a group none of whose messages has one is left out."""
     from drive.core import INPUT_GROUPS
 
     out: dict[str, float] = {}

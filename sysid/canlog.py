@@ -361,6 +361,7 @@ def _scan(
         The log cannot be read, has no frames, a message has none or fails most checksums.
     """
     from cantools.database.can import Database
+    from pydantic import ValidationError
 
     from can_dbc.codec import Codec, IntegrityConfig
     from can_dbc.errors import ChecksumError, DatabaseError, FrameError
@@ -372,8 +373,9 @@ def _scan(
             if check_integrity
             else IntegrityConfig(counter_signal=None, checksum_signal=None)
         )
-    except ValueError as e:  # an unknown scheme: said in the validator's words
-        raise SignalError(str(e).splitlines()[-1].strip()) from e
+    except ValidationError as e:  # an unknown scheme: said in the validator's words
+        message = str(e.errors()[0]["msg"]).removeprefix("Value error, ")
+        raise SignalError(f"--checksum: {message}") from e
     try:
         codec = Codec(Database(messages=list(messages)), integrity)
     except DatabaseError as e:

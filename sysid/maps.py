@@ -126,7 +126,7 @@ class FittedMap:
     speeds_mps: tuple[float, ...]
     accels_mps2: tuple[float, ...]
     pedal_pct: FloatArray  # (speeds, accels)
-    samples: FloatArray  # per node: samples within half a cell
+    samples: FloatArray  # per node: samples weighing on it by at least 0.25
     residual_pct: FloatArray  # per node: their RMS pedal residual (nan without samples)
     covered: BoolArray  # per node: at least min_samples
     n_samples: int  # the samples fitted

@@ -356,23 +356,46 @@ def _can_bus(args: argparse.Namespace) -> tuple[Any, str]:
     from drive.bus import open_bus
     from drive.config import load_config
     from drive.daemon_support import link_config
+    from drive.errors import TelemetryError
 
     cfg = load_config(args.config)
+    if cfg.bus.interface == "virtual":
+        # python-can's virtual bus lives in one process: another process's frames never reach it
+        raise TelemetryError(
+            "--can: bus.interface is virtual, which no other process can listen to; "
+            "record the daemon's frames from socketcan or udp_multicast"
+        )
     return open_bus(link_config(cfg)), f"can/{cfg.bus.channel}"
+
+
+#: frames taken from the bus per pass of the recorder's loop: on a saturated bus the loop
+#: still flushes, sees signals and the telemetry between passes
+_CAN_FRAMES_PER_PASS = 500
 
 
 def _record(args: argparse.Namespace) -> int:
     _check_args(args)  # before the file is opened: a usage error leaves an old recording be
     scene = None if args.no_scene else _scene_builder(args)
-    args.file.parent.mkdir(parents=True, exist_ok=True)
+    # the bus too is opened before the file: a bus that cannot be opened leaves an old
+    # recording be
+    bus, topic = _can_bus(args) if args.can else (None, "")
+    try:
+        args.file.parent.mkdir(parents=True, exist_ok=True)
+    except OSError:
+        if bus is not None:
+            bus.shutdown()
+        raise
     # the signals are caught from before the file is opened until after it is complete
     with _stop_on_signals() as stop, args.file.open("wb") as stream:
         writer = McapWriter(stream, scene)
-        bus, topic = _can_bus(args) if args.can else (None, "")
 
         def drain_can() -> int:
             n = 0
-            while bus is not None and (msg := bus.recv(timeout=0.0)) is not None:
+            while (
+                bus is not None
+                and n < _CAN_FRAMES_PER_PASS
+                and (msg := bus.recv(timeout=0.0)) is not None
+            ):
                 writer.write_can(topic, msg, time.time_ns())
                 n += 1
             return n

@@ -104,3 +104,60 @@ def test_a_relative_mapping_is_found_beside_the_config_that_names_it(
     cfg = load_config(car / "car.toml", env={})
     assert Path(cfg.vehicle.mapping or "") == car / "other_vehicle_mapping.toml"
     assert "DBW_RPT" in {s.name for s in vehicle_contract(cfg)[0].specs}
+
+
+def test_one_command_message_feeds_every_kit_frame_it_carries() -> None:
+    # LONG_CMD carries the throttle and the brake: a good one feeds both of the kit's frames,
+    # a bad one (a broken checksum) counts as invalid for both
+    import can
+
+    from can_dbc.codec import Codec
+    from can_dbc.mapping import load_mapping
+    from drive.sim.ecu import EcuEmulator
+    from drive.sim.scenarios import build_scenario
+    from drive.sim.world import SimWorld, WorldParams
+
+    mapping, dbc = load_mapping(MAPPING)
+    assert dbc is not None
+    codec = Codec.from_file(dbc, mapping.integrity)
+    world = SimWorld(build_scenario("curve", seed=0), WorldParams(engage_at_s=None), start_ns=0)
+    bus = can.Bus(interface="virtual", channel="kit-frames", receive_own_messages=False)
+    sender = can.Bus(interface="virtual", channel="kit-frames", receive_own_messages=False)
+    try:
+        ecu = EcuEmulator(bus, world, codec=codec, mapping=mapping)
+        assert ecu.commands.kit_frames["LONG_CMD"] == ("THROTTLE_CMD", "BRAKE_CMD")
+        values = {"THR_REQ": 0.2, "THR_EN": 1, "BRK_REQ": 0.0, "BRK_EN": 1}
+        frame = codec.encode("LONG_CMD", values)
+        sender.send(can.Message(arbitration_id=frame.frame_id, data=frame.data,
+                                is_extended_id=False))  # fmt: skip
+        bad = bytearray(codec.encode("LONG_CMD", values).data)
+        bad[-1] ^= 0xFF  # the CRC byte
+        sender.send(can.Message(arbitration_id=frame.frame_id, data=bytes(bad),
+                                is_extended_id=False))  # fmt: skip
+        for k in range(1, 6):
+            ecu.step(k * 10_000_000)
+        kit = world.vehicle.dbw
+        assert kit.invalid_frames["THROTTLE_CMD"] == kit.invalid_frames["BRAKE_CMD"] == 1
+        assert kit._frames["THROTTLE_CMD"].last_valid_ns == kit._frames["BRAKE_CMD"].last_valid_ns
+        assert kit._frames["THROTTLE_CMD"].last_valid_ns is not None
+    finally:
+        bus.shutdown()
+        sender.shutdown()
+
+
+@pytest.mark.parametrize(
+    ("text", "match"),
+    [
+        (b"\xff\xfe not text", "not UTF-8"),
+        (b"[[[[[[" * 2000, "not TOML"),
+        (b'[integrity]\nchecksum_algorithm = "xor"\n', r"integrity\.checksum_algorithm: unknown"),
+    ],
+)
+def test_a_bad_mapping_file_is_named_with_its_problem(
+    tmp_path: Path, text: bytes, match: str
+) -> None:
+    bad = tmp_path / "bad.toml"
+    bad.write_bytes(text)
+    cfg = validate_config({"vehicle": {"mapping": str(bad)}})
+    with pytest.raises(ConfigError, match=rf"vehicle\.mapping: .*bad\.toml: .*{match}"):
+        vehicle_contract(cfg)
