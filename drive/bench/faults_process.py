@@ -56,7 +56,7 @@ from drive.bench.process_harness import (
     toml_text,
     wait_until,
 )
-from drive.framelog import rotated_files
+from drive.framelog import log_files, rotated_files
 from sysid.files import write_atomic
 
 NEUTRAL_ROUNDS = 5  # drive.daemon.NEUTRAL_ROUNDS (not imported: no daemon in this process)
@@ -185,6 +185,14 @@ class _Daemon:
     notes: dict[str, Any] = field(default_factory=dict)
 
 
+def fresh_log(path: Path) -> None:
+    """Delete the frame log at ``path`` and its rotated files, left by an earlier campaign in
+    the same folder: the daemon keeps an earlier run's log (rotated away), and this campaign
+    judges the files of its own run only."""
+    for old in log_files(path):
+        old.unlink()
+
+
 class ProcessCampaign:
     """The three phases of the module docstring; :meth:`run` returns the outcome rows."""
 
@@ -227,6 +235,7 @@ class ProcessCampaign:
 
     def _start_daemon(self, name: str, log_path: Path | None = None) -> _Daemon:
         log_path = log_path or self.out / name / "frames.log"
+        fresh_log(log_path)
         config = self.out / f"{name}.toml"
         # daemon 1 rotates every 64 KiB (about 1.5 s of this bus): rotation is part of its test
         max_bytes = 64 * 1024 if name == "daemon1" else 64 * 1024 * 1024

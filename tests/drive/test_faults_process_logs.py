@@ -86,6 +86,22 @@ def test_a_restart_keeps_the_previous_log_and_continues_the_sequence(tmp_path: P
     assert [bytes(m.data) for m in back] == [bytes(m.data) for m in first + second + third]
 
 
+def test_a_campaign_judges_the_log_of_its_own_run_not_an_earlier_ones(tmp_path: Path) -> None:
+    # an earlier campaign in the same folder left its daemon's log (rotated away by the next
+    # start): the campaign's daemon starts on a fresh log, so its counts are its own
+    from drive.bench.faults_process import fresh_log
+
+    path = tmp_path / "daemon1" / "frames.log"
+    path.parent.mkdir()
+    _log(path, _frames(1000), max_bytes=16_000)
+    (tmp_path / "daemon1" / "other.txt").write_text("kept")
+    fresh_log(path)
+    assert log_files(path) == []
+    assert (tmp_path / "daemon1" / "other.txt").exists()
+    _log(path, _frames(500, 1000), max_bytes=16_000)
+    assert len(read_log(path)) == 500
+
+
 def test_keep_deletes_only_the_oldest_rotated_files_never_the_current(tmp_path: Path) -> None:
     path = tmp_path / "frames.log"
     sent = _frames(4000)
