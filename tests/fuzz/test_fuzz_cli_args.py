@@ -75,6 +75,8 @@ BAD_ARGS: list[tuple[str, list[str]]] = [
     ("telemetry echo", ["--count", "0", "-1", "nan", "abc"]),
     ("telemetry record", ["--count", "0", "-1", "nan"]),
     ("telemetry record", ["--flush-interval", "0", "-1", "nan", "inf", "abc"]),
+    ("telemetry serve", ["--port", "0", "-1", "65536", "abc", "1.5"]),
+    ("telemetry serve", ["--count", "0", "-1", "nan"]),
     ("telemetry schemas", ["--out", "/etc/passwd"]),
     ("config check", ["file", "/nonexistent.toml", "/dev/zero", "/", "/etc/passwd"]),
     ("config show", ["file", "/nonexistent.toml", "/dev/zero", "/etc/passwd"]),
@@ -99,6 +101,11 @@ SYSID_BAD_ARGS: list[tuple[str, list[str]]] = [
     ("sysid fit", ["--dbc", "/nonexistent.dbc", "/etc/passwd"]),
     ("sysid fit", ["--command", "NOPE", "NO.DOT.", ".", "AMD_CONTROL_STATUS.NOPE"]),
     ("sysid bench", ["--out", "/etc/passwd"]),
+    ("sysid maps", ["--hold", *_NOT_NUMBERS[:3], *_NOT_FINITE, *_NON_POSITIVE, "60"]),
+    ("sysid maps", ["--min-samples", "0", "-1", "1.5", "nan"]),
+    ("sysid maps", ["--accel-from", "gps", ""]),
+    ("sysid maps", ["--checksum", "xor", ""]),
+    ("sysid maps", ["--out", "/etc/passwd"]),
 ]
 
 
@@ -132,6 +139,8 @@ def test_a_bad_sysid_argument_exits_2(
 ) -> None:
     sub = command.split()[1]
     argv = [sub, f"{option}={value}"]
+    if sub == "maps":
+        argv += [str(table_log)]
     if sub == "fit":
         argv += [str(table_log), "-q"]
         if option == "--command":

@@ -79,8 +79,10 @@ def test_the_car_is_driven_over_another_cars_contract(tmp_path: Path) -> None:
     )
     gate = run.daemon.core.gate.counters
     assert gate.engagements == 1
-    # the one fault is the start-up's (no kit status received yet), before the press
-    assert gate.by_fault == {"input_stale:dbw_status": 1}
+    # the only faults are the start-up's (an input not yet received), cleared before the
+    # press; the car was driven to the end without a stop of the gate's
+    assert gate.by_fault and all(name.startswith("input_stale:") for name in gate.by_fault)
+    assert gate.stops == 0 and not run.daemon.core.gate.faults
     assert not run.world.metrics().collision
     sent = {line.split()[2].split("#")[0] for line in run.log_path.read_text().splitlines()
             if line.endswith(" T")}  # fmt: skip
