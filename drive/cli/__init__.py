@@ -39,7 +39,7 @@ _SUBCOMMANDS: dict[str | None, list[str]] = {
 
 _GROUP_HELP = {
     "bench": "benchmarks that print numbers and write JSON",
-    "telemetry": "watch and record the Zenoh telemetry",
+    "telemetry": "watch, record and serve (Foxglove) the Zenoh telemetry",
     "config": "validate and show the daemon config",
 }
 

@@ -63,7 +63,9 @@ def add_subparser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser
     echo.set_defaults(func=_echo)
 
     record = subparsers.add_parser(
-        "record", parents=[common], help="record messages to an MCAP file (JSON + schemas)"
+        "record",
+        parents=[common],
+        help="record messages to an MCAP file (JSON + schemas, the Foxglove scene)",
     )
     record.add_argument("file", type=Path, help="output .mcap file")
     record.add_argument(
