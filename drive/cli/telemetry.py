@@ -33,6 +33,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, BinaryIO
 
 if TYPE_CHECKING:
+    from drive.config import DriveConfig
     from drive.foxglove_scene import SceneBuilder, SceneMessage
 
 _POLL_S = 0.005
@@ -115,12 +116,20 @@ def add_subparser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser
     schemas.set_defaults(func=_schemas)
 
 
-def _client_config(args: argparse.Namespace) -> Any:
-    from drive.config import ZenohConfig, load_config
+def _daemon_config(args: argparse.Namespace) -> DriveConfig:
+    """The daemon config of ``--config`` (the defaults without it), read once per command:
+    its Zenoh endpoints, and for the scene and ``--can`` its car and bus."""
+    from drive.config import load_config
+
+    return load_config(args.config)
+
+
+def _client_config(daemon: DriveConfig, connect_to: list[str] | None) -> Any:
+    from drive.config import ZenohConfig
     from drive.telemetry import zenoh_config
 
-    cfg = load_config(args.config).zenoh if args.config else load_config(None).zenoh
-    connect = tuple(args.connect) if args.connect else cfg.listen
+    cfg = daemon.zenoh
+    connect = tuple(connect_to) if connect_to else cfg.listen
     client = ZenohConfig(
         mode="client",
         listen=(),
@@ -161,6 +170,7 @@ def _check_args(args: argparse.Namespace) -> None:
 
 def _drain(
     args: argparse.Namespace,
+    daemon: DriveConfig,
     keyexpr: str,
     handle: Any,
     *,
@@ -171,12 +181,13 @@ def _drain(
     """Subscribe and call ``handle(sample)`` until --count, --duration or ``stop`` (set by
     the caller's :func:`_stop_on_signals`); ``every = (period_s, call)`` calls ``call`` each
     period; ``poll()`` is called every pass and returns how much it took (a CAN bus drained:
-    not counted by --count). The caller has checked ``args`` (:func:`_check_args`)."""
+    not counted by --count). The caller has checked ``args`` (:func:`_check_args`) and read
+    ``daemon``, the config whose Zenoh endpoints it joins (:func:`_daemon_config`)."""
     import zenoh
 
     from drive.errors import TelemetryError
 
-    conf = _client_config(args)
+    conf = _client_config(daemon, args.connect)
     try:
         session = zenoh.open(conf)
     except Exception as e:
@@ -216,8 +227,9 @@ def _echo(args: argparse.Namespace) -> int:
         print(f"{sample.key_expr} {text}", flush=True)
 
     _check_args(args)
+    daemon = _daemon_config(args)
     with _stop_on_signals() as stop:
-        _drain(args, args.keyexpr, handle, stop=stop)
+        _drain(args, daemon, args.keyexpr, handle, stop=stop)
     return 0
 
 
@@ -337,15 +349,13 @@ class McapWriter:
         return self._schemas[topic]
 
 
-def _scene_builder(args: argparse.Namespace) -> SceneBuilder:
-    """The scene of the config's car (its footprint: ``[planner.ego]``)."""
-    from drive.config import load_config
+def _scene_builder(cfg: DriveConfig, path: Path | None) -> SceneBuilder:
+    """The scene of the car of ``cfg``, read from ``path`` (its footprint: ``[planner.ego]``)."""
     from drive.foxglove_scene import SceneBuilder
     from drive.planner_adapter import planner_config
 
-    cfg = load_config(args.config)
-    ego = planner_config(cfg.planner, source=str(args.config or "defaults")).ego
-    if args.config is None:
+    ego = planner_config(cfg.planner, source=str(path or "defaults")).ego
+    if path is None:
         print(
             "note: the scene draws the default footprint ([planner.ego]); --config gives the car's",
             file=sys.stderr,
@@ -353,14 +363,12 @@ def _scene_builder(args: argparse.Namespace) -> SceneBuilder:
     return SceneBuilder(ego.circle_offsets_m, ego.circle_radius_m)
 
 
-def _can_bus(args: argparse.Namespace) -> tuple[Any, str]:
+def _can_bus(cfg: DriveConfig) -> tuple[Any, str]:
     """The config's ``[bus]`` opened to listen (every frame), and the recording's topic."""
     from drive.bus import open_bus
-    from drive.config import load_config
     from drive.daemon_support import link_config
     from drive.errors import TelemetryError
 
-    cfg = load_config(args.config)
     if cfg.bus.interface == "virtual":
         # python-can's virtual bus lives in one process: another process's frames never reach it
         raise TelemetryError(
@@ -377,10 +385,11 @@ _CAN_FRAMES_PER_PASS = 500
 
 def _record(args: argparse.Namespace) -> int:
     _check_args(args)  # before the file is opened: a usage error leaves an old recording be
-    scene = None if args.no_scene else _scene_builder(args)
+    daemon = _daemon_config(args)
+    scene = None if args.no_scene else _scene_builder(daemon, args.config)
     # the bus too is opened before the file: a bus that cannot be opened leaves an old
     # recording be
-    bus, topic = _can_bus(args) if args.can else (None, "")
+    bus, topic = _can_bus(daemon) if args.can else (None, "")
     try:
         args.file.parent.mkdir(parents=True, exist_ok=True)
     except OSError:
@@ -405,6 +414,7 @@ def _record(args: argparse.Namespace) -> int:
         try:
             _drain(
                 args,
+                daemon,
                 args.keyexpr,
                 lambda s: writer.write(str(s.key_expr), s.payload.to_bytes(), time.time_ns()),
                 every=(args.flush_interval, writer.flush),
@@ -481,7 +491,8 @@ def _serve(args: argparse.Namespace) -> int:
     _check_args(args)
     if not 0 < args.port < 65536:
         raise ValueError(f"--port must be 1..65535, got {args.port}")
-    scene = _scene_builder(args)
+    daemon = _daemon_config(args)
+    scene = _scene_builder(daemon, args.config)
     context = foxglove.Context()
     # the signals are caught from before the server starts until after it has stopped
     with _stop_on_signals() as stop:
@@ -496,6 +507,7 @@ def _serve(args: argparse.Namespace) -> int:
         try:
             _drain(
                 args,
+                daemon,
                 args.keyexpr,
                 lambda s: bridge.log(str(s.key_expr), s.payload.to_bytes(), time.time_ns()),
                 stop=stop,
