@@ -106,26 +106,33 @@ def vehicle_contract(cfg: DriveConfig) -> tuple[Codec, BoundMapping]:
             return codec, default_mapping().bind(codec)
         except CanDbcError as e:
             raise ConfigError(f"bus.dbc: {e}") from e
+    codec, bound = mapped_contract(cfg.vehicle.mapping, cfg.bus.dbc)
+    _check_input_timeouts(cfg, input_cycles_s(bound))
+    return codec, bound
+
+
+def mapped_contract(mapping_path: str, dbc_path: str | None = None) -> tuple[Codec, BoundMapping]:
+    """The codec and the bound mapping of a mapping file (``vehicle.mapping``) on the DBC it
+    names, or on ``dbc_path`` (``bus.dbc``) when given. A :class:`ConfigError` names the field
+    whose file cannot be read, or whose DBC lacks a message or signal the mapping needs."""
     try:
-        mapping, dbc = load_mapping(cfg.vehicle.mapping)
+        mapping, dbc = load_mapping(mapping_path)
     except CanDbcError as e:
         raise ConfigError(f"vehicle.mapping: {e}") from e
-    if cfg.bus.dbc:
-        dbc = Path(cfg.bus.dbc)
+    if dbc_path:
+        dbc = Path(dbc_path)
     if dbc is None:
         raise ConfigError(
-            f"vehicle.mapping: {cfg.vehicle.mapping} names no dbc; set it there or in bus.dbc"
+            f"vehicle.mapping: {mapping_path} names no dbc; set it there or in bus.dbc"
         )
     try:
         codec = Codec.from_file(dbc, mapping.integrity)
     except CanDbcError as e:
-        raise ConfigError(f"{'bus.dbc' if cfg.bus.dbc else 'vehicle.mapping'}: {e}") from e
+        raise ConfigError(f"{'bus.dbc' if dbc_path else 'vehicle.mapping'}: {e}") from e
     try:
-        bound = mapping.bind(codec)
+        return codec, mapping.bind(codec)
     except CanDbcError as e:
-        raise ConfigError(f"vehicle.mapping: {cfg.vehicle.mapping} on {dbc}: {e}") from e
-    _check_input_timeouts(cfg, input_cycles_s(bound))
-    return codec, bound
+        raise ConfigError(f"vehicle.mapping: {mapping_path} on {dbc}: {e}") from e
 
 
 #: an input's timeout must span this many of its slowest message's cycles: shorter, it goes

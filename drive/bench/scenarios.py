@@ -129,14 +129,9 @@ def bench_config(
     timeouts: dict[str, float] = {}
     if vehicle_mapping is not None:
         # the input watchdogs a careful config of that car sets: 5 cycles of its messages
-        from can_dbc.codec import Codec
-        from can_dbc.mapping import load_mapping
-        from drive.daemon_support import DERIVED_TIMEOUT_CYCLES, input_cycles_s
+        from drive.daemon_support import DERIVED_TIMEOUT_CYCLES, input_cycles_s, mapped_contract
 
-        mapping, dbc = load_mapping(vehicle_mapping)
-        if dbc is None:
-            raise ValueError(f"{vehicle_mapping}: names no dbc")
-        cycles = input_cycles_s(mapping.bind(Codec.from_file(dbc, mapping.integrity)))
+        cycles = input_cycles_s(mapped_contract(vehicle_mapping)[1])
         timeouts = {group: DERIVED_TIMEOUT_CYCLES * c for group, c in cycles.items()}
     return validate_config(
         {
